@@ -1,0 +1,229 @@
+"""Manifests: pydantic models, canonical JSON and content keys.
+
+Every model is frozen and forbids unknown keys, so a typo is an error naming the key and the valid ones.
+A key is the sha256 of the canonical JSON of a `KeySpec`:
+
+    json.dumps(spec.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+
+Nothing that varies between machines or runs (paths, timestamps, hosts, worker counts) enters a key.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any, Literal, TypeVar
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from dppipe.errors import ConfigError
+
+SCHEME = "dppipe/1"
+"""The key scheme. Bump it when the way keys are computed changes."""
+
+M = TypeVar("M", bound=BaseModel)
+
+
+class Frozen(BaseModel):
+    """Base of every manifest model: immutable, no unknown keys."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", protected_namespaces=())
+
+
+def _valid_keys(cls: type[BaseModel], loc: tuple) -> list[str]:
+    """The field names valid at `loc` (a pydantic error location) inside `cls`."""
+    target: Any = cls
+    for part in loc[:-1]:
+        if isinstance(part, int):
+            continue
+        fields = getattr(target, "model_fields", None)
+        if not fields or part not in fields:
+            return []
+        ann = fields[part].annotation
+        target = _model_in(ann)
+        if target is None:
+            return []
+    fields = getattr(target, "model_fields", None)
+    return sorted(fields) if fields else []
+
+
+def _model_in(ann: Any) -> type[BaseModel] | None:
+    import typing
+
+    if isinstance(ann, type) and issubclass(ann, BaseModel):
+        return ann
+    for arg in typing.get_args(ann):
+        found = _model_in(arg)
+        if found is not None:
+            return found
+    return None
+
+
+def format_validation_error(cls: type[BaseModel], exc: ValidationError, where: str) -> str:
+    """One readable message for a pydantic error: unknown keys name the valid ones."""
+    lines = []
+    for err in exc.errors():
+        loc = tuple(err["loc"])
+        dotted = ".".join(str(p) for p in loc) or "(top level)"
+        if err["type"] == "extra_forbidden":
+            valid = _valid_keys(cls, loc)
+            lines.append(f"unknown key '{dotted}'; valid keys: {', '.join(valid)}")
+        elif err["type"] == "missing":
+            lines.append(f"missing key '{dotted}'")
+        else:
+            lines.append(f"'{dotted}': {err['msg']} (got {err.get('input')!r})")
+    return f"{where}: " + "; ".join(lines)
+
+
+def parse(cls: type[M], data: Any, where: str) -> M:
+    """Validate `data` as `cls`, turning a pydantic error into a ConfigError that names `where`."""
+    try:
+        return cls.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(format_validation_error(cls, exc, where)) from None
+
+
+def load_yaml(path: str | Path) -> Any:
+    path = Path(path)
+    try:
+        return yaml.safe_load(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such file") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML: {exc}") from exc
+
+
+def load_json(path: str | Path) -> Any:
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such file") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: not valid JSON: {exc}") from exc
+
+
+# --- canonical JSON and keys -------------------------------------------------------------------------
+
+
+def canonical_json(obj: Any) -> str:
+    """The one serialisation keys are computed from."""
+    if isinstance(obj, BaseModel):
+        obj = obj.model_dump(mode="json")
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=False, allow_nan=False)
+
+
+def sha256_hex(data: bytes | str) -> str:
+    if isinstance(data, str):
+        data = data.encode()
+    return hashlib.sha256(data).hexdigest()
+
+
+def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+class Backend(Frozen):
+    """A learned component: its name and the digest of its weights (none for classical code)."""
+
+    name: str = Field(description="Backend name, e.g. 'mediapipe', 'stereo', 'sam3'.")
+    digest: str | None = Field(default=None, description="sha256 of the weights the backend loaded.")
+
+
+InputRef = str | list[str]
+
+
+class KeySpec(Frozen):
+    """What a key is computed from, and nothing else."""
+
+    scheme: str = SCHEME
+    stage: str
+    version: str
+    params: dict[str, Any] = Field(default_factory=dict)
+    inputs: dict[str, InputRef] = Field(default_factory=dict, description="slot -> upstream key(s)")
+    backend: Backend | None = None
+
+    @property
+    def key(self) -> str:
+        return sha256_hex(canonical_json(self))
+
+
+# --- artifact manifests ------------------------------------------------------------------------------
+
+
+class ArrayInfo(Frozen):
+    shape: tuple[int, ...]
+    dtype: str
+    checksum: str = Field(description="'<algo>:<hex>' over the array's C-order bytes")
+
+
+class ArtifactManifest(Frozen):
+    """`manifest.json` of one artifact, written last: an artifact without it does not exist."""
+
+    key: str
+    spec: KeySpec
+    episode: str | None = Field(default=None, description="Episode name (display only, not in the key).")
+    arrays: dict[str, ArrayInfo] = Field(default_factory=dict)
+    files: dict[str, str] = Field(default_factory=dict, description="file name -> sha256 of its bytes")
+    attrs: dict[str, Any] = Field(default_factory=dict, description="Small JSON outputs of the stage.")
+    metrics: dict[str, Any] = Field(default_factory=dict)
+    started: str | None = None
+    ended: str | None = None
+    host: str | None = None
+    packages: dict[str, str] = Field(default_factory=dict)
+    code_fingerprint: str | None = Field(default=None, description="sha256 of the stage module's source.")
+    derived: dict[str, Any] = Field(default_factory=dict, description="Provenance notes, e.g. manual labels.")
+
+
+# --- pipelines ---------------------------------------------------------------------------------------
+
+
+class Step(Frozen):
+    """One stage call in a pipeline."""
+
+    stage: str = Field(description="A registered stage name.")
+    id: str | None = Field(default=None, description="Step id; defaults to the stage name.")
+    params: dict[str, Any] = Field(default_factory=dict, description="The stage's Params, validated.")
+    inputs: dict[str, str] = Field(
+        default_factory=dict, description="slot -> step id, overriding the slot's default upstream step."
+    )
+    ref: str | None = Field(default=None, description="Name a ref to this step's output (set stages).")
+
+    @property
+    def step_id(self) -> str:
+        return self.id or self.stage
+
+
+class Pipeline(Frozen):
+    """A pipeline manifest (YAML under manifests/)."""
+
+    name: str
+    sources: str | None = Field(default=None, description="Folder of episodes, relative to the manifest.")
+    store: str | None = Field(default=None, description="Store root or fsspec URL; default ./cache.")
+    steps: list[Step]
+    kind: Literal["pipeline"] = "pipeline"
+
+    def step(self, step_id: str) -> Step:
+        for s in self.steps:
+            if s.step_id == step_id:
+                return s
+        raise ConfigError(
+            f"pipeline '{self.name}' has no step '{step_id}'; steps: {', '.join(s.step_id for s in self.steps)}"
+        )
+
+
+def load_pipeline(path: str | Path) -> tuple[Pipeline, Path]:
+    """Load a pipeline YAML; returns the model and the folder relative paths resolve against."""
+    path = Path(path)
+    pipe = parse(Pipeline, load_yaml(path), str(path))
+    ids = [s.step_id for s in pipe.steps]
+    dup = {i for i in ids if ids.count(i) > 1}
+    if dup:
+        raise ConfigError(f"{path}: duplicate step ids {sorted(dup)}; give each an 'id'")
+    return pipe, path.parent.resolve()
