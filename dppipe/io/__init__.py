@@ -1,0 +1,1 @@
+"""Readers for what users bring: videos, calibration sidecars, annotation files."""
