@@ -1,0 +1,497 @@
+"""The planner (what runs and why) and the executors (inline, process pool; Ray later).
+
+`plan()` computes every key before anything runs. `Runner.run()` executes the plan step by step; within a
+step, episodes go to the executor in parallel. Every decision is an `Event` (HIT, MISS, RUN, FAIL, SKIP)
+that the CLI prints and tests assert on. One episode failing never stops the others: its failure is
+recorded under `<store>/failures/` and the run ends with a non-zero exit code; a rerun retries it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import fcntl
+import os
+import shutil
+import tempfile
+import time
+import traceback
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator, Literal
+
+from dppipe.errors import ConfigError, DppipeError, StoreError
+from dppipe.manifest import KeySpec, Pipeline, Step
+from dppipe.stage import Context, Outputs, Stage, check_outputs, get_stage
+from dppipe.store import Store
+
+EventKind = Literal["HIT", "MISS", "RUN", "FAIL", "SKIP"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Event:
+    kind: EventKind
+    step: str
+    stage: str
+    episode: str | None
+    key: str
+    reason: str = ""
+    seconds: float = 0.0
+
+    def line(self) -> str:
+        ep = f" {self.episode}" if self.episode else ""
+        why = f" ({self.reason})" if self.reason else ""
+        return f"{self.kind:<4} {self.step}{ep} {self.key[:12]}{why}"
+
+
+@dataclasses.dataclass
+class PlanItem:
+    step: Step
+    stage: Stage
+    episode: str | None  # None for a set stage
+    spec: KeySpec
+    params: Any
+    deps: list[tuple[str, str | None]]  # (step id, episode) this item reads
+    input_stages: dict[str, str]  # slot -> stage name of the upstream artifact(s)
+    source: Any = None
+    cached: bool = False
+    reason: str = ""
+
+    @property
+    def key(self) -> str:
+        return self.spec.key
+
+
+@dataclasses.dataclass
+class Plan:
+    items: list[PlanItem]
+    store: Store
+
+    def by_step(self) -> dict[str, list[PlanItem]]:
+        out: dict[str, list[PlanItem]] = {}
+        for it in self.items:
+            out.setdefault(it.step.step_id, []).append(it)
+        return out
+
+
+# --- planning ----------------------------------------------------------------------------------------
+
+
+def _why(store: Store, item: PlanItem) -> str:
+    fail = store.failure(item.stage.name, item.key)
+    if fail is not None:
+        return f"failed before: {fail.get('reason', '?')}"
+    last = store.last_spec(item.step.step_id, item.episode or "_set")
+    if last is None:
+        return "new"
+    if last.key == item.key:
+        return "not in store (removed or corrupt)"
+    if last.version != item.spec.version:
+        return f"version bump {last.version} -> {item.spec.version}"
+    if last.params != item.spec.params:
+        changed = sorted(k for k in set(last.params) | set(item.spec.params) if last.params.get(k) != item.spec.params.get(k))
+        return f"new params ({', '.join(changed)})"
+    if last.backend != item.spec.backend:
+        return "new backend weights"
+    if last.inputs != item.spec.inputs:
+        changed = sorted(k for k in set(last.inputs) | set(item.spec.inputs) if last.inputs.get(k) != item.spec.inputs.get(k))
+        return f"new input ({', '.join(changed)})"
+    return "scheme changed"
+
+
+def plan(
+    pipeline: Pipeline,
+    store: Store,
+    sources: str | Path | None = None,
+    only: Iterable[str] | None = None,
+) -> Plan:
+    """Every (step, episode) with its key, cached or to run (and why). Nothing is run or read but
+    manifests' existence, the episode index and file digests (cached by stat)."""
+    from dppipe.io.hashcache import HashCache
+
+    items: list[PlanItem] = []
+    keys: dict[str, dict[str | None, PlanItem]] = {}  # step id -> episode -> item
+    stage_of: dict[str, str] = {}
+    episodes: list[str] = []
+    hash_cache = HashCache(Path(store.root) / ".hashcache.json" if store.local else None)
+    for step in pipeline.steps:
+        stage = get_stage(step.stage)
+        params = stage.parse_params(step.params, f"pipeline '{pipeline.name}', step '{step.step_id}' params")
+        pdict = params.model_dump(mode="json")
+        backend = stage.backend(params)
+        stage_of[step.step_id] = stage.name
+        unknown = set(step.inputs) - set(stage.slots)
+        if unknown:
+            raise ConfigError(
+                f"step '{step.step_id}' names inputs {sorted(unknown)}; stage '{stage.name}' has slots: "
+                f"{', '.join(stage.slots) or 'none'}"
+            )
+        slot_steps: dict[str, str | None] = {}
+        for slot, decl in stage.slots.items():
+            up = step.inputs.get(slot, decl.default)
+            if up not in keys:
+                if decl.optional:
+                    slot_steps[slot] = None
+                    continue
+                raise ConfigError(
+                    f"step '{step.step_id}' reads slot '{slot}' from step '{up}', which is not earlier in the "
+                    f"pipeline; earlier steps: {', '.join(keys) or 'none'}"
+                )
+            slot_steps[slot] = up
+        made: dict[str | None, PlanItem] = {}
+        if stage.mode == "source":
+            if sources is None:
+                raise ConfigError(f"step '{step.step_id}' ({stage.name}) needs a folder of episodes (sources)")
+            for ep in stage.discover(sources, hash_cache):  # type: ignore[attr-defined]
+                spec = KeySpec(stage=stage.name, version=stage.version, params=pdict, inputs={"content": ep.content}, backend=backend)
+                made[ep.name] = PlanItem(step, stage, ep.name, spec, params, [], {}, source=ep)
+            episodes = sorted(made)
+        elif stage.mode == "episode":
+            for ep in episodes:
+                inputs, deps, in_stages = {}, [], {}
+                ok = True
+                for slot, up in slot_steps.items():
+                    if up is None:
+                        continue
+                    upstream = keys[up]
+                    if None in upstream:  # a set step feeding per-episode ones (e.g. a policy)
+                        inputs[slot] = upstream[None].key
+                        deps.append((up, None))
+                    elif ep in upstream:
+                        inputs[slot] = upstream[ep].key
+                        deps.append((up, ep))
+                    else:
+                        ok = False
+                    in_stages[slot] = stage_of[up]
+                if ok:
+                    spec = KeySpec(stage=stage.name, version=stage.version, params=pdict, inputs=inputs, backend=backend)
+                    made[ep] = PlanItem(step, stage, ep, spec, params, deps, in_stages)
+        else:  # set
+            inputs, deps, in_stages = {}, [], {}
+            for slot, up in slot_steps.items():
+                if up is None:
+                    continue
+                upstream = keys[up]
+                in_stages[slot] = stage_of[up]
+                if stage.slots[slot].many:
+                    eps = sorted(e for e in upstream if e is not None)
+                    inputs[slot] = [upstream[e].key for e in eps]
+                    deps.extend((up, e) for e in eps)
+                else:
+                    if None not in upstream:
+                        raise ConfigError(f"step '{step.step_id}' slot '{slot}' needs a set step, '{up}' maps over episodes")
+                    inputs[slot] = upstream[None].key
+                    deps.append((up, None))
+            spec = KeySpec(stage=stage.name, version=stage.version, params=pdict, inputs=inputs, backend=backend)
+            made[None] = PlanItem(step, stage, None, spec, params, deps, in_stages)
+        keys[step.step_id] = made
+        items.extend(made.values())
+    hash_cache.save()
+    wanted = set(only) if only else None
+    for it in items:
+        it.cached = store.exists(it.stage.name, it.key)
+        if not it.cached:
+            it.reason = _why(store, it)
+    if wanted is not None:
+        items = [it for it in items if it.step.step_id in wanted]
+    return Plan(items, store)
+
+
+# --- execution of one item (runs inside any executor) ------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Task:
+    store_url: str
+    stage: str
+    step: str
+    episode: str | None
+    spec_json: str
+    inputs: dict[str, Any]  # slot -> key | list[key] | None
+    input_stages: dict[str, str]
+    source: Any = None
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskResult:
+    ok: bool
+    key: str
+    reason: str = ""
+    seconds: float = 0.0
+    raced: bool = False  # another writer committed the same key first
+
+
+@contextlib.contextmanager
+def _key_lock(store: Store, key: str) -> Iterator[None]:
+    """An exclusive lock per key on local stores (released by the OS if the process dies)."""
+    if not store.local:
+        yield
+        return
+    lock_dir = Path(store.root) / ".locks"
+    lock_dir.mkdir(parents=True, exist_ok=True)
+    with open(lock_dir / f"{key}.lock", "w") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def execute(task: Task, progress: Callable[[float, str], None] | None = None) -> TaskResult:
+    """Run one stage on one episode (or set) and commit its artifact. Never raises for stage errors."""
+    t0 = time.perf_counter()
+    spec = KeySpec.model_validate_json(task.spec_json)
+    store = Store(task.store_url)
+    try:
+        stage = get_stage(task.stage)
+        with _key_lock(store, spec.key):
+            if store.exists(stage.name, spec.key):
+                return TaskResult(True, spec.key, "written by another process", time.perf_counter() - t0, raced=True)
+            params = stage.parse_params(spec.params)
+            inputs: dict[str, Any] = {}
+            for slot, ref in task.inputs.items():
+                st = task.input_stages.get(slot)
+                if ref is None:
+                    inputs[slot] = None
+                elif isinstance(ref, list):
+                    inputs[slot] = [store.open(st, k) for k in ref]
+                else:
+                    inputs[slot] = store.open(st, ref)
+            scratch = tempfile.mkdtemp(prefix=f"dppipe-{stage.name}-")
+            try:
+                ctx = Context(params=params, inputs=inputs, episode=task.episode, key=spec.key,
+                              progress=progress or (lambda f, m="": None), scratch=scratch, source=task.source)
+                out = stage.run(ctx)
+                if not isinstance(out, Outputs):
+                    raise DppipeError(f"stage '{stage.name}' returned {type(out).__name__}, not Outputs")
+                check_outputs(stage, params, out)
+                schema = stage.outputs(params)
+                with store.writer(spec, task.episode) as w:
+                    for name, arr in out.arrays.items():
+                        w.write_array(name, arr, compress=schema[name].compress)
+                    for name, data in out.files.items():
+                        w.write_file(name, data)
+                    w.attrs.update(out.attrs)
+                    w.metrics.update(out.metrics)
+                    w.derived.update(out.derived)
+                    w.code_fingerprint = stage.fingerprint()
+                raced = not w.committed
+            finally:
+                shutil.rmtree(scratch, ignore_errors=True)
+        return TaskResult(True, spec.key, "", time.perf_counter() - t0, raced=raced)
+    except DppipeError as exc:
+        return TaskResult(False, spec.key, str(exc).splitlines()[0] if str(exc) else type(exc).__name__, time.perf_counter() - t0)
+    except Exception as exc:  # a bug in a stage: keep the traceback's last line and the type
+        tb = traceback.format_exc(limit=-3).strip().splitlines()
+        where = next((ln.strip() for ln in reversed(tb) if ln.strip().startswith("File ")), "")
+        return TaskResult(False, spec.key, f"{type(exc).__name__}: {exc} [{where}]", time.perf_counter() - t0)
+
+
+# --- executors ---------------------------------------------------------------------------------------
+
+
+class Executor:
+    """Runs tasks; yields (task, result) as they finish. A Ray executor implements the same method."""
+
+    def map(self, tasks: list[Task]) -> Iterator[tuple[Task, TaskResult]]:
+        raise NotImplementedError  # contract: InlineExecutor and ProcessExecutor implement it
+
+    def close(self) -> None:
+        pass
+
+
+class InlineExecutor(Executor):
+    def map(self, tasks):
+        for t in tasks:
+            yield t, execute(t)
+
+
+class ProcessExecutor(Executor):
+    """A pool of worker processes (spawned, so no thread or lock state is inherited)."""
+
+    def __init__(self, workers: int):
+        import concurrent.futures as cf
+        import multiprocessing as mp
+
+        self.workers = workers
+        self._pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+
+    def map(self, tasks):
+        import concurrent.futures as cf
+
+        futures = {self._pool.submit(execute, t): t for t in tasks}
+        for fut in cf.as_completed(futures):
+            t = futures[fut]
+            try:
+                yield t, fut.result()
+            except Exception as exc:  # the worker died
+                spec = KeySpec.model_validate_json(t.spec_json)
+                yield t, TaskResult(False, spec.key, f"worker process died: {type(exc).__name__}: {exc}")
+
+    def close(self):
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+def make_executor(workers: int) -> Executor:
+    return InlineExecutor() if workers <= 1 else ProcessExecutor(workers)
+
+
+# --- the runner --------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class RunSummary:
+    events: list[Event]
+    plan: Plan
+    keys: dict[tuple[str, str | None], str]  # (step, episode) -> key committed or cached
+
+    @property
+    def failed(self) -> list[Event]:
+        return [e for e in self.events if e.kind == "FAIL"]
+
+    @property
+    def ok(self) -> bool:
+        return not self.failed
+
+    def counts(self) -> dict[str, int]:
+        out: dict[str, int] = {}
+        for e in self.events:
+            out[e.kind] = out.get(e.kind, 0) + 1
+        return out
+
+
+class Runner:
+    def __init__(
+        self,
+        store: Store,
+        executor: Executor | None = None,
+        on_event: Callable[[Event], None] | None = None,
+        progress: bool = False,
+    ):
+        self.store = store
+        self.executor = executor or InlineExecutor()
+        self.on_event = on_event
+        self.progress = progress
+        self.events: list[Event] = []
+
+    def _emit(self, ev: Event) -> None:
+        self.events.append(ev)
+        if self.on_event:
+            self.on_event(ev)
+
+    def run(self, pl: Plan) -> RunSummary:
+        store = self.store
+        done: dict[tuple[str, str | None], str] = {}
+        failed: set[tuple[str, str | None]] = set()
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                       disable=not self.progress, transient=False)
+        with bar:
+            for step_id, items in pl.by_step().items():
+                tasks: list[Task] = []
+                by_task: dict[int, PlanItem] = {}
+                for it in items:
+                    node = (step_id, it.episode)
+                    bad = [d for d in it.deps if d in failed]
+                    if it.episode is None and bad and it.stage.mode == "set":
+                        it = self._rekey_without(it, failed, done)
+                        if it is None:
+                            failed.add(node)
+                            continue
+                    elif bad:
+                        self._emit(Event("SKIP", step_id, it.stage.name, it.episode, it.key, f"upstream failed: {bad[0][0]}"))
+                        failed.add(node)
+                        continue
+                    if store.exists(it.stage.name, it.key):
+                        self._emit(Event("HIT", step_id, it.stage.name, it.episode, it.key))
+                        done[node] = it.key
+                        self._after_success(it)
+                        continue
+                    self._emit(Event("MISS", step_id, it.stage.name, it.episode, it.key, it.reason or _why(store, it)))
+                    t = Task(store.url, it.stage.name, step_id, it.episode, it.spec.model_dump_json(),
+                             dict(it.spec.inputs) if it.stage.mode != "source" else {}, it.input_stages, it.source)
+                    tasks.append(t)
+                    by_task[id(t)] = it
+                if not tasks:
+                    continue
+                job = bar.add_task(f"{step_id}", total=len(tasks))
+                for t, res in self.executor.map(tasks):
+                    it = by_task[id(t)]
+                    node = (step_id, it.episode)
+                    if res.ok:
+                        store.clear_failure(it.stage.name, res.key)
+                        self._after_success(it)
+                        done[node] = res.key
+                        self._emit(Event("RUN", step_id, it.stage.name, it.episode, res.key,
+                                         "written by another process" if res.raced else "", res.seconds))
+                    else:
+                        store.record_failure(it.stage.name, res.key, it.episode, res.reason)
+                        failed.add(node)
+                        self._emit(Event("FAIL", step_id, it.stage.name, it.episode, res.key, res.reason, res.seconds))
+                    bar.advance(job)
+        return RunSummary(list(self.events), pl, done)
+
+    def _after_success(self, it: PlanItem) -> None:
+        self.store.index_episode(it.step.step_id, it.episode or "_set", it.spec)
+        if it.step.ref:
+            self.store.set_ref(it.step.ref, it.stage.name, it.key)
+
+    def _rekey_without(self, it: PlanItem, failed, done) -> PlanItem | None:
+        """A set stage runs over the episodes that made it; its key then names only those."""
+        inputs = {}
+        for slot, ref in it.spec.inputs.items():
+            if isinstance(ref, list):
+                up = it.step.inputs.get(slot, it.stage.slots[slot].default)
+                inputs[slot] = [done[(up, e)] for (s, e) in it.deps if s == up and (s, e) in done]
+                if not inputs[slot] and not it.stage.slots[slot].optional:
+                    self._emit(Event("SKIP", it.step.step_id, it.stage.name, None, it.key, f"no episode made it through '{up}'"))
+                    return None
+            else:
+                inputs[slot] = ref
+        spec = it.spec.model_copy(update={"inputs": inputs})
+        n_bad = sum(1 for d in it.deps if d in failed)
+        return dataclasses.replace(it, spec=spec, reason=f"{n_bad} upstream item(s) failed; running over the rest")
+
+
+# --- one stage, outside a pipeline -------------------------------------------------------------------
+
+
+def run_stage(
+    store: Store,
+    stage_name: str,
+    params: dict[str, Any] | None = None,
+    inputs: dict[str, str | list[str] | None] | None = None,
+    episode: str | None = None,
+    source: Any = None,
+) -> str:
+    """Run (or hit) one stage with explicit input keys; returns the artifact key. Raises on failure."""
+    stage = get_stage(stage_name)
+    p = stage.parse_params(params or {})
+    inputs = dict(inputs or {})
+    unknown = set(inputs) - set(stage.slots)
+    if unknown:
+        raise ConfigError(f"stage '{stage_name}' has no slots {sorted(unknown)}; slots: {', '.join(stage.slots) or 'none'}")
+    in_stages: dict[str, str] = {}
+    for slot, ref in inputs.items():
+        if ref is None:
+            continue
+        first = ref[0] if isinstance(ref, list) else ref
+        in_stages[slot] = store.find(first) if first else ""
+    key_inputs = {k: v for k, v in inputs.items() if v is not None}
+    if stage.mode == "source":
+        if source is None:
+            raise ConfigError(f"stage '{stage_name}' needs `source` (an EpisodeFiles from discover())")
+        key_inputs = {"content": source.content}
+        episode = episode or source.name
+    spec = KeySpec(stage=stage.name, version=stage.version, params=p.model_dump(mode="json"), inputs=key_inputs,
+                   backend=stage.backend(p))
+    if store.exists(stage.name, spec.key):
+        return spec.key
+    res = execute(Task(store.url, stage.name, stage.name, episode, spec.model_dump_json(),
+                       inputs if stage.mode != "source" else {}, in_stages, source))
+    if not res.ok:
+        store.record_failure(stage.name, spec.key, episode, res.reason)
+        raise DppipeError(f"{stage_name} on {episode or 'the set'} failed: {res.reason}")
+    store.clear_failure(stage.name, spec.key)
+    store.index_episode(stage.name, episode or "_set", spec)
+    return spec.key
