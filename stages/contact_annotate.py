@@ -1,0 +1,146 @@
+"""Contact annotation: which fingertips touch the target object, frame by frame.
+
+Fine-tuning adds a 5-bit contact channel [thumb, index, middle, ring, pinky] to the hand token and a
+contact head to the policy (paper, "Policy"). The paper has a person label it, about 10 s per
+demonstration, and notes it can be inferred from fingertip-object proximity. This stage does both:
+
+- `mode: auto` proposes labels from the hand keypoints and the target's object points
+  (`dppipe.contacts.propose_contacts`: mean distance to the k nearest points, an on and a larger off
+  threshold, brief gaps held, short contacts and short breaks removed). The target is the object to be
+  grasped: the first of the objects artifact's `names` (they come target-first from the instruction).
+- `mode: manual` stores labels a person made in the annotator (`dppipe annotate-contacts --serve`), and
+  `mode: import` labels made elsewhere (`--import FILE`, CSV or JSON intervals). The labels live in the
+  params as per-finger half-open frame intervals, so the artifact's key is its content and the labels can
+  be rebuilt from its manifest alone; `proposal` names the auto artifact they correct, recorded in
+  `derived` so `lineage` shows which labels a person made.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from pydantic import Field, field_validator, model_validator
+
+from dppipe import contacts as C
+from dppipe.errors import ConfigError, StageError
+from dppipe.manifest import Frozen
+from dppipe.stage import ArraySpec, Context, Outputs, Slot, Stage, register
+
+Finger = Literal["thumb", "index", "middle", "ring", "pinky"]
+
+
+class Params(Frozen):
+    mode: Literal["auto", "manual", "import"] = Field(
+        "auto", description="auto: propose from proximity; manual: a person's labels; import: labels from a file."
+    )
+
+    # --- proposals (mode auto) ---
+    on_m: float = Field(0.02, gt=0, description="Contact starts when the k-nearest distance falls below this (m).")
+    off_m: float = Field(0.03, gt=0, description="Contact ends when the k-nearest distance rises above this (m); >= on_m.")
+    k: int = Field(4, ge=1, le=128, description="Nearest object points averaged per fingertip (robust to stray points).")
+    min_on_frames: int = Field(3, ge=1, description="Contacts shorter than this many frames are dropped.")
+    min_off_frames: int = Field(3, ge=0, description="Breaks shorter than this many frames between two contacts are filled.")
+    max_gap_frames: int = Field(
+        5, ge=0, description="Frames without hand or target hold the previous state for at most this many frames."
+    )
+    target: str | None = Field(None, description="Object name to test contact against; default the first of `names`.")
+
+    # --- labels (modes manual and import) ---
+    labels: dict[Finger, list[tuple[int, int]]] | None = Field(
+        None, description="Per finger, half-open [start, stop) frame intervals in contact (normalised: sorted, merged)."
+    )
+    proposal: str | None = Field(
+        None, pattern=r"^[0-9a-f]{64}$", description="Key of the auto artifact these labels correct (recorded in `derived`)."
+    )
+
+    @field_validator("labels", mode="after")
+    @classmethod
+    def _normalise(cls, v):
+        if v is None:
+            return None
+        try:
+            return C.normalize_intervals(v)
+        except ConfigError as exc:
+            raise ValueError(str(exc)) from None
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.off_m < self.on_m:
+            raise ValueError(f"off_m ({self.off_m}) must be >= on_m ({self.on_m})")
+        if self.mode == "auto" and (self.labels is not None or self.proposal is not None):
+            raise ValueError("mode 'auto' takes no 'labels' or 'proposal'; use mode 'manual' or 'import'")
+        if self.mode != "auto" and self.labels is None:
+            raise ValueError(f"mode '{self.mode}' needs 'labels' (per-finger [start, stop) intervals)")
+        return self
+
+
+@register
+class ContactAnnotate(Stage):
+    name = "contact_annotate"
+    version = "1"
+    Params = Params
+    mode = "episode"
+    doc = "Per-frame fingertip contact with the target object: proposed from proximity, or labelled by a person."
+    slots = {
+        "objects": Slot(default="depth_lift", doc="object points (T, K, 128, 3), validity, names (target first)"),
+        "hand": Slot(default="hand_track", doc="hand keypoints (T, 6, 3) and validity"),
+        "source": Slot(default="ingest", optional=True, doc="the episode's video, shown by the annotator"),
+    }
+
+    def outputs(self, p: Params) -> dict[str, ArraySpec]:
+        return {
+            "contacts": ArraySpec("uint8", ("T", 5), doc="1 where the fingertip touches the target"),
+            "distance": ArraySpec(
+                "float32", ("T", 5), optional=True, doc="auto: k-nearest fingertip-target distance (m), NaN where unseen"
+            ),
+        }
+
+    def run(self, ctx: Context) -> Outputs:
+        p: Params = ctx.params
+        hand, objects = ctx.inputs["hand"], ctx.inputs["objects"]
+        names = list(objects.attrs.get("names") or [])
+        if not names:
+            raise StageError(f"episode {ctx.episode}: objects artifact {objects.key[:12]} has no 'names'")
+        target = p.target or names[0]
+        if target not in names:
+            raise StageError(f"episode {ctx.episode}: target '{target}' is not an object here; objects: {', '.join(names)}")
+        keypoints = hand.array("keypoints")  # (T, 6, 3)
+        T = keypoints.shape[0]
+        points = objects.array("points")  # (T, K, 128, 3)
+        if points.shape[0] != T:
+            raise StageError(f"episode {ctx.episode}: hand has {T} frames but object points have {points.shape[0]}")
+
+        attrs = {"origin": p.mode, "target": target, "fingers": list(C.FINGERS)}
+        derived: dict = {}
+        arrays: dict[str, np.ndarray] = {}
+        if p.mode == "auto":
+            j = names.index(target)
+            hand_valid = hand.array("valid") if hand.has("valid") else None
+            pts_valid = objects.array("valid")[:, j] if objects.has("valid") else None
+            contacts, dist = C.propose_contacts(
+                keypoints,
+                points[:, j],
+                pts_valid,
+                hand_valid,
+                on_m=p.on_m,
+                off_m=p.off_m,
+                k=p.k,
+                min_on_frames=p.min_on_frames,
+                min_off_frames=p.min_off_frames,
+                max_gap_frames=p.max_gap_frames,
+            )
+            arrays["distance"] = dist.astype(np.float32)
+        else:
+            try:
+                contacts = C.from_intervals(p.labels, T, where=f"episode {ctx.episode} labels")
+            except ConfigError as exc:
+                raise StageError(str(exc)) from None
+            derived = {"origin": p.mode, "labels_digest": C.labels_digest(p.labels)}
+            if p.proposal is not None:
+                derived["proposal"] = p.proposal
+                attrs["proposal"] = p.proposal
+        arrays["contacts"] = contacts
+        metrics = {f"contact_fraction_{f}": float(contacts[:, i].mean()) if T else 0.0 for i, f in enumerate(C.FINGERS)}
+        metrics["contacts"] = int(sum(len(v) for v in C.to_intervals(contacts).values()))
+        return Outputs(arrays=arrays, attrs=attrs, metrics=metrics, derived=derived)

@@ -1,0 +1,226 @@
+"""Contact proposals, intervals and their files (dppipe.contacts), on tiny numpy fixtures."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from dppipe import contacts as C
+from dppipe.errors import ConfigError
+
+
+def sphere_points(center, radius, n=128, seed=0):
+    rng = np.random.default_rng(seed)
+    v = rng.normal(size=(n, 3))
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    return np.asarray(center) + radius * v
+
+
+def grasp_fixture(T=120, seed=0, noise=0.002):
+    """A ball at the origin; the index and thumb tips touch it on frames [40, 90), the others stay away."""
+    rng = np.random.default_rng(seed)
+    pts = np.repeat(sphere_points([0, 0, 0.5], 0.03, seed=seed)[None], T, axis=0)
+    pts = pts + rng.normal(scale=noise, size=pts.shape)
+    truth = np.zeros((T, 5), np.uint8)
+    truth[40:90, 0] = truth[40:90, 1] = 1
+    kp = np.zeros((T, 6, 3))
+    kp[:, 0] = [0.0, 0.1, 0.5]
+    for f in range(5):
+        direction = np.array([np.cos(f), np.sin(f), 0.0])
+        gap = np.where(truth[:, f] == 1, 0.006, 0.08)  # 6 mm off the surface when touching
+        gap = np.convolve(np.pad(gap, 4, mode="edge"), np.ones(9) / 9, mode="valid")  # approach smoothly
+        kp[:, f + 1] = np.array([0, 0, 0.5]) + direction * (0.03 + gap)[:, None]
+    kp = kp + rng.normal(scale=noise, size=kp.shape)
+    return kp.astype(np.float32), pts.astype(np.float32), truth
+
+
+# --- distances ---------------------------------------------------------------------------------------
+
+
+def test_distance_is_mean_of_k_nearest():
+    pts = np.zeros((1, 4, 3))
+    pts[0, :, 0] = [0.01, 0.02, 0.03, 0.5]
+    kp = np.zeros((1, 6, 3))
+    d1 = C.fingertip_distances(kp, pts, k=1)
+    d2 = C.fingertip_distances(kp, pts, k=2)
+    assert d1.shape == (1, 5)
+    np.testing.assert_allclose(d1, 0.01)
+    np.testing.assert_allclose(d2, 0.015)
+
+
+def test_one_stray_point_does_not_make_contact():
+    kp, pts, _ = grasp_fixture(T=10)
+    pts = pts.copy()
+    pts[:, 0] = kp[:, 3]  # a noisy point right on the middle fingertip
+    d = C.fingertip_distances(kp, pts, k=4)
+    assert (d[:, 2] > 0.02).all()
+
+
+def test_nan_points_are_ignored_and_too_few_give_nan():
+    pts = np.full((2, 4, 3), np.nan)
+    pts[0, :2] = [[0.01, 0, 0], [0.03, 0, 0]]
+    pts[1, :1] = [[0.01, 0, 0]]
+    kp = np.zeros((2, 6, 3))
+    d = C.fingertip_distances(kp, pts, k=2)
+    np.testing.assert_allclose(d[0], 0.02)
+    assert np.isnan(d[1]).all()
+
+
+def test_invalid_hand_or_object_frames_are_nan():
+    kp, pts, _ = grasp_fixture(T=6)
+    kp = kp.copy()
+    kp[2, 3] = np.nan  # middle tip lost in frame 2
+    hv = np.ones(6, bool)
+    hv[4] = False
+    pv = np.ones(6, bool)
+    pv[5] = False
+    d = C.fingertip_distances(kp, pts, pv, hv, k=3)
+    assert np.isnan(d[2, 2]) and np.isfinite(d[2, [0, 1, 3, 4]]).all()
+    assert np.isnan(d[4]).all() and np.isnan(d[5]).all()
+    assert np.isfinite(d[[0, 1, 3]]).all()
+
+
+def test_bad_shapes_and_k_are_refused():
+    with pytest.raises(ValueError, match=r"keypoints must be \(T, 6, 3\)"):
+        C.fingertip_distances(np.zeros((3, 21, 3)), np.zeros((3, 8, 3)))
+    with pytest.raises(ValueError, match="k must be in 1..8"):
+        C.fingertip_distances(np.zeros((3, 6, 3)), np.zeros((3, 8, 3)), k=9)
+
+
+# --- hysteresis and durations ------------------------------------------------------------------------
+
+
+def test_hysteresis_holds_between_thresholds():
+    d = np.array([[0.05, 0.019, 0.025, 0.029, 0.025, 0.031, 0.025]]).T
+    on = C.hysteresis(d, on_m=0.02, off_m=0.03)
+    assert on[:, 0].tolist() == [False, True, True, True, True, False, False]
+
+
+def test_hysteresis_short_gap_holds_long_gap_resets():
+    d = np.array([[0.01, np.nan, np.nan, 0.025, 0.01, np.nan, np.nan, np.nan, 0.025]]).T
+    on = C.hysteresis(d, 0.02, 0.03, max_gap_frames=2)
+    assert on[:, 0].tolist() == [True, True, True, True, True, False, False, False, False]
+
+
+def test_hysteresis_refuses_off_below_on():
+    with pytest.raises(ValueError, match=r"off_m \(0.01\) must be >= on_m \(0.02\)"):
+        C.hysteresis(np.zeros((3, 5)), 0.02, 0.01)
+
+
+def test_durations_fill_short_gaps_and_drop_short_contacts():
+    col = np.array([0, 1, 1, 1, 0, 1, 1, 1, 0, 0, 0, 1, 0, 0], bool)
+    out = C.enforce_durations(col[:, None], min_on_frames=2, min_off_frames=2)
+    assert out[:, 0].astype(int).tolist() == [0, 1, 1, 1, 1, 1, 1, 1, 0, 0, 0, 0, 0, 0]
+
+
+def test_proposal_recovers_a_noisy_grasp():
+    kp, pts, truth = grasp_fixture(T=120, noise=0.002)
+    contacts, dist = C.propose_contacts(kp, pts, on_m=0.02, off_m=0.03, k=4)
+    assert contacts.dtype == np.uint8 and contacts.shape == (120, 5)
+    assert dist.shape == (120, 5)
+    f1 = C.f1_scores(contacts, truth)
+    assert f1["all"] >= 0.9, f1
+    assert f1["thumb"] >= 0.9 and f1["index"] >= 0.9
+    assert contacts[:, 2:].sum() == 0
+    edges = C.edge_errors(contacts, truth)
+    assert edges["missed"] == 0 and edges["onset_mean"] <= 4
+
+
+def test_proposal_survives_a_dropout_inside_the_grasp():
+    kp, pts, truth = grasp_fixture(T=120, noise=0.0)
+    kp = kp.copy()
+    kp[60:63] = np.nan
+    contacts, _ = C.propose_contacts(kp, pts, max_gap_frames=5)
+    assert contacts[45:85, :2].all()  # the gap at 60..62 is held
+
+
+# --- intervals and files -------------------------------------------------------------------------------
+
+
+def test_intervals_round_trip_and_normalise():
+    c = np.zeros((20, 5), np.uint8)
+    c[2:5, 1] = 1
+    c[10:20, 1] = 1
+    c[0:1, 4] = 1
+    iv = C.to_intervals(c)
+    assert iv == {"thumb": [], "index": [(2, 5), (10, 20)], "middle": [], "ring": [], "pinky": [(0, 1)]}
+    np.testing.assert_array_equal(C.from_intervals(iv, 20), c)
+    messy = {"index": [[10, 15], [3, 5], [2, 4], [15, 20]], "pinky": [[0, 1]]}
+    assert C.normalize_intervals(messy) == iv
+    assert C.labels_digest(messy) == C.labels_digest(iv)
+
+
+def test_interval_errors_name_the_problem():
+    with pytest.raises(ConfigError, match=r"unknown finger\(s\) \['toe'\]; fingers: thumb, index"):
+        C.normalize_intervals({"toe": [[0, 1]]})
+    with pytest.raises(ConfigError, match=r"index interval \[5, 5\) needs 0 <= start < stop"):
+        C.normalize_intervals({"index": [[5, 5]]})
+    with pytest.raises(ConfigError, match=r"index interval \[5, 30\) runs past the episode's 20 frames"):
+        C.from_intervals({"index": [[5, 30]]}, 20)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.lists(st.booleans(), min_size=5, max_size=5), min_size=0, max_size=40))
+def test_intervals_round_trip_property(rows):
+    c = np.array(rows, dtype=np.uint8).reshape(len(rows), 5)
+    np.testing.assert_array_equal(C.from_intervals(C.to_intervals(c), len(rows)), c)
+
+
+def test_json_and_csv_files_round_trip(tmp_path):
+    a = np.zeros((30, 5), np.uint8)
+    a[3:9, 1] = 1
+    a[20:25, 0] = 1
+    b = np.zeros((12, 5), np.uint8)
+    b[0:12, 4] = 1
+    eps = {"ep_a": a, "ep_b": b}
+    for name in ("labels.json", "labels.csv"):
+        path = C.write_intervals(tmp_path / name, eps)
+        back = C.read_intervals(path)
+        assert sorted(back) == ["ep_a", "ep_b"]
+        for ep, arr in eps.items():
+            ivs, n = back[ep]
+            np.testing.assert_array_equal(C.from_intervals(ivs, arr.shape[0]), arr)
+            assert n == (arr.shape[0] if name.endswith(".json") else None)
+    doc = json.loads((tmp_path / "labels.json").read_text())
+    assert doc["format"] == "dppipe.contacts/1"
+    assert doc["episodes"]["ep_a"]["intervals"]["index"] == [[3, 9]]
+    assert (tmp_path / "labels.csv").read_text().splitlines()[:2] == ["episode,finger,start,stop", "ep_a,thumb,20,25"]
+
+
+def test_file_errors_name_file_and_line(tmp_path):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("episode,finger,start,stop\nep0,index,3,9\nep0,index,x,9\n")
+    with pytest.raises(ConfigError, match=r"bad.csv:3: start and stop must be integer frames"):
+        C.read_intervals(bad)
+    bad.write_text("ep,finger,a,b\n")
+    with pytest.raises(ConfigError, match="first line must be the header 'episode,finger,start,stop'"):
+        C.read_intervals(bad)
+    js = tmp_path / "bad.json"
+    js.write_text(json.dumps({"format": "dppipe.contacts/1", "episodes": {"e": {"n_frames": 5, "intervals": {"index": [[2, 9]]}}}}))
+    with pytest.raises(ConfigError, match=r"bad.json: episode 'e' index interval \[2, 9\] runs past n_frames 5"):
+        C.read_intervals(js)
+    js.write_text("{}")
+    with pytest.raises(ConfigError, match='expected a JSON object with "format": "dppipe.contacts/1"'):
+        C.read_intervals(js)
+    with pytest.raises(ConfigError, match=r"labels.txt: unknown label file type '.txt'; use .json or .csv"):
+        C.read_intervals(tmp_path / "labels.txt")
+    with pytest.raises(ConfigError, match="no such label file"):
+        C.read_intervals(tmp_path / "none.csv")
+
+
+def test_f1_and_edges():
+    g = np.zeros((20, 5), np.uint8)
+    g[5:15, 1] = 1
+    p = np.zeros((20, 5), np.uint8)
+    p[7:15, 1] = 1
+    f = C.f1_scores(p, g)
+    assert f["thumb"] == 1.0  # no contact in either
+    assert f["index"] == pytest.approx(2 * 8 / 18)
+    e = C.edge_errors(p, g)
+    assert e["onset_mean"] == 2 and e["offset_mean"] == 0 and e["matched"] == 1 and e["missed"] == 0
+    e2 = C.edge_errors(np.zeros_like(g), g)
+    assert e2["missed"] == 1 and np.isnan(e2["onset_mean"])
