@@ -1,0 +1,109 @@
+"""Training samples from a tokenized dataset (see `dppipe.policy.tokenize` for its arrays).
+
+A sample is one frame t of one episode: the observation (instruction, the objects at t, the extrinsics
+at t, the hand at t-n+1 .. t) and the targets (the hand at t+1 .. t+H). Steps before the episode start
+repeat its first frame; steps after its end repeat its last (the hand holds still), as in
+diffusion_policy's replay buffer. Targets at frames the tracker did not see are masked out of the loss.
+"""
+
+from __future__ import annotations
+
+from typing import Mapping
+
+import numpy as np
+
+from dppipe.errors import ConfigError
+from dppipe.policy.tokenize import episode_of_frame
+
+REQUIRED = ("keypoints", "hand_valid", "points", "obj_valid", "obj_text", "text", "text_emb",
+            "T_world_from_cam", "contacts", "contact_valid", "episode_ends", "is_val")
+
+
+class PolicyDataset:
+    """Index of samples of one split, and a `batch(indices)` that gathers them as torch tensors.
+
+    `mean` / `scale` normalise keypoints, points and the extrinsics' translation; pass the pretrained
+    model's when fine-tuning, so the model sees the coordinates it was trained on.
+    """
+
+    def __init__(self, arrays: Mapping[str, np.ndarray], *, split: str = "train", n_obs: int = 1,
+                 horizon: int = 16, mean=None, scale=None):
+        missing = [k for k in REQUIRED if k not in arrays]
+        if missing:
+            raise ConfigError(f"tokenized dataset lacks arrays {missing}; it has {sorted(arrays)}")
+        if split not in ("train", "val", "all"):
+            raise ConfigError(f"split '{split}' is not one of train, val, all")
+        self.a = arrays
+        self.n_obs, self.horizon = n_obs, horizon
+        self.mean = np.asarray(arrays["norm_mean"] if mean is None else mean, np.float32).reshape(3)
+        self.scale = float(np.asarray(arrays["norm_scale"] if scale is None else scale).reshape(-1)[0])
+        ends = np.asarray(arrays["episode_ends"], np.int64)
+        starts = np.concatenate([[0], ends[:-1]])
+        ep = episode_of_frame(ends)
+        self.ep_start, self.ep_end, self.ep = starts[ep], ends[ep], ep  # per frame
+        is_val = np.asarray(arrays["is_val"], bool)[ep]
+        keep = np.asarray(arrays["hand_valid"], bool).copy()
+        if split == "train":
+            keep &= ~is_val
+        elif split == "val":
+            keep &= is_val
+        self.index = np.flatnonzero(keep)  # frames that start a sample
+        # normalised copies, made once
+        self.kp = ((np.asarray(arrays["keypoints"], np.float32) - self.mean) / self.scale).reshape(-1, 18)
+        emb = np.asarray(arrays["text_emb"], np.float32)
+        self.emb = np.concatenate([emb, np.zeros((1, emb.shape[1]), np.float32)])  # row -1 = zeros
+        X = np.asarray(arrays["T_world_from_cam"], np.float32)
+        extr = X[:, :3, :4].copy()  # (N, 3, 4)
+        extr[:, :, 3] = (extr[:, :, 3] - self.mean) / self.scale
+        self.extr = extr.reshape(-1, 12)
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    @property
+    def has_contacts(self) -> bool:
+        return bool(np.asarray(self.a["contact_valid"])[self.index].any())
+
+    def contact_pos_weight(self) -> np.ndarray:
+        """(5,) negatives / positives per finger over this split's labelled frames (1 where a finger is
+        never or always in contact), the BCE positive-class weight."""
+        lab = np.asarray(self.a["contact_valid"], bool)[self.index]
+        c = np.asarray(self.a["contacts"])[self.index][lab].astype(np.float64)  # (M, 5)
+        pos = c.sum(0)
+        neg = len(c) - pos
+        w = np.where((pos > 0) & (neg > 0), neg / np.maximum(pos, 1), 1.0)
+        return w.astype(np.float32)
+
+    def batch(self, idx: np.ndarray, device="cpu"):
+        """Samples `self.index[idx]` -> (batch, targets), dicts of tensors on `device`."""
+        import torch
+
+        t = self.index[np.asarray(idx, np.int64)]  # (B,)
+        s, e = self.ep_start[t], self.ep_end[t]
+        n, H = self.n_obs, self.horizon
+        hist = np.clip(t[:, None] + np.arange(-n + 1, 1), s[:, None], e[:, None] - 1)  # (B, n)
+        fut = np.clip(t[:, None] + np.arange(1, H + 1), s[:, None], e[:, None] - 1)  # (B, H)
+        a = self.a
+        obj_text = np.asarray(a["obj_text"])[self.ep[t]]  # (B, K), -1 = empty
+        pts = (np.asarray(a["points"][t], np.float32) - self.mean) / self.scale  # (B, K, 128, 3)
+        valid = np.asarray(a["obj_valid"][t], bool) & (obj_text >= 0)  # (B, K)
+        pts[~valid] = 0.0
+        contacts = np.asarray(a["contacts"], np.float32)
+        cvalid = np.asarray(a["contact_valid"], bool)
+        batch = {
+            "lang": self.emb[np.asarray(a["text"])[t]],  # (B, 384)
+            "obj_sem": self.emb[obj_text],  # (B, K, 384)
+            "obj_pts": pts,
+            "obj_valid": valid,
+            "extr": self.extr[t],  # (B, 12)
+            "hand_obs": self.kp[hist],  # (B, n, 18)
+            "contact_obs": contacts[hist],  # (B, n, 5)
+        }
+        targets = {
+            "hand_fut": self.kp[fut],  # (B, H, 18)
+            "fut_mask": np.asarray(a["hand_valid"], bool)[fut],  # (B, H)
+            "contact_fut": contacts[fut],  # (B, H, 5)
+            "contact_mask": cvalid[fut],  # (B, H)
+        }
+        conv = lambda d: {k: torch.from_numpy(np.ascontiguousarray(v)).to(device) for k, v in d.items()}
+        return conv(batch), conv(targets)

@@ -1,0 +1,412 @@
+"""The Dexterous Point Policy: a PointNet, an autoregressive transformer over hand keypoints, and the
+contact channel; plus the paper's two baselines under the same config.
+
+Read top to bottom, like nanoGPT's model.py:
+
+1. `PolicyConfig`, the whole model in one dataclass (its dict is stored in every checkpoint).
+2. `PointNet`, one geometry token per object from its 128 points.
+3. `SelfAttention`, `MLP`, `Block`: a pre-LN transformer block with an optional KV cache.
+4. `PointPolicy`: tokens, forward (teacher forcing, loss), generate (autoregressive rollout).
+
+Tokens of one sample, in order (K = 4 object slots, n = n_obs observed steps, H = horizon):
+
+    [language, sem_1, geo_1, ..., sem_K, geo_K, extrinsics, hand_{t-n+1} ... hand_t, hand_{t+1} ... hand_{t+H-1}]
+     \_________________________ prefix, P = 2 + 2K _________/ \__ observation __/ \___ teacher-forced ___/
+
+arch "dpp" (causal): the output at hand_{t+j} predicts hand_{t+j+1}, j = 0 .. H-1. In training the future
+hand tokens are the ground truth (teacher forcing); `generate` feeds each prediction back, with a KV cache.
+arch "no-ar" (bidirectional): H learned query tokens follow the observation; each one's output is one
+future step, all decoded at once by an MLP head. It keeps the contact channel and can be pretrained.
+arch "point-policy" (bidirectional, Point Policy baseline): one readout token follows the observation; an
+MLP head reads the whole chunk (H x 18) from it. No contact channel.
+
+Keypoints enter and leave the model normalised: (x - mean) / scale with a per-axis mean and one scalar
+scale, the same transform for hand and object points (they share the world frame). `stats` are stored
+as buffers, so a checkpoint maps normalised predictions back to metres on its own.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+ARCHS = ("dpp", "no-ar", "point-policy")
+HAND_DIM = 18  # 6 keypoints x 3
+CONTACT_DIM = 5  # thumb, index, middle, ring, pinky
+
+
+@dataclass
+class PolicyConfig:
+    arch: str = "dpp"  # dpp | no-ar | point-policy
+    n_layer: int = 4
+    n_head: int = 4
+    n_embd: int = 128
+    horizon: int = 16  # H, future steps per chunk (paper: 16)
+    n_obs: int = 1  # observed hand steps, the current one included (paper: 1)
+    max_objects: int = 4  # K object slots (paper: at most 4)
+    n_points: int = 128  # points per object (paper: 128)
+    text_dim: int = 384  # all-MiniLM-L6-v2 embedding width
+    pointnet_width: int = 128
+    dropout: float = 0.0
+    use_contact: bool = False  # the fine-tuning contact channel (input projector + output head)
+
+    def __post_init__(self):
+        if self.arch not in ARCHS:
+            raise ValueError(f"arch '{self.arch}' is not one of {', '.join(ARCHS)}")
+        if self.n_embd % self.n_head:
+            raise ValueError(f"n_embd {self.n_embd} is not divisible by n_head {self.n_head}")
+        if self.arch == "point-policy" and self.use_contact:
+            raise ValueError("arch 'point-policy' has no contact channel (use_contact must be false)")
+        if self.horizon < 1 or self.n_obs < 1:
+            raise ValueError(f"horizon ({self.horizon}) and n_obs ({self.n_obs}) must be >= 1")
+
+    @property
+    def n_prefix(self) -> int:
+        return 2 + 2 * self.max_objects  # language, K x (semantic, geometry), extrinsics
+
+    @property
+    def block_size(self) -> int:
+        if self.arch == "dpp":
+            return self.n_prefix + self.n_obs + self.horizon - 1
+        if self.arch == "no-ar":
+            return self.n_prefix + self.n_obs + self.horizon
+        return self.n_prefix + self.n_obs + 1
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PolicyConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown PolicyConfig keys {unknown}; valid keys: {', '.join(sorted(names))}")
+        return cls(**d)
+
+
+# --- the geometry encoder ----------------------------------------------------------------------------
+
+
+class PointNet(nn.Module):
+    """Shared per-point MLP, then a max over the points: (B, K, N, 3) -> (B, K, n_embd)."""
+
+    def __init__(self, cfg: PolicyConfig):
+        super().__init__()
+        w = cfg.pointnet_width
+        self.mlp = nn.Sequential(
+            nn.Linear(3, w // 2), nn.GELU(), nn.Linear(w // 2, w), nn.GELU(), nn.Linear(w, w)
+        )
+        self.out = nn.Sequential(nn.LayerNorm(w), nn.Linear(w, cfg.n_embd))
+
+    def forward(self, pts):
+        feat = self.mlp(pts)  # (B, K, N, w)
+        feat = feat.max(dim=2).values  # (B, K, w)
+        return self.out(feat)  # (B, K, n_embd)
+
+
+# --- the transformer ---------------------------------------------------------------------------------
+
+
+class KVCache:
+    """Keys and values of the tokens seen so far, one (k, v) per layer."""
+
+    def __init__(self, n_layer: int):
+        self.kv: list[tuple[torch.Tensor, torch.Tensor] | None] = [None] * n_layer
+
+    @property
+    def length(self) -> int:
+        return 0 if self.kv[0] is None else self.kv[0][0].size(2)
+
+
+class SelfAttention(nn.Module):
+    def __init__(self, cfg: PolicyConfig):
+        super().__init__()
+        self.c_attn = nn.Linear(cfg.n_embd, 3 * cfg.n_embd)
+        self.c_proj = nn.Linear(cfg.n_embd, cfg.n_embd)
+        self.n_head = cfg.n_head
+        self.dropout = cfg.dropout
+        self.resid_dropout = nn.Dropout(cfg.dropout)
+
+    def forward(self, x, causal: bool, cache: KVCache | None = None, layer: int = 0):
+        B, T, C = x.size()
+        q, k, v = self.c_attn(x).split(C, dim=2)
+        q = q.view(B, T, self.n_head, C // self.n_head).transpose(1, 2)  # (B, nh, T, hs)
+        k = k.view(B, T, self.n_head, C // self.n_head).transpose(1, 2)  # (B, nh, T, hs)
+        v = v.view(B, T, self.n_head, C // self.n_head).transpose(1, 2)  # (B, nh, T, hs)
+        past = 0
+        if cache is not None:
+            prev = cache.kv[layer]
+            if prev is not None:
+                past = prev[0].size(2)
+                k = torch.cat([prev[0], k], dim=2)  # (B, nh, past + T, hs)
+                v = torch.cat([prev[1], v], dim=2)
+            cache.kv[layer] = (k, v)
+        mask, is_causal = None, False
+        if causal and T > 1:
+            if past == 0:
+                is_causal = True
+            else:  # new queries sit at the end: query i sees keys 0 .. past + i
+                mask = torch.ones(T, past + T, dtype=torch.bool, device=x.device).tril(diagonal=past)
+        y = F.scaled_dot_product_attention(
+            q, k, v, attn_mask=mask, is_causal=is_causal, dropout_p=self.dropout if self.training else 0.0
+        )  # (B, nh, T, hs)
+        y = y.transpose(1, 2).contiguous().view(B, T, C)  # (B, T, C)
+        return self.resid_dropout(self.c_proj(y))
+
+
+class MLP(nn.Module):
+    def __init__(self, cfg: PolicyConfig):
+        super().__init__()
+        self.c_fc = nn.Linear(cfg.n_embd, 4 * cfg.n_embd)
+        self.c_proj = nn.Linear(4 * cfg.n_embd, cfg.n_embd)
+        self.dropout = nn.Dropout(cfg.dropout)
+
+    def forward(self, x):
+        return self.dropout(self.c_proj(F.gelu(self.c_fc(x))))
+
+
+class Block(nn.Module):
+    def __init__(self, cfg: PolicyConfig):
+        super().__init__()
+        self.ln_1 = nn.LayerNorm(cfg.n_embd)
+        self.attn = SelfAttention(cfg)
+        self.ln_2 = nn.LayerNorm(cfg.n_embd)
+        self.mlp = MLP(cfg)
+
+    def forward(self, x, causal: bool, cache: KVCache | None = None, layer: int = 0):
+        x = x + self.attn(self.ln_1(x), causal, cache, layer)
+        x = x + self.mlp(self.ln_2(x))
+        return x
+
+
+def _head(n_in: int, n_out: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(n_in, n_in), nn.GELU(), nn.Linear(n_in, n_out))
+
+
+# --- the policy --------------------------------------------------------------------------------------
+
+
+class PointPolicy(nn.Module):
+    """All three archs. A batch is a dict of tensors (see `dppipe.policy.dataset` for how one is built):
+
+    lang (B, 384), obj_sem (B, K, 384), obj_pts (B, K, 128, 3) normalised, obj_valid (B, K) bool,
+    extr (B, 12) = T_world_from_cam[:3, :4] with normalised translation, hand_obs (B, n, 18) normalised,
+    contact_obs (B, n, 5) float {0, 1}.
+    Targets: hand_fut (B, H, 18) normalised, fut_mask (B, H) bool, and for the contact loss
+    contact_fut (B, H, 5) with contact_mask (B, H) bool.
+    """
+
+    def __init__(self, cfg: PolicyConfig):
+        super().__init__()
+        self.cfg = cfg
+        C = cfg.n_embd
+        self.lang_proj = nn.Linear(cfg.text_dim, C)
+        self.sem_proj = nn.Linear(cfg.text_dim, C)
+        self.pointnet = PointNet(cfg)
+        self.extr_proj = nn.Linear(12, C)
+        self.hand_proj = nn.Linear(HAND_DIM, C)  # hand projector 18 -> d
+        self.wpe = nn.Embedding(cfg.block_size, C)
+        self.drop = nn.Dropout(cfg.dropout)
+        self.h = nn.ModuleList([Block(cfg) for _ in range(cfg.n_layer)])
+        self.ln_f = nn.LayerNorm(C)
+        if cfg.arch == "dpp":
+            self.action_head = _head(C, HAND_DIM)
+        elif cfg.arch == "no-ar":
+            self.queries = nn.Parameter(torch.zeros(cfg.horizon, C))
+            self.action_head = _head(C, HAND_DIM)
+        else:
+            self.readout = nn.Parameter(torch.zeros(1, C))
+            self.action_head = _head(C, cfg.horizon * HAND_DIM)
+        self.apply(self._init_weights)
+        for pn, p in self.named_parameters():  # GPT-2's scaled init of the residual projections
+            if pn.endswith("c_proj.weight"):
+                nn.init.normal_(p, mean=0.0, std=0.02 / math.sqrt(2 * cfg.n_layer))
+        if cfg.arch != "dpp":
+            nn.init.normal_(self.queries if cfg.arch == "no-ar" else self.readout, std=0.02)
+        # normalisation of keypoints and points: (x - mean) / scale, set from the dataset
+        self.register_buffer("norm_mean", torch.zeros(3))
+        self.register_buffer("norm_scale", torch.ones(1))
+        if cfg.use_contact:
+            self.add_contact_channel()
+
+    def add_contact_channel(self):
+        """The fine-tuning contact channel. The projector's last layer starts at zero, so a model with a
+        fresh channel predicts exactly what it did without one."""
+        C = self.cfg.n_embd
+        self.cfg = dataclasses.replace(self.cfg, use_contact=True)
+        self.contact_proj = nn.Sequential(nn.Linear(CONTACT_DIM, C), nn.GELU(), nn.Linear(C, C))
+        self._init_weights(self.contact_proj[0])
+        nn.init.zeros_(self.contact_proj[2].weight)
+        nn.init.zeros_(self.contact_proj[2].bias)
+        self.contact_head = _head(C, CONTACT_DIM)
+        self.contact_head.apply(self._init_weights)
+        self.register_buffer("contact_pos_weight", torch.ones(CONTACT_DIM))
+        ref = self.hand_proj.weight
+        self.contact_proj.to(ref.device)
+        self.contact_head.to(ref.device)
+        self.contact_pos_weight = self.contact_pos_weight.to(ref.device)
+
+    @staticmethod
+    def _init_weights(module):
+        if isinstance(module, nn.Linear):
+            nn.init.normal_(module.weight, mean=0.0, std=0.02)
+            if module.bias is not None:
+                nn.init.zeros_(module.bias)
+        elif isinstance(module, nn.Embedding):
+            nn.init.normal_(module.weight, mean=0.0, std=0.02)
+
+    def n_params(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+    # --- tokens ---------------------------------------------------------------------------------------
+    def embed_prefix(self, batch) -> torch.Tensor:
+        """language, K x (semantic, geometry), extrinsics: (B, P, C). Empty slots are zero embeddings."""
+        B, K = batch["obj_valid"].shape
+        lang = self.lang_proj(batch["lang"])[:, None]  # (B, 1, C)
+        valid = batch["obj_valid"][..., None].to(lang.dtype)  # (B, K, 1)
+        sem = self.sem_proj(batch["obj_sem"]) * valid  # (B, K, C)
+        geo = self.pointnet(batch["obj_pts"]) * valid  # (B, K, C)
+        objs = torch.stack([sem, geo], dim=2).reshape(B, 2 * K, -1)  # (B, 2K, C): sem_1, geo_1, sem_2, ...
+        extr = self.extr_proj(batch["extr"])[:, None]  # (B, 1, C)
+        return torch.cat([lang, objs, extr], dim=1)  # (B, P, C)
+
+    def embed_hand(self, hand, contact=None) -> torch.Tensor:
+        """hand (B, n, 18), contact (B, n, 5) -> (B, n, C); the contact embedding is ADDED."""
+        x = self.hand_proj(hand)  # (B, n, C)
+        if self.cfg.use_contact and contact is not None:
+            x = x + self.contact_proj(contact)
+        return x
+
+    def backbone(self, tok, causal: bool, cache: KVCache | None = None):
+        """tok (B, T, C) without positions -> final hidden states (B, T, C)."""
+        past = 0 if cache is None else cache.length
+        pos = torch.arange(past, past + tok.size(1), device=tok.device)
+        x = self.drop(tok + self.wpe(pos))
+        for i, block in enumerate(self.h):
+            x = block(x, causal, cache, i)
+        return self.ln_f(x)
+
+    def heads(self, h, hand_in):
+        """Hidden states -> (hand (B, H, 18), contact logits (B, H, 5) or None). Hands are predicted as a
+        step from `hand_in` (the input token for dpp, the current hand for the baselines). The contact
+        head reads detached hidden states: its loss stops at the backbone."""
+        cfg = self.cfg
+        if cfg.arch == "point-policy":
+            B = h.size(0)
+            hand = hand_in + self.action_head(h[:, -1]).view(B, cfg.horizon, HAND_DIM)  # (B, H, 18)
+            return hand, None
+        hand = hand_in + self.action_head(h)  # (B, H, 18)
+        logits = self.contact_head(h.detach()) if cfg.use_contact else None  # (B, H, 5)
+        return hand, logits
+
+    # --- training -------------------------------------------------------------------------------------
+    def forward(self, batch, targets=None):
+        """Teacher-forced pass. Returns ({"hand": (B, H, 18), "contact_logits": (B, H, 5) | None}, loss).
+        `loss` is None without targets, else a dict with "total", "l1" and (with contacts) "bce"."""
+        cfg = self.cfg
+        n, H = cfg.n_obs, cfg.horizon
+        prefix = self.embed_prefix(batch)  # (B, P, C)
+        obs = self.embed_hand(batch["hand_obs"], batch.get("contact_obs"))  # (B, n, C)
+        cur = batch["hand_obs"][:, -1:]  # (B, 1, 18)
+        if cfg.arch == "dpp":
+            if targets is not None:
+                fut_in = targets["hand_fut"][:, : H - 1]  # (B, H-1, 18): teacher forcing
+                c_in = targets.get("contact_fut")
+                c_in = None if c_in is None else c_in[:, : H - 1]
+            else:
+                raise ValueError("arch 'dpp' needs targets for a teacher-forced pass; use generate() instead")
+            tok = torch.cat([prefix, obs, self.embed_hand(fut_in, c_in)], dim=1)  # (B, P + n + H-1, C)
+            h = self.backbone(tok, causal=True)[:, -H:]  # (B, H, C): outputs at hand_t .. hand_{t+H-1}
+            hand_in = torch.cat([cur, fut_in], dim=1)  # (B, H, 18)
+        elif cfg.arch == "no-ar":
+            B = prefix.size(0)
+            q = self.queries[None].expand(B, -1, -1)  # (B, H, C)
+            h = self.backbone(torch.cat([prefix, obs, q], dim=1), causal=False)[:, -H:]  # (B, H, C)
+            hand_in = cur
+        else:
+            B = prefix.size(0)
+            r = self.readout[None].expand(B, -1, -1)  # (B, 1, C)
+            h = self.backbone(torch.cat([prefix, obs, r], dim=1), causal=False)  # (B, T, C)
+            hand_in = cur  # (B, 1, 18)
+        hand, logits = self.heads(h, hand_in)
+        out = {"hand": hand, "contact_logits": logits}
+        if targets is None:
+            return out, None
+        return out, self.loss(out, targets)
+
+    def loss(self, out, targets):
+        mask = targets["fut_mask"].to(out["hand"].dtype)  # (B, H)
+        err = (out["hand"].float() - targets["hand_fut"].float()).abs().mean(-1)  # (B, H)
+        l1 = (err * mask).sum() / mask.sum().clamp_min(1.0)
+        losses = {"l1": l1, "total": l1}
+        if out["contact_logits"] is not None and "contact_fut" in targets:
+            cmask = (targets["contact_mask"] & targets["fut_mask"]).to(torch.float32)  # (B, H)
+            bce = F.binary_cross_entropy_with_logits(
+                out["contact_logits"].float(),
+                targets["contact_fut"].float(),
+                pos_weight=self.contact_pos_weight,
+                reduction="none",
+            ).mean(-1)  # (B, H)
+            bce = (bce * cmask).sum() / cmask.sum().clamp_min(1.0)
+            losses["bce"] = bce
+            losses["total"] = l1 + bce  # lambda = 1 (paper)
+        return losses
+
+    # --- inference ------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def generate(self, batch, use_cache: bool = True, teacher=None):
+        """One chunk: {"hand": (B, H, 18) normalised, "contact_logits": (B, H, 5) | None}.
+
+        dpp rolls out H steps, feeding each predicted hand (and, with the contact channel, its predicted
+        contact bits) back as the next token, with a KV cache unless `use_cache` is false. `teacher`
+        ({"hand_fut", "contact_fut"}) feeds the ground truth instead, for testing against `forward`.
+        The baselines decode the chunk in one pass.
+        """
+        cfg = self.cfg
+        if cfg.arch != "dpp":
+            return self.forward(batch)[0]
+        H = cfg.horizon
+        prefix = self.embed_prefix(batch)  # (B, P, C)
+        obs = self.embed_hand(batch["hand_obs"], batch.get("contact_obs"))  # (B, n, C)
+        hand_in = batch["hand_obs"][:, -1]  # (B, 18)
+        cache = KVCache(cfg.n_layer) if use_cache else None
+        seq = torch.cat([prefix, obs], dim=1)  # (B, P + n, C)
+        h = self.backbone(seq, causal=True, cache=cache)[:, -1:]  # (B, 1, C)
+        hands, logits = [], []
+        for j in range(H):
+            hand, logit = self.heads(h, hand_in[:, None])  # (B, 1, 18), (B, 1, 5) | None
+            hands.append(hand)
+            if logit is not None:
+                logits.append(logit)
+            if j == H - 1:
+                break
+            if teacher is not None:
+                hand_in = teacher["hand_fut"][:, j]  # (B, 18)
+                c = teacher.get("contact_fut")
+                c = None if c is None else c[:, j : j + 1].to(hand.dtype)
+            else:
+                hand_in = hand[:, 0]  # (B, 18)
+                c = None if logit is None else (logit > 0).to(hand.dtype)  # sigmoid > 0.5
+            tok = self.embed_hand(hand_in[:, None], c)  # (B, 1, C)
+            if use_cache:
+                h = self.backbone(tok, causal=True, cache=cache)  # (B, 1, C)
+            else:
+                seq = torch.cat([seq, tok], dim=1)
+                h = self.backbone(seq, causal=True)[:, -1:]
+        out_logits = torch.cat(logits, dim=1) if logits else None
+        return {"hand": torch.cat(hands, dim=1), "contact_logits": out_logits}
+
+    # --- normalisation --------------------------------------------------------------------------------
+    def set_normalisation(self, mean, scale):
+        self.norm_mean.copy_(torch.as_tensor(mean, dtype=torch.float32).reshape(3))
+        self.norm_scale.copy_(torch.as_tensor(scale, dtype=torch.float32).reshape(1))
+
+    def denormalise_hand(self, hand):
+        """(..., 18) normalised -> (..., 6, 3) metres."""
+        kp = hand.reshape(*hand.shape[:-1], 6, 3)
+        return kp * self.norm_scale + self.norm_mean

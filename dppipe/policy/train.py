@@ -1,0 +1,429 @@
+"""Training: pretraining (no contacts) and fine-tuning (with the contact channel) of the point policy and
+its baselines, on one CPU/GPU or under `torchrun` (DDP).
+
+Optimisation follows the paper: AdamW (lr 1e-4, weight decay 1e-4), LinearLR warm-up from 0.01 over 1k
+steps then constant, gradient clip 1.0, bf16 autocast where the device does it well (CUDA with bf16)
+and fp32 elsewhere; the optimizer step is always fp32.
+
+A run folder holds:
+    policy.safetensors  the final weights; its metadata carries the model config and normalisation
+    policy.json         the same config, the training settings, and the final metrics
+    state.pt            the last resumable state (model, optimizer, schedule, step, loss history),
+                        written atomically every `checkpoint_every` steps; load with weights_only=True
+    tb/                 TensorBoard scalars; loss.png: the loss curve
+
+Determinism: the batch of step s is drawn from a generator seeded by (seed, s) and dropout is reseeded
+per step, so a run killed after step k and resumed from its last state ends bit for bit where an
+uninterrupted run ends.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from dppipe.errors import ConfigError, StageError
+
+STAGES = ("pretrain", "finetune")
+WEIGHTS = "policy.safetensors"
+CONFIG = "policy.json"
+STATE = "state.pt"
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    stage: str = "pretrain"  # pretrain | finetune
+    arch: str = "dpp"  # dpp | no-ar | point-policy
+    contact: bool = True  # fine-tuning adds the contact channel (false: the "without contact input" ablation)
+    steps: int = 2000
+    batch_size: int = 64
+    seed: int = 0
+    lr: float = 1e-4  # paper
+    weight_decay: float = 1e-4  # paper
+    warmup_steps: int = 1000  # paper: LinearLR from 0.01 over 1k steps
+    warmup_start: float = 0.01
+    grad_clip: float = 1.0  # paper
+    precision: str = "auto"  # auto | bf16 | fp32
+    contact_pos_weight: tuple[float, ...] | None = None  # default: negatives / positives per finger
+    checkpoint_every: int = 500
+    log_every: int = 10
+    eval_every: int = 0  # 0: only at the end
+    val_samples: int = 512
+
+    def __post_init__(self):
+        if self.stage not in STAGES:
+            raise ConfigError(f"train stage '{self.stage}' is not one of {', '.join(STAGES)}")
+        from dppipe.policy.model import ARCHS
+
+        if self.arch not in ARCHS:
+            raise ConfigError(f"arch '{self.arch}' is not one of {', '.join(ARCHS)}")
+        if self.precision not in ("auto", "bf16", "fp32"):
+            raise ConfigError(f"precision '{self.precision}' is not one of auto, bf16, fp32")
+        if self.steps < 0 or self.batch_size < 1:
+            raise ConfigError(f"steps ({self.steps}) must be >= 0 and batch_size ({self.batch_size}) >= 1")
+        if self.contact_pos_weight is not None and len(self.contact_pos_weight) != 5:
+            raise ConfigError(f"contact_pos_weight needs 5 values, got {self.contact_pos_weight}")
+
+    @property
+    def use_contact(self) -> bool:
+        return self.stage == "finetune" and self.contact and self.arch != "point-policy"
+
+
+@dataclasses.dataclass
+class TrainResult:
+    out_dir: Path
+    weights: Path
+    config: dict  # the contents of policy.json
+    metrics: dict
+
+
+# --- checkpoints -------------------------------------------------------------------------------------
+
+
+def save_policy(model, path: Path, extra: Mapping[str, Any]) -> None:
+    """Weights as safetensors, with the model config in the metadata (self-describing)."""
+    from safetensors.torch import save_file
+
+    state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    meta = {"format": "dppipe.policy/1", "model": json.dumps(model.cfg.to_dict()),
+            "extra": json.dumps(dict(extra), default=str)}
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    save_file(state, str(tmp), metadata=meta)
+    os.replace(tmp, path)
+
+
+def load_policy(path: str | Path, device: str = "cpu"):
+    """Rebuild a PointPolicy from `policy.safetensors` (or a folder holding one) alone."""
+    from safetensors import safe_open
+    from safetensors.torch import load_file
+
+    from dppipe.policy.model import PointPolicy, PolicyConfig
+
+    path = Path(path)
+    if path.is_dir():
+        path = path / WEIGHTS
+    if not path.is_file():
+        have = sorted(p.name for p in path.parent.iterdir()) if path.parent.is_dir() else []
+        raise ConfigError(f"{path}: no policy checkpoint here; the folder holds {have}")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+        cfg = PolicyConfig.from_dict(json.loads(meta["model"]))
+        state = load_file(str(path), device=device)
+    except (KeyError, ValueError, OSError) as exc:
+        raise ConfigError(f"{path}: not a dppipe policy checkpoint ({exc})") from exc
+    model = PointPolicy(cfg).to(device)
+    model.load_state_dict(state, strict=True)
+    model.eval()
+    return model
+
+
+def _save_state(path: Path, state: dict) -> None:
+    import torch
+
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def _load_state(path: Path) -> dict:
+    import torch
+
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # a torn or foreign file: say which
+        raise StageError(f"{path}: cannot resume from this training state ({exc}); delete it to restart") from exc
+
+
+# --- the device and precision ------------------------------------------------------------------------
+
+
+def pick_precision(requested: str, device) -> str:
+    """bf16 where the device does it well (CUDA with bf16 support), else fp32."""
+    import torch
+
+    if requested == "fp32":
+        return "fp32"
+    good = device.type == "cuda" and torch.cuda.is_bf16_supported()
+    if requested == "bf16":
+        return "bf16" if device.type in ("cuda", "cpu") else "fp32"
+    return "bf16" if good else "fp32"
+
+
+def _dist_env():
+    """(rank, world, local_rank) under torchrun, else (0, 1, 0)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    return int(os.environ.get("RANK", "0")), world, int(os.environ.get("LOCAL_RANK", "0"))
+
+
+# --- evaluation --------------------------------------------------------------------------------------
+
+
+def evaluate(model, ds, *, n_samples: int = 512, batch_size: int = 128, device="cpu",
+             use_contact_input: bool = True) -> dict[str, float]:
+    """Held-out metrics on `ds`, over a fixed spread of at most `n_samples` samples:
+    val_l1_mm (the autoregressive rollout's mean absolute keypoint error, millimetres, per coordinate),
+    val_l1_tf (teacher-forced L1 in normalised units), and contact accuracy where labelled."""
+    import torch
+
+    if len(ds) == 0:
+        return {}
+    idx = np.unique(np.linspace(0, len(ds) - 1, min(n_samples, len(ds))).round().astype(np.int64))
+    was = model.training
+    model.eval()
+    err_sum = err_n = tf_sum = 0.0
+    c_hit = c_n = 0.0
+    with torch.no_grad():
+        for i in range(0, len(idx), batch_size):
+            batch, tgt = ds.batch(idx[i : i + batch_size], device)
+            if not use_contact_input:
+                batch.pop("contact_obs", None)
+            out = model.generate(batch)
+            pred = model.denormalise_hand(out["hand"])  # (B, H, 6, 3) metres
+            gt = model.denormalise_hand(tgt["hand_fut"])
+            m = tgt["fut_mask"].float()  # (B, H)
+            err = (pred - gt).abs().mean(dim=(-1, -2))  # (B, H)
+            err_sum += float((err * m).sum()) * 1000.0
+            err_n += float(m.sum())
+            _, loss = model(batch, tgt)
+            tf_sum += float(loss["l1"]) * len(batch["lang"])
+            if out["contact_logits"] is not None:
+                cm = (tgt["contact_mask"] & tgt["fut_mask"]).float()[..., None]  # (B, H, 1)
+                hit = ((out["contact_logits"] > 0).float() == tgt["contact_fut"]).float()
+                c_hit += float((hit * cm).sum())
+                c_n += float(cm.sum()) * 5
+    model.train(was)
+    res = {"val_l1_mm": err_sum / max(err_n, 1.0), "val_l1_tf": tf_sum / len(idx)}
+    if c_n:
+        res["val_contact_acc"] = c_hit / c_n
+    return res
+
+
+# --- the loop ----------------------------------------------------------------------------------------
+
+
+def build_model(tc: TrainConfig, sizes: Mapping[str, Any], init: str | Path | None, ds_stats):
+    """The model to train: fresh (`init` None) or from a pretrained checkpoint, with the contact channel
+    added for fine-tuning. Returns (model, normalisation (mean, scale))."""
+    from dppipe.policy.model import PointPolicy, PolicyConfig
+
+    if init is not None:
+        model = load_policy(init)
+        if model.cfg.arch != tc.arch:
+            raise ConfigError(f"{init}: the init checkpoint is arch '{model.cfg.arch}', this run is '{tc.arch}'")
+        clash = {k: (v, getattr(model.cfg, k)) for k, v in sizes.items() if getattr(model.cfg, k) != v}
+        if clash:
+            raise ConfigError(f"{init}: sizes differ from the init checkpoint's (given, checkpoint): {clash}")
+        if tc.use_contact and not model.cfg.use_contact:
+            model.add_contact_channel()
+        elif model.cfg.use_contact and not tc.use_contact:
+            raise ConfigError(f"{init}: the init checkpoint has a contact channel; this run has none")
+        model.train()
+        return model, (model.norm_mean.numpy().copy(), model.norm_scale.numpy().copy())
+    try:
+        cfg = PolicyConfig(arch=tc.arch, use_contact=tc.use_contact, **dict(sizes))
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"model sizes {dict(sizes)}: {exc}") from exc
+    model = PointPolicy(cfg)
+    model.set_normalisation(*ds_stats)
+    return model, ds_stats
+
+
+def train(
+    arrays: Mapping[str, np.ndarray],
+    out_dir: str | Path,
+    *,
+    stage: str = "pretrain",
+    arch: str = "dpp",
+    init: str | Path | None = None,
+    sizes: Mapping[str, Any] | None = None,
+    progress: Callable[[float, str], None] | None = None,
+    stop_after: int | None = None,
+    **train_kw,
+) -> TrainResult:
+    """Train a policy on a tokenized dataset (`arrays`, see dppipe.policy.tokenize) into `out_dir`.
+
+    stage "pretrain" trains without contacts; "finetune" adds the contact channel (arch dpp / no-ar).
+    `init` is a pretrained checkpoint (file or folder) to start from, None for from scratch. `sizes` are
+    PolicyConfig fields (n_layer, n_head, n_embd, n_obs, horizon, ...). Other keywords are TrainConfig
+    fields. A run resumes from `out_dir/state.pt` when one is there. `stop_after` ends the run after that
+    many steps without the final save (what a kill leaves behind; for tests).
+    """
+    import torch
+    import torch.distributed as dist
+
+    from dppipe.policy.dataset import PolicyDataset
+
+    tc = TrainConfig(stage=stage, arch=arch, **train_kw)
+    sizes = dict(sizes or {})
+    out = Path(out_dir)
+    rank, world, local_rank = _dist_env()
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    device = torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+
+    torch.manual_seed(tc.seed)
+    stats = (np.asarray(arrays["norm_mean"], np.float32), np.asarray(arrays["norm_scale"], np.float32))
+    model, (mean, scale) = build_model(tc, sizes, init, stats)
+    model.to(device)
+    cfg = model.cfg
+    train_ds = PolicyDataset(arrays, split="train", n_obs=cfg.n_obs, horizon=cfg.horizon, mean=mean, scale=scale)
+    val_ds = PolicyDataset(arrays, split="val", n_obs=cfg.n_obs, horizon=cfg.horizon, mean=mean, scale=scale)
+    if len(train_ds) == 0:
+        raise StageError("the tokenized dataset has no training sample (no valid hand frame outside the val split)")
+    if cfg.use_contact:
+        if not train_ds.has_contacts:
+            raise StageError("fine-tuning with the contact channel needs contact labels; the dataset has none "
+                             "(add contact_annotate artifacts, or train with contact=false)")
+        pw = tc.contact_pos_weight if tc.contact_pos_weight is not None else train_ds.contact_pos_weight()
+        model.contact_pos_weight.copy_(torch.as_tensor(np.asarray(pw, np.float32)))
+    precision = pick_precision(tc.precision, device)
+
+    decay = [p for p in model.parameters() if p.dim() >= 2]
+    no_decay = [p for p in model.parameters() if p.dim() < 2]
+    opt = torch.optim.AdamW(
+        [{"params": decay, "weight_decay": tc.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+        lr=tc.lr,
+    )
+    sched = torch.optim.lr_scheduler.LinearLR(
+        opt, start_factor=tc.warmup_start, end_factor=1.0, total_iters=max(tc.warmup_steps, 1)
+    )
+
+    history: dict[str, list] = {"step": [], "loss": [], "l1": [], "bce": []}
+    step = 0
+    state_path = out / STATE
+    if state_path.is_file():
+        st = _load_state(state_path)
+        if st["train"] != _jsonable(dataclasses.asdict(tc)) or st["model_cfg"] != cfg.to_dict():
+            raise StageError(f"{state_path}: was written by a run with other settings; delete it to restart")
+        model.load_state_dict(st["model"])
+        opt.load_state_dict(st["optim"])
+        sched.load_state_dict(st["sched"])
+        step = int(st["step"])
+        history = {k: list(v) for k, v in st["history"].items()}
+
+    ddp_model = model
+    if world > 1:
+        from torch.nn.parallel import DistributedDataParallel as DDP
+
+        ddp_model = DDP(model, device_ids=[local_rank] if device.type == "cuda" else None)
+
+    writer = None
+    if rank == 0:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(out / "tb"), purge_step=step if step else None)
+
+    def save_state():
+        if rank == 0:
+            _save_state(state_path, {
+                "model": model.state_dict(), "optim": opt.state_dict(), "sched": sched.state_dict(),
+                "step": step, "history": history, "train": _jsonable(dataclasses.asdict(tc)),
+                "model_cfg": cfg.to_dict(),
+            })
+
+    ac_dtype = torch.bfloat16 if precision == "bf16" else None
+    model.train()
+    t0, n_seen, t_start_step = None, 0, step
+    while step < tc.steps:
+        rng = np.random.default_rng([tc.seed, step])
+        idx = rng.integers(0, len(train_ds), tc.batch_size)[rank::world]
+        torch.manual_seed(tc.seed * 1_000_003 + step)
+        batch, tgt = train_ds.batch(idx, device)
+        with torch.autocast(device.type, dtype=ac_dtype or torch.float32, enabled=ac_dtype is not None):
+            _, losses = ddp_model(batch, tgt)
+        opt.zero_grad(set_to_none=True)
+        losses["total"].backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
+        opt.step()
+        sched.step()
+        step += 1
+        if step == t_start_step + 2:  # time from the third step: the first ones warm up
+            t0, n_seen = time.perf_counter(), 0
+        elif t0 is not None:
+            n_seen += len(idx) * world
+        if step % tc.log_every == 0 or step == tc.steps:
+            vals = {k: float(v.detach()) for k, v in losses.items()}
+            history["step"].append(step)
+            history["loss"].append(vals["total"])
+            history["l1"].append(vals["l1"])
+            history["bce"].append(vals.get("bce", float("nan")))
+            if writer is not None:
+                for k, v in vals.items():
+                    writer.add_scalar(f"train/{k}", v, step)
+                writer.add_scalar("train/lr", sched.get_last_lr()[0], step)
+            if progress is not None and rank == 0:
+                progress(step / max(tc.steps, 1), f"step {step} loss {vals['total']:.4f}")
+        if tc.eval_every and step % tc.eval_every == 0 and rank == 0 and len(val_ds):
+            for k, v in evaluate(model, val_ds, n_samples=tc.val_samples, device=device).items():
+                writer.add_scalar(f"val/{k}", v, step)
+        if step % tc.checkpoint_every == 0:
+            save_state()
+        if stop_after is not None and step >= stop_after:
+            if writer is not None:
+                writer.close()
+            return TrainResult(out, out / WEIGHTS, {}, {"stopped_at": step})
+    save_state()
+
+    metrics: dict[str, Any] = {"steps": step, "precision": precision, "n_params": model.n_params(),
+                               "world_size": world, "device": device.type,
+                               "train_samples": len(train_ds), "val_samples": len(val_ds)}
+    if history["loss"]:
+        metrics["final_loss"] = history["loss"][-1]
+        metrics["final_l1"] = history["l1"][-1]
+    if t0 is not None and n_seen:
+        metrics["train_samples_per_s"] = n_seen / (time.perf_counter() - t0)
+    if cfg.use_contact:
+        metrics["contact_pos_weight"] = [float(x) for x in model.contact_pos_weight]
+    doc: dict = {}
+    if rank == 0:
+        ev = evaluate(model, val_ds, n_samples=tc.val_samples, device=device) if len(val_ds) else {}
+        metrics.update(ev)
+        for k, v in ev.items():
+            writer.add_scalar(f"val/{k}", v, step)
+        writer.close()
+        _plot(history, out / "loss.png")
+        doc = {"model": cfg.to_dict(), "train": _jsonable(dataclasses.asdict(tc)),
+               "init": None if init is None else str(init),
+               "normalisation": {"mean": [float(x) for x in np.ravel(mean)], "scale": float(np.ravel(scale)[0])},
+               "metrics": metrics}
+        save_policy(model, out / WEIGHTS, {"train": doc["train"], "normalisation": doc["normalisation"]})
+        (out / CONFIG).write_text(json.dumps(doc, indent=2, sort_keys=True, default=str))
+    if world > 1:
+        dist.barrier()
+    return TrainResult(out, out / WEIGHTS, doc, metrics)
+
+
+def _jsonable(d: dict) -> dict:
+    return json.loads(json.dumps(d, default=list))
+
+
+def _plot(history: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
+    if history["step"]:
+        ax.plot(history["step"], history["l1"], label="L1 (normalised)")
+        bce = np.asarray(history["bce"], float)
+        if np.isfinite(bce).any():
+            ax.plot(history["step"], bce, label="contact BCE")
+        ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_ylabel("training loss")
+    ax.legend(loc="upper right")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
