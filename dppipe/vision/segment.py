@@ -1,0 +1,528 @@
+"""Object segmentation through a video: first-frame prompts tracked by flow + GrabCut, or SAM3 video.
+
+`prompted` (offline default). Each object starts from a prompt (a box and/or positive/negative clicks) on
+its prompt frame: GrabCut inside a region around the prompt gives the first mask and a colour model
+(HSV histograms of the object and of its surroundings). Then, frame by frame:
+
+1. sparse Lucas-Kanade flow of corners inside the mask, checked forward-backward, gives a similarity
+   transform (RANSAC) that warps the mask into the new frame;
+2. GrabCut, initialised from the warped mask (probable foreground) and a band around it (probable
+   background), with pixels the colour model is sure about pushed to their side, refines it;
+3. the result is accepted only if it agrees with the colour model, overlaps the warped mask and keeps a
+   plausible area; otherwise the object is *lost* in that frame: its mask is empty and `valid` is False.
+   A lost object is searched for again (colour back-projection in a window growing around its last
+   position) and picked up when a candidate passes the same tests.
+
+A frame that failed to decode gives every object an invalid, empty mask; tracking resumes from the last
+good frame. Lost frames are never filled unless `fill_gaps > 0` is asked for, and filled frames are
+flagged in `interpolated`.
+
+`sam3`: transformers' Sam3VideoModel with one text query per object name and its own memory tracking;
+for each name the highest-scoring instance on its first appearance is followed by its object id, and a
+frame where that id has no mask is invalid.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Callable, Iterable, Sequence
+
+import numpy as np
+
+from dppipe.errors import StageError
+
+Progress = Callable[[float, str], None]
+
+
+@dataclasses.dataclass
+class PromptSpec:
+    """A first-frame prompt in pixels (mirrors dppipe.io.sidecar.Prompt without depending on it)."""
+
+    name: str
+    box: tuple[float, float, float, float] | None = None
+    points: Sequence[tuple[float, float]] = ()
+    negative_points: Sequence[tuple[float, float]] = ()
+    frame: int = 0
+
+    @classmethod
+    def from_prompt(cls, p) -> "PromptSpec":
+        return cls(p.name, tuple(p.box) if p.box is not None else None, list(p.points), list(p.negative_points), p.frame)
+
+
+@dataclasses.dataclass
+class SegmentResult:
+    masks: np.ndarray  # (T, K, H, W) uint8 {0, 1}
+    valid: np.ndarray  # (T, K) bool
+    interpolated: np.ndarray  # (T, K) bool: filled by `fill_gaps`, not observed
+    score: np.ndarray  # (T, K) float32: colour-model agreement (prompted) or detector score (sam3); 0 if invalid
+    names: list[str]
+
+    def found(self) -> list[bool]:
+        return [bool(v) for v in self.valid.any(axis=0)]
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackerConfig:
+    grabcut_iters_init: int = 5
+    grabcut_iters_track: int = 2
+    min_area_px: int = 30
+    min_colour_score: float = 0.55  # mean P(object | colour) over the mask
+    min_overlap: float = 0.3  # IoU of the refined mask with the flow-warped one
+    area_ratio: tuple[float, float] = (0.3, 3.0)  # refined area / reference area
+    band_px: int = 12  # width of the probable-background band around the warped mask
+    search_growth: float = 1.6  # search window growth per lost frame (re-acquisition)
+
+
+# --- colour model ------------------------------------------------------------------------------------
+
+_HB, _SB, _VB = 18, 16, 8
+
+
+def _hsv_index(rgb: np.ndarray) -> np.ndarray:
+    import cv2
+
+    hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
+    h = (hsv[..., 0].astype(np.int32) * _HB) // 180
+    s = (hsv[..., 1].astype(np.int32) * _SB) // 256
+    v = (hsv[..., 2].astype(np.int32) * _VB) // 256
+    return (h * _SB + s) * _VB + v
+
+
+class ColourModel:
+    """P(object | colour) from HSV histograms of object and surrounding pixels (Laplace-smoothed)."""
+
+    def __init__(self, idx: np.ndarray, fg: np.ndarray, bg: np.ndarray):
+        n = _HB * _SB * _VB
+        hf = np.bincount(idx[fg].ravel(), minlength=n).astype(np.float64) + 0.5
+        hb = np.bincount(idx[bg].ravel(), minlength=n).astype(np.float64) + 0.5
+        hf /= hf.sum()
+        hb /= hb.sum()
+        self.post = (hf / (hf + hb)).astype(np.float32)
+
+    def posterior(self, idx: np.ndarray) -> np.ndarray:
+        return self.post[idx]
+
+
+# --- helpers -----------------------------------------------------------------------------------------
+
+
+def _clip_box(x0, y0, x1, y1, w, h) -> tuple[int, int, int, int]:
+    return int(max(0, np.floor(x0))), int(max(0, np.floor(y0))), int(min(w, np.ceil(x1))), int(min(h, np.ceil(y1)))
+
+
+def _grow(box, frac: float, px: int, w: int, h: int):
+    x0, y0, x1, y1 = box
+    dx = (x1 - x0) * frac + px
+    dy = (y1 - y0) * frac + px
+    return _clip_box(x0 - dx, y0 - dy, x1 + dx, y1 + dy, w, h)
+
+
+def _bbox(mask: np.ndarray) -> tuple[int, int, int, int] | None:
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        return None
+    return int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1
+
+
+def _keep_components(mask: np.ndarray, seed: np.ndarray) -> np.ndarray:
+    """Connected components of `mask` that touch `seed`; the largest one if none does."""
+    import cv2
+
+    n, lab = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return mask.astype(bool)
+    hit = np.unique(lab[seed & mask])
+    hit = hit[hit > 0]
+    if len(hit) == 0:
+        counts = np.bincount(lab.ravel())
+        counts[0] = 0
+        hit = [int(np.argmax(counts))]
+    return np.isin(lab, hit)
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    u = np.count_nonzero(a | b)
+    return float(np.count_nonzero(a & b)) / u if u else 0.0
+
+
+def _grabcut(rgb: np.ndarray, gc_mask: np.ndarray, iters: int) -> np.ndarray:
+    """GrabCut (mask init) on an RGB crop; returns the foreground as bool."""
+    import cv2
+
+    if not ((gc_mask == cv2.GC_FGD) | (gc_mask == cv2.GC_PR_FGD)).any():
+        return np.zeros(gc_mask.shape, bool)
+    if not ((gc_mask == cv2.GC_BGD) | (gc_mask == cv2.GC_PR_BGD)).any():
+        return (gc_mask == cv2.GC_FGD) | (gc_mask == cv2.GC_PR_FGD)
+    bgd = np.zeros((1, 65), np.float64)
+    fgd = np.zeros((1, 65), np.float64)
+    m = gc_mask.copy()
+    bgr = np.ascontiguousarray(rgb[..., ::-1])
+    try:
+        cv2.grabCut(bgr, m, None, bgd, fgd, iters, cv2.GC_INIT_WITH_MASK)
+    except cv2.error:  # degenerate colour statistics (e.g. a flat crop): keep the initial guess
+        pass
+    return (m == cv2.GC_FGD) | (m == cv2.GC_PR_FGD)
+
+
+def _disc(mask: np.ndarray, pts, value: int, r: int, offset=(0, 0)) -> None:
+    import cv2
+
+    for x, y in pts:
+        cv2.circle(mask, (int(round(x - offset[0])), int(round(y - offset[1]))), r, value, -1)
+
+
+# --- the prompted tracker ------------------------------------------------------------------------------
+
+
+class _Track:
+    def __init__(self, cfg: TrackerConfig):
+        self.cfg = cfg
+        self.mask: np.ndarray | None = None  # last accepted mask (bool, H x W)
+        self.gray: np.ndarray | None = None  # gray frame of the last accepted mask
+        self.colour: ColourModel | None = None
+        self.ref_area = 0.0
+        self.lost_for = 0
+        self.last_box = None
+
+    # first frame ----------------------------------------------------------------------------------
+    def init(self, rgb: np.ndarray, idx: np.ndarray, gray: np.ndarray, prompt: PromptSpec) -> tuple[np.ndarray, float] | None:
+        import cv2
+
+        h, w = gray.shape
+        pts = np.asarray(prompt.points, float).reshape(-1, 2)
+        if prompt.box is not None:
+            box = _clip_box(*prompt.box, w, h)
+        else:
+            span = np.ptp(pts, axis=0) if len(pts) > 1 else np.zeros(2)
+            pad = max(30.0, float(span.max()))
+            box = _clip_box(pts[:, 0].min() - pad, pts[:, 1].min() - pad, pts[:, 0].max() + pad, pts[:, 1].max() + pad, w, h)
+        if box[2] - box[0] < 2 or box[3] - box[1] < 2:
+            return None
+        roi = _grow(box, 0.3, 10, w, h)
+        x0, y0, x1, y1 = roi
+        gc = np.full((y1 - y0, x1 - x0), cv2.GC_BGD, np.uint8)
+        gc[box[1] - y0 : box[3] - y0, box[0] - x0 : box[2] - x0] = cv2.GC_PR_FGD
+        if prompt.box is None:  # clicks only: the region around them is only probably background
+            gc[gc == cv2.GC_BGD] = cv2.GC_PR_BGD
+            gc[:2, :] = gc[-2:, :] = cv2.GC_BGD
+            gc[:, :2] = gc[:, -2:] = cv2.GC_BGD
+        _disc(gc, pts, cv2.GC_FGD, 3, (x0, y0))
+        _disc(gc, prompt.negative_points, cv2.GC_BGD, 3, (x0, y0))
+        fg = _grabcut(rgb[y0:y1, x0:x1], gc, self.cfg.grabcut_iters_init)
+        full = np.zeros((h, w), bool)
+        full[y0:y1, x0:x1] = fg
+        seed = np.zeros((h, w), bool)
+        if len(pts):
+            _disc(seed.view(np.uint8), pts, 1, 2)
+        else:
+            bx = ((box[0] + box[2]) // 2, (box[1] + box[3]) // 2)
+            _disc(seed.view(np.uint8), [bx], 1, max(2, min(box[2] - box[0], box[3] - box[1]) // 6))
+        full = _keep_components(full, seed)
+        full = _close(full)
+        if np.count_nonzero(full) < self.cfg.min_area_px:
+            return None
+        ring = np.zeros((h, w), bool)
+        rx0, ry0, rx1, ry1 = _grow(box, 0.6, 20, w, h)
+        ring[ry0:ry1, rx0:rx1] = True
+        ring &= ~_dilate(full, 3)
+        self.colour = ColourModel(idx, full, ring)
+        score = float(self.colour.posterior(idx[full]).mean())
+        self._accept(full, gray)
+        return full, score
+
+    def _accept(self, mask: np.ndarray, gray: np.ndarray) -> None:
+        area = float(np.count_nonzero(mask))
+        self.ref_area = area if self.ref_area == 0 else 0.9 * self.ref_area + 0.1 * area
+        self.mask, self.gray = mask, gray
+        self.last_box = _bbox(mask)
+        self.lost_for = 0
+
+    # following frames -------------------------------------------------------------------------------
+    def step(self, rgb: np.ndarray, idx: np.ndarray, gray: np.ndarray) -> tuple[np.ndarray, float] | None:
+        if self.mask is None or self.colour is None:
+            return None
+        if self.lost_for == 0:
+            cand = self._follow(rgb, idx, gray)
+        else:
+            cand = self._search(rgb, idx, gray)
+        if cand is None:
+            self.lost_for += 1
+            return None
+        mask, score = cand
+        self._accept(mask, gray)
+        return mask, score
+
+    def _warp(self, gray: np.ndarray) -> np.ndarray | None:
+        import cv2
+
+        prev, mask = self.gray, self.mask
+        h, w = gray.shape
+        feats = cv2.goodFeaturesToTrack(prev, maxCorners=120, qualityLevel=0.01, minDistance=3,
+                                        mask=_dilate(mask, 2).astype(np.uint8) * 255, blockSize=5)
+        M = None
+        if feats is not None and len(feats) >= 4:
+            lk = dict(winSize=(21, 21), maxLevel=3, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
+            nxt, st, _ = cv2.calcOpticalFlowPyrLK(prev, gray, feats, None, **lk)
+            back, st2, _ = cv2.calcOpticalFlowPyrLK(gray, prev, nxt, None, **lk)
+            fb = np.linalg.norm((back - feats).reshape(-1, 2), axis=1)
+            ok = (st.ravel() == 1) & (st2.ravel() == 1) & (fb < 1.0)
+            if ok.sum() >= 4:
+                M, inl = cv2.estimateAffinePartial2D(feats[ok], nxt[ok], method=cv2.RANSAC, ransacReprojThreshold=2.0)
+                if M is not None and inl is not None and inl.sum() < 4:
+                    M = None
+            if M is None and ok.sum() >= 2:
+                d = np.median((nxt - feats).reshape(-1, 2)[ok], axis=0)
+                M = np.array([[1, 0, d[0]], [0, 1, d[1]]], np.float64)
+        if M is None:
+            return None
+        warped = cv2.warpAffine(mask.astype(np.uint8), M, (w, h), flags=cv2.INTER_NEAREST)
+        return warped.astype(bool)
+
+    def _refine(self, rgb: np.ndarray, idx: np.ndarray, guess: np.ndarray) -> tuple[np.ndarray, float] | None:
+        import cv2
+
+        h, w = guess.shape
+        box = _bbox(guess)
+        if box is None:
+            return None
+        x0, y0, x1, y1 = _grow(box, 0.25, self.cfg.band_px + 4, w, h)
+        g = guess[y0:y1, x0:x1]
+        post = self.colour.posterior(idx[y0:y1, x0:x1])
+        band = _dilate(g, self.cfg.band_px)
+        gc = np.full(g.shape, cv2.GC_BGD, np.uint8)
+        gc[band] = cv2.GC_PR_BGD
+        gc[g] = cv2.GC_PR_FGD
+        gc[band & ~g & (post > 0.85)] = cv2.GC_PR_FGD
+        gc[g & (post < 0.15)] = cv2.GC_PR_BGD
+        fg = _grabcut(rgb[y0:y1, x0:x1], gc, self.cfg.grabcut_iters_track)
+        fg &= post > 0.2  # GrabCut's own model can keep background the colour model rules out
+        fg = _keep_components(fg, _erode(g, 2))
+        fg = _close(fg)
+        full = np.zeros((h, w), bool)
+        full[y0:y1, x0:x1] = fg
+        area = np.count_nonzero(full)
+        if area < self.cfg.min_area_px:
+            return None
+        score = float(self.colour.posterior(idx[full]).mean())
+        lo, hi = self.cfg.area_ratio
+        if score < self.cfg.min_colour_score or not (lo <= area / max(self.ref_area, 1.0) <= hi):
+            return None
+        if _iou(full, guess) < self.cfg.min_overlap:
+            return None
+        return full, score
+
+    def _follow(self, rgb, idx, gray):
+        warped = self._warp(gray)
+        if warped is None or not warped.any():
+            return None
+        return self._refine(rgb, idx, warped)
+
+    def _search(self, rgb, idx, gray):
+        import cv2
+
+        h, w = gray.shape
+        bx = self.last_box
+        grow = min(self.cfg.search_growth ** self.lost_for, max(w, h))
+        x0, y0, x1, y1 = _grow(bx, 0.5 * grow, 8, w, h)
+        post = self.colour.posterior(idx[y0:y1, x0:x1])
+        cand = (post > 0.6).astype(np.uint8)
+        cand = cv2.morphologyEx(cand, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+        n, lab, stats, cents = cv2.connectedComponentsWithStats(cand, connectivity=8)
+        lo, hi = self.cfg.area_ratio
+        last_c = np.array([(bx[0] + bx[2]) / 2 - x0, (bx[1] + bx[3]) / 2 - y0])
+        best, best_d = None, np.inf
+        for i in range(1, n):
+            area = stats[i, cv2.CC_STAT_AREA]
+            if not (lo <= area / max(self.ref_area, 1.0) <= hi):
+                continue
+            d = float(np.linalg.norm(cents[i] - last_c))
+            if d < best_d:
+                best, best_d = i, d
+        if best is None:
+            return None
+        guess = np.zeros((h, w), bool)
+        guess[y0:y1, x0:x1] = lab == best
+        return self._refine(rgb, idx, guess)
+
+
+def _dilate(mask: np.ndarray, r: int) -> np.ndarray:
+    import cv2
+
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    return cv2.dilate(mask.astype(np.uint8), k).astype(bool)
+
+
+def _erode(mask: np.ndarray, r: int) -> np.ndarray:
+    import cv2
+
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    out = cv2.erode(mask.astype(np.uint8), k).astype(bool)
+    return out if out.any() else mask.astype(bool)
+
+
+def _close(mask: np.ndarray) -> np.ndarray:
+    import cv2
+
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
+    return cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE, k).astype(bool)
+
+
+def segment_prompted(
+    frames: Iterable[tuple[int, np.ndarray | None]],
+    n_frames: int,
+    size: tuple[int, int],
+    prompts: Sequence[PromptSpec],
+    bad_frames: Iterable[int] = (),
+    fill_gaps: int = 0,
+    config: TrackerConfig = TrackerConfig(),
+    progress: Progress | None = None,
+) -> SegmentResult:
+    """Track each prompted object through `frames` ((index, RGB HxWx3 uint8) in increasing order; an index
+    missing from the stream, listed in `bad_frames`, or given as None is a corrupt frame)."""
+    import cv2
+
+    w, h = size
+    K = len(prompts)
+    masks = np.zeros((n_frames, K, h, w), np.uint8)
+    valid = np.zeros((n_frames, K), bool)
+    score = np.zeros((n_frames, K), np.float32)
+    bad = set(int(b) for b in bad_frames)
+    tracks = [_Track(config) for _ in prompts]
+    started = [False] * K
+    seen = set()
+    for t, rgb in frames:
+        if t < 0 or t >= n_frames:
+            raise StageError(f"frame index {t} outside 0..{n_frames - 1}")
+        seen.add(t)
+        if rgb is None or t in bad:
+            continue
+        if rgb.shape[:2] != (h, w):
+            raise StageError(f"frame {t} is {rgb.shape[1]}x{rgb.shape[0]}, expected {w}x{h}")
+        gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+        idx = _hsv_index(rgb)
+        for k, (tr, pr) in enumerate(zip(tracks, prompts)):
+            if not started[k]:
+                if t < pr.frame:
+                    continue
+                started[k] = True  # the prompt frame, or the first good frame after it if that was corrupt
+                out = tr.init(rgb, idx, gray, pr) if t == pr.frame else None
+            else:
+                out = tr.step(rgb, idx, gray)
+            if out is not None:
+                masks[t, k] = out[0]
+                valid[t, k] = True
+                score[t, k] = out[1]
+        if progress is not None:
+            progress((t + 1) / n_frames, f"segment frame {t + 1}/{n_frames}")
+    interpolated = np.zeros_like(valid)
+    if fill_gaps > 0:
+        corrupt = bad | (set(range(n_frames)) - seen)
+        fill_lost(masks, valid, interpolated, fill_gaps, corrupt)
+    return SegmentResult(masks, valid, interpolated, score, [p.name for p in prompts])
+
+
+def fill_lost(masks: np.ndarray, valid: np.ndarray, interpolated: np.ndarray, max_gap: int, corrupt=()) -> None:
+    """In place: a run of at most `max_gap` invalid (not corrupt) frames between two valid ones gets the
+    earlier mask shifted along the line between the two masks' centroids; marked valid and interpolated."""
+    import cv2
+
+    T, K, h, w = masks.shape
+    corrupt = set(corrupt)
+    for k in range(K):
+        t = 0
+        while t < T:
+            if valid[t, k]:
+                t += 1
+                continue
+            start = t
+            while t < T and not valid[t, k]:
+                t += 1
+            end = t  # first valid after the run, or T
+            gap = range(start, end)
+            if start == 0 or end == T or len(gap) > max_gap or any(g in corrupt for g in gap):
+                continue
+            a, b = masks[start - 1, k].astype(bool), masks[end, k].astype(bool)
+            ca = np.argwhere(a).mean(axis=0)[::-1]
+            cb = np.argwhere(b).mean(axis=0)[::-1]
+            for g in gap:
+                f = (g - start + 1) / (end - start + 1)
+                d = (cb - ca) * f
+                M = np.array([[1, 0, d[0]], [0, 1, d[1]]], np.float64)
+                masks[g, k] = cv2.warpAffine(masks[start - 1, k], M, (w, h), flags=cv2.INTER_NEAREST)
+                valid[g, k] = True
+                interpolated[g, k] = True
+
+
+# --- SAM3 video ---------------------------------------------------------------------------------------
+
+
+class Sam3VideoSegmenter:
+    """transformers' Sam3VideoModel + Sam3VideoProcessor from a local folder; one text query per name."""
+
+    def __init__(self, weights: str | Path, device: str | None = None):
+        from dppipe.vision.backends import load_pretrained
+
+        self.weights = Path(weights)
+        self.model, self.processor, self.device = load_pretrained(
+            "sam3", weights, model_class="Sam3VideoModel", processor_class="Sam3VideoProcessor", device=device
+        )
+
+    def segment(
+        self,
+        frames: Sequence[np.ndarray | None],
+        names: Sequence[str],
+        progress: Progress | None = None,
+    ) -> SegmentResult:
+        """`frames`: every frame in order, None for a corrupt one (the previous good frame stands in as the
+        model's input there, and its output is discarded: those frames are invalid)."""
+        import torch
+
+        T = len(frames)
+        first = next((f for f in frames if f is not None), None)
+        if first is None:
+            raise StageError("sam3: every frame of the episode is corrupt")
+        h, w = first.shape[:2]
+        filled, last = [], first
+        for f in frames:
+            last = f if f is not None else last
+            filled.append(last)
+        dtype = torch.bfloat16 if self.device.startswith("cuda") else torch.float32
+        session = self.processor.init_video_session(
+            video=filled, inference_device=self.device, processing_device=self.device, dtype=dtype
+        )
+        self.processor.add_text_prompt(session, list(names))
+        K = len(names)
+        masks = np.zeros((T, K, h, w), np.uint8)
+        valid = np.zeros((T, K), bool)
+        score = np.zeros((T, K), np.float32)
+        chosen: dict[str, int] = {}
+        with torch.inference_mode():
+            for n, out in enumerate(self.model.propagate_in_video_iterator(inference_session=session)):
+                t = int(out.frame_idx)
+                post = self.processor.postprocess_outputs(session, out)
+                ids = post["object_ids"].tolist()
+                scores = post["scores"].float().cpu().numpy()
+                mk = post["masks"].cpu().numpy()
+                for k, name in enumerate(names):
+                    owned = post["prompt_to_obj_ids"].get(name, [])
+                    if name not in chosen and owned:
+                        chosen[name] = max(owned, key=lambda i: scores[ids.index(i)])
+                    oid = chosen.get(name)
+                    if oid is None or oid not in ids or frames[t] is None:
+                        continue
+                    j = ids.index(oid)
+                    if mk[j].any():
+                        masks[t, k] = mk[j]
+                        valid[t, k] = True
+                        score[t, k] = scores[j]
+                if progress is not None:
+                    progress((n + 1) / T, f"sam3 frame {n + 1}/{T}")
+        return SegmentResult(masks, valid, np.zeros_like(valid), score, list(names))
+
+
+def mask_iou(pred: np.ndarray, gt: np.ndarray) -> float:
+    """IoU of two boolean masks (1.0 when both are empty)."""
+    pred, gt = pred.astype(bool), gt.astype(bool)
+    u = np.count_nonzero(pred | gt)
+    return float(np.count_nonzero(pred & gt)) / u if u else 1.0

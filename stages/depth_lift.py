@@ -1,0 +1,175 @@
+"""Depth-lift: each object's mask becomes 128 points in the world frame, every frame.
+
+Paper, "Observations": 128 points are sampled uniformly from each mask per frame and lifted to 3D with
+depth (monocular metric depth for internet video, stereo depth for own recordings), then into the world
+frame with the camera extrinsics. Depth here is one of:
+
+- `stereo`: SGBM on the rectified pair, only inside the masks' boxes, with the disparity search range
+  from the calibration (fx, baseline) and the working distance [z_min_m, z_max_m];
+- `depth-anything`: transformers' Depth Anything with a metric checkpoint (`weights`);
+- `sensor`: the episode's own depth frames (layout rgbd).
+
+Pixels with no depth or outside the working distance are dropped, outliers removed (open3d statistical
+outlier removal), then 128 points sampled (uniformly, or farthest-point sampling). An object with fewer
+than `min_points` valid points in a frame is invalid there: NaN points, `valid` False. A stereo episode
+whose calibration gives no baseline fails with a clear reason; nothing is guessed.
+"""
+
+from __future__ import annotations
+
+from typing import Iterator, Literal
+
+import numpy as np
+from pydantic import Field, model_validator
+
+from dppipe.errors import StageError
+from dppipe.manifest import Backend, Frozen
+from dppipe.stage import ArraySpec, Context, Outputs, Slot, Stage, register
+
+
+class Params(Frozen):
+    backend: Literal["stereo", "depth-anything", "sensor"] = Field(
+        "stereo", description="stereo: SGBM on the pair; depth-anything: monocular metric depth; sensor: RGB-D."
+    )
+    weights: str | None = Field(None, description="depth-anything: a folder name under $DPPIPE_MODELS (or a path).")
+
+    # --- working distance (sets the stereo disparity range; depths outside it are rejected) ---
+    z_min_m: float = Field(0.2, gt=0, description="Nearest expected object depth (m).")
+    z_max_m: float = Field(1.5, gt=0, description="Farthest expected object depth (m).")
+
+    # --- sampling ---
+    sampling: Literal["uniform", "fps"] = Field(
+        "uniform", description="uniform (paper) or farthest-point sampling of the 128 points."
+    )
+    min_points: int = Field(32, ge=4, description="Fewer valid points than this make the object invalid in a frame.")
+    erode_px: int = Field(2, ge=0, description="Erode masks by this many pixels first (edges see the background).")
+    outlier_neighbors: int = Field(16, ge=2, description="open3d statistical outlier removal: neighbours.")
+    outlier_std: float = Field(2.0, gt=0, description="open3d statistical outlier removal: std ratio.")
+    seed: int = Field(0, description="Seed of the point sampling (per frame and object).")
+
+    # --- stereo matching ---
+    block_size: int = Field(5, ge=3, le=11, description="stereo: SGBM block size (odd).")
+    roi_margin_px: int = Field(8, ge=0, description="stereo: pixels added around each mask's box.")
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.z_max_m <= self.z_min_m:
+            raise ValueError(f"z_max_m ({self.z_max_m}) must exceed z_min_m ({self.z_min_m})")
+        if self.block_size % 2 == 0:
+            raise ValueError(f"block_size must be odd, got {self.block_size}")
+        if self.backend == "depth-anything" and not self.weights:
+            raise ValueError("backend 'depth-anything' needs 'weights' (a folder under $DPPIPE_MODELS or a path)")
+        return self
+
+
+@register
+class DepthLift(Stage):
+    name = "depth_lift"
+    version = "1"
+    Params = Params
+    mode = "episode"
+    doc = "Object points (T, K, 128, 3) in the world frame from masks and depth, with validity."
+    slots = {
+        "source": Slot(default="ingest", doc="the episode's frames and calibration"),
+        "masks": Slot(default="segment", doc="object masks (T, K, H, W), validity and names"),
+    }
+
+    def outputs(self, p: Params) -> dict[str, ArraySpec]:
+        return {
+            "points": ArraySpec("float32", ("T", "K", 128, 3), doc="world frame, metres; NaN where invalid"),
+            "valid": ArraySpec("bool", ("T", "K"), doc="enough valid depth for the object in that frame"),
+        }
+
+    def backend(self, p: Params) -> Backend:
+        digest = None
+        if p.backend == "depth-anything":
+            from dppipe.vision.backends import check_weights, weights_digest
+
+            digest = weights_digest(check_weights("depth-anything", p.weights))
+        return Backend(name=p.backend, digest=digest)
+
+    def run(self, ctx: Context) -> Outputs:
+        from dppipe.io.video import open_source
+        from dppipe.vision import depth as D
+
+        p: Params = ctx.params
+        src = open_source(ctx.inputs["source"])
+        seg = ctx.inputs["masks"]
+        masks = seg.array("masks")
+        valid = seg.array("valid")
+        names = list(seg.attrs.get("names") or [])
+        T = src.n_frames
+        w, h = src.size
+        if masks.shape[0] != T or masks.shape[2:] != (h, w):
+            raise StageError(
+                f"episode {ctx.episode}: masks are {masks.shape} but the source has {T} frames of {w}x{h}"
+            )
+        cfg = D.LiftConfig(
+            sampling=p.sampling, min_points=p.min_points, erode_px=p.erode_px,
+            outlier_neighbors=p.outlier_neighbors, outlier_std=p.outlier_std,
+        )
+        frames = self._depth_frames(p, src, valid, ctx.episode)
+        points, ok, stats = D.lift_episode(
+            masks, valid, frames, src.T_world_from_cam, cfg, seed=p.seed, progress=ctx.progress
+        )
+        stats["valid_fraction_per_object"] = {n: float(ok[:, k].mean()) for k, n in enumerate(names)}
+        return Outputs(
+            arrays={"points": points, "valid": ok},
+            attrs={"names": names, "backend": p.backend, "interpolated": bool(seg.attrs.get("interpolated", False))},
+            metrics=stats,
+        )
+
+    def _depth_frames(self, p: Params, src, valid: np.ndarray, episode) -> Iterator:
+        from dppipe.vision import depth as D
+
+        K = src.K
+        zr = (p.z_min_m, p.z_max_m)
+        want = valid.any(axis=1)
+        if p.backend == "stereo":
+            st = src.stereo
+            if st is None or src.layout not in ("stereo_sbs", "stereo_pair"):
+                raise StageError(
+                    f"episode {episode}: backend 'stereo' needs a stereo episode with a calibrated baseline; "
+                    f"layout is '{src.layout}'" + ("" if st is not None else " and the sidecar has no 'stereo'")
+                    + "; use backend depth-anything or sensor"
+                )
+            try:
+                T_rl = st.T()
+            except (TypeError, ValueError) as exc:
+                raise StageError(f"episode {episode}: stereo calibration unusable: {exc}") from exc
+            right = st.right_intrinsics
+            geo = D.StereoDepth(
+                K, T_rl, src.size, zr, K_right=src.K_right,
+                dist_left=src.sidecar.intrinsics.distortion,
+                dist_right=(right.distortion if right is not None else src.sidecar.intrinsics.distortion),
+                roi_margin_px=p.roi_margin_px, sgbm=D.SGBMConfig(block_size=p.block_size),
+            )
+
+            def gen():
+                for t, left, rgt in src.stereo_frames():
+                    if t in src.bad_frames or not want[t]:
+                        continue
+                    yield t, (lambda pix, L=left, R=rgt: geo.points_for_pixels(L, R, pix))
+
+            return gen()
+        if p.backend == "sensor":
+            if src.layout != "rgbd":
+                raise StageError(f"episode {episode}: backend 'sensor' needs an rgbd episode; layout is '{src.layout}'")
+
+            def gen():
+                for t, depth in src.depth_frames():
+                    if t in src.bad_frames or not want[t]:
+                        continue
+                    yield t, (lambda pix, d=depth: [D.points_from_depth(d, q, K, zr) for q in pix])
+
+            return gen()
+        model = D.DepthAnythingMetric(p.weights)
+
+        def gen():
+            for t, rgb in src.frames("left"):
+                if t in src.bad_frames or not want[t]:
+                    continue
+                depth = model.predict(rgb)
+                yield t, (lambda pix, d=depth: [D.points_from_depth(d, q, K, zr) for q in pix])
+
+        return gen()

@@ -1,0 +1,190 @@
+"""Segment: a mask per task-relevant object per frame, tracked through the episode.
+
+Paper, "Observations": the task text and the first frame give the task-relevant objects (a VLM lists
+their names, at most four, the target first); each is segmented by text query and tracked through the
+video. Here:
+
+- names: the sidecar's `objects` when it has them, else the prompts' names (backend `prompted`), else
+  `dppipe.vision.objects` from the instruction: `lexicon` (offline) or `qwen-vl` (first frame +
+  instruction -> a JSON list of names).
+- masks: `prompted` (offline default) starts from first-frame box/click prompts (the sidecar's `prompts`,
+  or this step's `prompts` for the episode, e.g. drawn in the annotator) and tracks by optical flow,
+  GrabCut and a colour model; `sam3` queries transformers' SAM3 video model with each name.
+
+An object that is lost in a frame is invalid there, with an empty mask; a corrupt frame makes every object
+invalid in it. Filling short gaps is an explicit option (`fill_gaps`) and filled frames are flagged in
+`interpolated`. An episode whose target object is found in no frame fails (`require_target`).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from pydantic import Field, model_validator
+
+from dppipe.errors import StageError
+from dppipe.io.sidecar import Prompt
+from dppipe.manifest import Backend, Frozen, sha256_hex
+from dppipe.stage import ArraySpec, Context, Outputs, Slot, Stage, register
+
+
+class Params(Frozen):
+    # --- which objects ---
+    objects: Literal["auto", "lexicon", "qwen-vl"] = Field(
+        "auto",
+        description=(
+            "Where the object names come from. auto: the sidecar's `objects`, else the prompts' names (prompted), "
+            "else the lexicon. lexicon: nouns of the instruction (offline). qwen-vl: Qwen3-VL on the first frame."
+        ),
+    )
+    max_objects: int = Field(4, ge=1, le=4, description="At most this many objects, target first (paper: K <= 4).")
+    vocabulary: dict[str, list[str]] = Field(
+        default_factory=dict, description="Extra lexicon entries: canonical name -> synonyms (multi-word allowed)."
+    )
+    qwen_weights: str | None = Field(
+        None, description="qwen-vl: a folder name under $DPPIPE_MODELS (or a path) holding Qwen3-VL weights."
+    )
+
+    # --- how they are segmented ---
+    backend: Literal["prompted", "sam3"] = Field(
+        "prompted", description="prompted: prompts + flow/GrabCut/colour tracking (offline); sam3: SAM3 video."
+    )
+    prompts: dict[str, list[Prompt]] = Field(
+        default_factory=dict,
+        description="prompted: episode name -> first-frame prompts, replacing the sidecar's for that episode.",
+    )
+    weights: str | None = Field(None, description="sam3: a folder name under $DPPIPE_MODELS (or a path).")
+    fill_gaps: int = Field(
+        0, ge=0, description="Fill runs of at most this many lost frames between two found ones (flagged in "
+        "`interpolated`); 0 = never fill."
+    )
+    require_target: bool = Field(True, description="Fail the episode when the target object is never found.")
+
+    # --- prompted tracker ---
+    min_colour_score: float = Field(0.55, gt=0, lt=1, description="prompted: mean P(object|colour) a mask needs.")
+    min_overlap: float = Field(0.3, gt=0, lt=1, description="prompted: IoU with the flow-warped mask a mask needs.")
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.backend == "sam3" and not self.weights:
+            raise ValueError("backend 'sam3' needs 'weights' (a folder under $DPPIPE_MODELS or a path)")
+        if self.objects == "qwen-vl" and not self.qwen_weights:
+            raise ValueError("objects 'qwen-vl' needs 'qwen_weights' (a folder under $DPPIPE_MODELS or a path)")
+        return self
+
+
+def _digest(p: Params) -> str | None:
+    from dppipe.vision.backends import check_weights, weights_digest
+
+    parts = []
+    if p.backend == "sam3":
+        parts.append("sam3:" + weights_digest(check_weights("sam3", p.weights)))
+    if p.objects == "qwen-vl":
+        parts.append("qwen-vl:" + weights_digest(check_weights("qwen-vl", p.qwen_weights)))
+    if not parts:
+        return None
+    return parts[0].split(":", 1)[1] if len(parts) == 1 else sha256_hex("\n".join(parts))
+
+
+def object_names(p: Params, src, first_frame: np.ndarray | None, prompts: list[Prompt]) -> list[str]:
+    from dppipe.vision import objects as O
+
+    sc = src.sidecar
+    if p.objects == "auto":
+        if sc.objects:
+            return list(dict.fromkeys(sc.objects))[: p.max_objects]
+        if p.backend == "prompted" and prompts:
+            return list(dict.fromkeys(pr.name for pr in prompts))[: p.max_objects]
+    if p.objects == "qwen-vl":
+        if first_frame is None:
+            raise StageError(f"episode {src.name}: qwen-vl needs the first frame, which does not decode")
+        return O.QwenVLNamer(p.qwen_weights).names(first_frame, sc.instruction, p.max_objects)
+    names = O.lexicon_names(sc.instruction, p.vocabulary or None, p.max_objects)
+    if not names:
+        raise StageError(
+            f"episode {src.name}: no known object noun in the instruction {sc.instruction!r}; add it to "
+            "`vocabulary`, list `objects` in the sidecar, or use objects: qwen-vl"
+        )
+    return names
+
+
+@register
+class Segment(Stage):
+    name = "segment"
+    version = "1"
+    Params = Params
+    mode = "episode"
+    doc = "Masks (T, K, H, W) of up to four task objects, target first, with per-frame validity."
+    slots = {"source": Slot(default="ingest", doc="the episode's video and sidecar")}
+
+    def outputs(self, p: Params) -> dict[str, ArraySpec]:
+        return {
+            "masks": ArraySpec("uint8", ("T", "K", "H", "W"), compress=True, doc="1 inside the object; 0 where invalid"),
+            "valid": ArraySpec("bool", ("T", "K"), doc="the object was found in that frame"),
+            "interpolated": ArraySpec("bool", ("T", "K"), doc="the mask was filled across lost frames (fill_gaps)"),
+            "score": ArraySpec("float32", ("T", "K"), doc="colour agreement (prompted) or detector score (sam3)"),
+        }
+
+    def backend(self, p: Params) -> Backend:
+        name = p.backend if p.objects != "qwen-vl" else f"{p.backend}+qwen-vl"
+        return Backend(name=name, digest=_digest(p))
+
+    def run(self, ctx: Context) -> Outputs:
+        from dppipe.io.video import open_source
+        from dppipe.vision import segment as S
+
+        p: Params = ctx.params
+        src = open_source(ctx.inputs["source"])
+        T = src.n_frames
+        w, h = src.size
+        prompts = list(p.prompts.get(ctx.episode or "", src.sidecar.prompts))
+        first = src.frame(0) if p.objects == "qwen-vl" else None
+        names = object_names(p, src, first, prompts)
+        bad = set(src.bad_frames)
+        skipped: list[str] = []
+
+        if p.backend == "prompted":
+            by_name = {pr.name: pr for pr in prompts}
+            if names[0] not in by_name:
+                raise StageError(
+                    f"episode {ctx.episode}: backend 'prompted' needs a first-frame prompt for the target "
+                    f"'{names[0]}' (prompts exist for {sorted(by_name) or 'nothing'}); add one to the sidecar's "
+                    "`prompts` or this step's `prompts`, or use backend sam3"
+                )
+            skipped = [n for n in names if n not in by_name]  # no prompt: cannot be segmented by this backend
+            names = [n for n in names if n in by_name]
+            cfg = S.TrackerConfig(min_colour_score=p.min_colour_score, min_overlap=p.min_overlap)
+            res = S.segment_prompted(
+                src.frames("left"), T, (w, h), [S.PromptSpec.from_prompt(by_name[n]) for n in names],
+                bad_frames=bad, fill_gaps=p.fill_gaps, config=cfg, progress=ctx.progress,
+            )
+        else:
+            frames: list[np.ndarray | None] = [None] * T
+            for i, fr in src.frames("left"):
+                if i not in bad:
+                    frames[i] = fr
+            res = S.Sam3VideoSegmenter(p.weights).segment(frames, names, progress=ctx.progress)
+            if p.fill_gaps:
+                corrupt = bad | {i for i, f in enumerate(frames) if f is None}
+                S.fill_lost(res.masks, res.valid, res.interpolated, p.fill_gaps, corrupt)
+
+        found = res.found()
+        if p.require_target and not found[0]:
+            raise StageError(
+                f"episode {ctx.episode}: the target object '{names[0]}' was found in none of {T} frames "
+                f"(backend {p.backend}); check its prompt or name, or set require_target: false"
+            )
+        metrics = {
+            "found": {n: bool(f) for n, f in zip(names, found)},
+            "valid_fraction": {n: float(res.valid[:, k].mean()) for k, n in enumerate(names)},
+            "interpolated_frames": int(res.interpolated.sum()),
+            "corrupt_frames": len(bad),
+            "skipped_without_prompt": skipped,
+        }
+        return Outputs(
+            arrays={"masks": res.masks, "valid": res.valid, "interpolated": res.interpolated, "score": res.score},
+            attrs={"names": names, "backend": p.backend, "interpolated": bool(res.interpolated.any()),
+                   "skipped": skipped},
+            metrics=metrics,
+        )
