@@ -1,0 +1,237 @@
+"""The annotator's web server: stdlib `http.server`, bound to 127.0.0.1 unless told otherwise.
+
+Routes (everything else is 404; nothing maps a URL onto a file path):
+
+    GET  /                                   the page (web/index.html)
+    GET  /static/<name>                      one of the packaged assets in web/ (a fixed list)
+    GET  /api/episodes                       [{episode, state, proposal, labels}]
+    GET  /api/episodes/<ep>                  the episode: frames, fps, size, labels, proposal, overlay layout
+    GET  /api/episodes/<ep>/overlay.bin      int16 pixels: hand joints (T, J, 2), then object points (T, K, N, 2)
+    GET  /api/episodes/<ep>/frames/<i>.jpg   one frame of the left view, decoded from the store's video
+    POST /api/episodes/<ep>/labels           {"intervals": {finger: [[start, stop)]]} -> a new manual artifact
+
+Episode names in URLs are percent-encoded and looked up among the store's proposals. Requests whose
+`Host` is not this server's (DNS rebinding) get 403, and a POST must be JSON (no cross-site form posts).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import sys
+import threading
+from http import HTTPStatus
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from importlib import resources
+from typing import Any, Callable, Mapping
+from urllib.parse import unquote, urlsplit
+
+from dppipe.annotate.data import Annotator
+from dppipe.errors import DppipeError
+
+ASSETS = {"index.html": "text/html; charset=utf-8", "app.js": "text/javascript; charset=utf-8", "style.css": "text/css; charset=utf-8"}
+MAX_BODY = 1 << 20
+
+_EP = r"/api/episodes/(?P<ep>[^/]+)"
+ROUTES_GET = [
+    (re.compile(r"/api/episodes/?"), "episodes"),
+    (re.compile(_EP + r"/?"), "episode"),
+    (re.compile(_EP + r"/overlay\.bin"), "overlay"),
+    (re.compile(_EP + r"/frames/(?P<i>\d{1,7})\.jpg"), "frame"),
+]
+ROUTES_POST = [(re.compile(_EP + r"/labels"), "save")]
+
+
+def _load_assets() -> dict[str, bytes]:
+    web = resources.files("dppipe.annotate") / "web"
+    return {name: (web / name).read_bytes() for name in ASSETS}
+
+
+class AnnotatorServer(ThreadingHTTPServer):
+    """A threading HTTP server around one `Annotator`. `url` is where it listens."""
+
+    daemon_threads = True
+    allow_reuse_address = True
+
+    def __init__(self, annotator: Annotator, host: str = "127.0.0.1", port: int = 0, log: Callable[[str], None] | None = None):
+        self.annotator = annotator
+        self.assets = _load_assets()
+        self.log = log
+        super().__init__((host, port), Handler)
+        self.host = host
+        self.port = int(self.server_address[1])
+        shown = "127.0.0.1" if host in ("", "0.0.0.0") else host
+        self.url = f"http://{shown}:{self.port}/"
+        loopback = host in ("127.0.0.1", "localhost", "::1")
+        self.allowed_hosts = (
+            {f"127.0.0.1:{self.port}", f"localhost:{self.port}", f"[::1]:{self.port}"} if loopback else None
+        )
+        self._episode_cache: dict[str, tuple[dict, bytes]] = {}
+        self._cache_lock = threading.Lock()
+
+    def episode(self, ep: str) -> tuple[dict, bytes]:
+        """The episode's description and overlay, computed once per shown label set."""
+        entry = self.annotator.entry(ep)
+        token = f"{ep}\0{entry.labels_key}"
+        with self._cache_lock:
+            hit = self._episode_cache.get(token)
+        if hit is None:
+            hit = self.annotator.load(ep)
+            with self._cache_lock:
+                self._episode_cache = {k: v for k, v in self._episode_cache.items() if not k.startswith(ep + "\0")}
+                self._episode_cache[token] = hit
+        desc = dict(hit[0])
+        desc["next"] = self.annotator._next_episode(ep)
+        return desc, hit[1]
+
+
+class Handler(BaseHTTPRequestHandler):
+    server: AnnotatorServer
+    protocol_version = "HTTP/1.1"
+    server_version = "dppipe-annotate"
+    sys_version = ""
+
+    # --- plumbing ----------------------------------------------------------------------------------
+    def log_message(self, fmt: str, *args: Any) -> None:
+        if self.server.log is not None:
+            self.server.log(fmt % args)
+
+    def _send(self, status: int, body: bytes, ctype: str, cache: bool = False) -> None:
+        self.send_response(status)
+        self.send_header("Content-Type", ctype)
+        self.send_header("Content-Length", str(len(body)))
+        self.send_header("X-Content-Type-Options", "nosniff")
+        self.send_header("Cache-Control", "max-age=3600" if cache else "no-store")
+        self.end_headers()
+        if self.command != "HEAD":
+            self.wfile.write(body)
+
+    def _json(self, obj: Any, status: int = 200) -> None:
+        self._send(status, json.dumps(obj).encode(), "application/json")
+
+    def _error(self, status: int, message: str) -> None:
+        self._json({"error": message}, status)
+
+    def _route(self, table) -> tuple[str, dict[str, str]] | None:
+        path = urlsplit(self.path).path
+        for rx, name in table:
+            m = rx.fullmatch(path)
+            if m:
+                return name, {k: unquote(v) for k, v in m.groupdict().items()}
+        return None
+
+    def _host_ok(self) -> bool:
+        allowed = self.server.allowed_hosts
+        return allowed is None or (self.headers.get("Host") or "") in allowed
+
+    def __getattr__(self, name: str):
+        # any other method (PUT, DELETE, or one made up) is refused with 405, not the stdlib's 501
+        if name.startswith("do_"):
+            return lambda: self._error(HTTPStatus.METHOD_NOT_ALLOWED, "only GET and POST")
+        raise AttributeError(name)
+
+    # --- GET ---------------------------------------------------------------------------------------
+    def do_HEAD(self) -> None:
+        self.do_GET()
+
+    def do_GET(self) -> None:
+        if not self._host_ok():
+            return self._error(HTTPStatus.FORBIDDEN, "unexpected Host header")
+        path = urlsplit(self.path).path
+        if path == "/":
+            return self._send(200, self.server.assets["index.html"], ASSETS["index.html"])
+        if path.startswith("/static/"):
+            name = path[len("/static/") :]
+            if name in self.server.assets:
+                return self._send(200, self.server.assets[name], ASSETS[name])
+            return self._error(HTTPStatus.NOT_FOUND, "no such asset")
+        hit = self._route(ROUTES_GET)
+        if hit is None:
+            return self._error(HTTPStatus.NOT_FOUND, "no such route")
+        name, args = hit
+        try:
+            if name == "episodes":
+                return self._json({"episodes": self.server.annotator.episodes()})
+            ep = args["ep"]
+            if ep not in {e["episode"] for e in self.server.annotator.episodes()}:
+                return self._error(HTTPStatus.NOT_FOUND, f"no episode '{ep}'")
+            if name == "episode":
+                return self._json(self.server.episode(ep)[0])
+            if name == "overlay":
+                return self._send(200, self.server.episode(ep)[1], "application/octet-stream")
+            if name == "frame":
+                jpg = self.server.annotator.frame(ep, int(args["i"]))
+                if jpg is None:
+                    return self._error(HTTPStatus.NOT_FOUND, f"episode '{ep}' has no decodable frame {args['i']}")
+                return self._send(200, jpg, "image/jpeg", cache=True)
+        except DppipeError as exc:
+            return self._error(HTTPStatus.UNPROCESSABLE_ENTITY, str(exc))
+        return self._error(HTTPStatus.NOT_FOUND, "no such route")
+
+    # --- POST --------------------------------------------------------------------------------------
+    def do_POST(self) -> None:
+        if not self._host_ok():
+            return self._error(HTTPStatus.FORBIDDEN, "unexpected Host header")
+        hit = self._route(ROUTES_POST)
+        if hit is None:
+            return self._error(HTTPStatus.NOT_FOUND, "no such route")
+        if (self.headers.get("Content-Type") or "").split(";")[0].strip() != "application/json":
+            return self._error(HTTPStatus.UNSUPPORTED_MEDIA_TYPE, "send labels as application/json")
+        try:
+            n = int(self.headers.get("Content-Length") or 0)
+        except ValueError:
+            n = -1
+        if not 0 < n <= MAX_BODY:
+            return self._error(HTTPStatus.BAD_REQUEST, f"body must be 1..{MAX_BODY} bytes of JSON")
+        try:
+            body = json.loads(self.rfile.read(n))
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            return self._error(HTTPStatus.BAD_REQUEST, "body is not valid JSON")
+        ep = hit[1]["ep"]
+        if ep not in {e["episode"] for e in self.server.annotator.episodes()}:
+            return self._error(HTTPStatus.NOT_FOUND, f"no episode '{ep}'")
+        if not isinstance(body, dict) or not isinstance(body.get("intervals"), dict):
+            return self._error(HTTPStatus.BAD_REQUEST, 'expected {"intervals": {finger: [[start, stop], ...]}}')
+        try:
+            key = self.server.annotator.save(ep, body["intervals"])
+        except DppipeError as exc:
+            return self._error(HTTPStatus.UNPROCESSABLE_ENTITY, str(exc))
+        entry = self.server.annotator.entry(ep)
+        return self._json({"key": key, "state": entry.state, "next": self.server.annotator._next_episode(ep)})
+
+
+def make_server(
+    store,
+    host: str = "127.0.0.1",
+    port: int = 0,
+    proposals: Mapping[str, str] | None = None,
+    log: Callable[[str], None] | None = None,
+) -> AnnotatorServer:
+    """A server over `store` (not yet serving; call `serve_forever()`, e.g. in a thread). Port 0 picks a free one."""
+    return AnnotatorServer(Annotator(store, proposals), host=host, port=port, log=log)
+
+
+def serve(
+    store,
+    host: str = "127.0.0.1",
+    port: int = 8765,
+    proposals: Mapping[str, str] | None = None,
+    open_browser: bool = False,
+    quiet: bool = True,
+) -> None:
+    """Serve the annotator until Ctrl-C. Prints its URL on stdout; request logs (unless quiet) on stderr."""
+    log = None if quiet else (lambda line: print(line, file=sys.stderr))
+    srv = make_server(store, host=host, port=port, proposals=proposals, log=log)
+    n = len(srv.annotator.episodes())
+    print(srv.url, flush=True)
+    print(f"annotating {n} episode(s) from {store.url}; Ctrl-C to stop", file=sys.stderr, flush=True)
+    if open_browser:
+        import webbrowser
+
+        webbrowser.open(srv.url)
+    try:
+        srv.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        srv.server_close()
