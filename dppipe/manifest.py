@@ -194,6 +194,9 @@ class Step(Frozen):
         default_factory=dict, description="slot -> step id, overriding the slot's default upstream step."
     )
     ref: str | None = Field(default=None, description="Name a ref to this step's output (set stages).")
+    sources: str | None = Field(
+        default=None, description="Source stages only: which of the pipeline's `sources` folders to read."
+    )
 
     @property
     def step_id(self) -> str:
@@ -204,7 +207,9 @@ class Pipeline(Frozen):
     """A pipeline manifest (YAML under manifests/)."""
 
     name: str
-    sources: str | None = Field(default=None, description="Folder of episodes, relative to the manifest.")
+    sources: str | dict[str, str] | None = Field(
+        default=None, description="Folder of episodes (or name -> folder), relative to the manifest."
+    )
     store: str | None = Field(default=None, description="Store root or fsspec URL; default ./cache.")
     steps: list[Step]
     kind: Literal["pipeline"] = "pipeline"
@@ -216,6 +221,16 @@ class Pipeline(Frozen):
         raise ConfigError(
             f"pipeline '{self.name}' has no step '{step_id}'; steps: {', '.join(s.step_id for s in self.steps)}"
         )
+
+
+def resolve_sources(pipe: Pipeline, base: Path, override: str | Path | dict | None = None) -> dict[str, Path]:
+    """name -> folder of episodes; a single folder is named 'default'."""
+    raw = override if override is not None else pipe.sources
+    if raw is None:
+        return {}
+    if isinstance(raw, (str, Path)):
+        raw = {"default": str(raw)}
+    return {k: (base / v if not Path(v).is_absolute() else Path(v)) for k, v in raw.items()}
 
 
 def load_pipeline(path: str | Path) -> tuple[Pipeline, Path]:

@@ -101,7 +101,7 @@ def _why(store: Store, item: PlanItem) -> str:
 def plan(
     pipeline: Pipeline,
     store: Store,
-    sources: str | Path | None = None,
+    sources: str | Path | dict[str, Path] | None = None,
     only: Iterable[str] | None = None,
 ) -> Plan:
     """Every (step, episode) with its key, cached or to run (and why). Nothing is run or read but
@@ -111,7 +111,9 @@ def plan(
     items: list[PlanItem] = []
     keys: dict[str, dict[str | None, PlanItem]] = {}  # step id -> episode -> item
     stage_of: dict[str, str] = {}
-    episodes: list[str] = []
+    if sources is not None and not isinstance(sources, dict):
+        sources = {"default": Path(sources)}
+    sources = sources or {}
     hash_cache = HashCache(Path(store.root) / ".hashcache.json" if store.local else None)
     for step in pipeline.steps:
         stage = get_stage(step.stage)
@@ -139,13 +141,18 @@ def plan(
             slot_steps[slot] = up
         made: dict[str | None, PlanItem] = {}
         if stage.mode == "source":
-            if sources is None:
-                raise ConfigError(f"step '{step.step_id}' ({stage.name}) needs a folder of episodes (sources)")
-            for ep in stage.discover(sources, hash_cache):  # type: ignore[attr-defined]
+            name = step.sources or ("default" if "default" in sources else next(iter(sources), None))
+            if name not in sources:
+                raise ConfigError(
+                    f"step '{step.step_id}' ({stage.name}) reads episodes from sources '{name or 'default'}'; "
+                    f"sources given: {', '.join(sources) or 'none'} (pass a folder of episodes)"
+                )
+            for ep in stage.discover(sources[name], hash_cache):  # type: ignore[attr-defined]
                 spec = KeySpec(stage=stage.name, version=stage.version, params=pdict, inputs={"content": ep.content}, backend=backend)
                 made[ep.name] = PlanItem(step, stage, ep.name, spec, params, [], {}, source=ep)
-            episodes = sorted(made)
         elif stage.mode == "episode":
+            per_ep = [set(keys[up]) for up in slot_steps.values() if up is not None and None not in keys[up]]
+            episodes = sorted(set.intersection(*per_ep)) if per_ep else []
             for ep in episodes:
                 inputs, deps, in_stages = {}, [], {}
                 ok = True
@@ -312,8 +319,13 @@ class ProcessExecutor(Executor):
         import concurrent.futures as cf
         import multiprocessing as mp
 
+        from dppipe.stage import registered_modules
+
         self.workers = workers
-        self._pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+        self._pool = cf.ProcessPoolExecutor(
+            max_workers=workers, mp_context=mp.get_context("spawn"),
+            initializer=_init_worker, initargs=(registered_modules(),),
+        )
 
     def map(self, tasks):
         import concurrent.futures as cf
@@ -329,6 +341,14 @@ class ProcessExecutor(Executor):
 
     def close(self):
         self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _init_worker(modules: list[str]) -> None:
+    """Workers register the same stages as the parent (incl. plugins and test stages)."""
+    import importlib
+
+    for mod in modules:
+        importlib.import_module(mod)
 
 
 def make_executor(workers: int) -> Executor:

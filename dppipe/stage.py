@@ -187,6 +187,12 @@ def unregister(name: str) -> None:
 
 
 def load_builtin_stages() -> None:
+    """Import the built-in stage modules, and any listed in $DPPIPE_PLUGINS (comma-separated modules)."""
+    import os
+
+    plugins = tuple(m.strip() for m in os.environ.get("DPPIPE_PLUGINS", "").split(",") if m.strip())
+    for mod in plugins:
+        importlib.import_module(mod)
     for mod in _BUILTIN_MODULES:
         try:
             importlib.import_module(mod)
@@ -201,6 +207,11 @@ def get_stage(name: str) -> Stage:
         return _REGISTRY[name]
     except KeyError:
         raise ConfigError(f"no stage named '{name}'; registered stages: {', '.join(sorted(_REGISTRY))}") from None
+
+
+def registered_modules() -> list[str]:
+    """The modules the registered stages come from (so worker processes can import the same)."""
+    return sorted({type(s).__module__ for s in _REGISTRY.values()})
 
 
 def all_stages() -> dict[str, Stage]:

@@ -314,7 +314,7 @@ class Writer:
             self.staging = Path(store.root) / ".staging" / uuid.uuid4().hex
         else:
             self.staging = Path(tempfile.mkdtemp(prefix="dppipe-staging-"))
-        self.staging.mkdir(parents=True, exist_ok=False)
+        self.staging.mkdir(parents=True, exist_ok=True)
         self.group = zarr.open_group(str(self.staging), mode="w", zarr_format=3)
         self.arrays: dict[str, ArrayInfo] = {}
         self.files: dict[str, str] = {}

@@ -1,0 +1,115 @@
+"""`verify` (re-check every artifact) and `gc` (keep what refs reach, sweep the rest)."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import shutil
+import time
+from pathlib import Path
+
+from dppipe.errors import DppipeError
+from dppipe.store import MANIFEST, Store, checksum
+
+
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    stage: str
+    key: str
+    what: str
+
+
+def check_artifact(store: Store, stage: str, key: str) -> str | None:
+    """None if the artifact is sound, else what is wrong (first problem found)."""
+    if not store.exists(stage, key):
+        return "missing manifest.json (an unfinished write)"
+    try:
+        m = store.manifest(stage, key)
+    except DppipeError as exc:
+        return str(exc)
+    if m.key != key:
+        return f"manifest names key {m.key[:12]}, folder is {key[:12]}"
+    if m.spec.key != key:
+        return f"the manifest's spec hashes to {m.spec.key[:12]}, not to its key {key[:12]}"
+    if m.spec.stage != stage:
+        return f"the manifest says stage '{m.spec.stage}', stored under '{stage}'"
+    art = store.open(stage, key)
+    for name, info in m.arrays.items():
+        try:
+            data = art.array(name, verify=False)
+        except DppipeError as exc:
+            return f"array '{name}': {exc}"
+        if checksum(data) != info.checksum:
+            return f"array '{name}': checksum mismatch (stored bytes changed)"
+    if store.local:
+        from dppipe.store import _digest_path
+
+        for name, digest in m.files.items():
+            p = Path(art.path) / "files" / name
+            if not p.exists():
+                return f"file '{name}' is missing"
+            if _digest_path(p) != digest:
+                return f"file '{name}': sha256 mismatch"
+    return None
+
+
+def verify_store(store: Store, fix: bool = True) -> tuple[list[Problem], int]:
+    problems = []
+    n = 0
+    for stage, key in list(store.iter_keys()):
+        n += 1
+        what = check_artifact(store, stage, key)
+        if what is not None:
+            problems.append(Problem(stage, key, what))
+            if fix:
+                store.quarantine(stage, key)
+    return problems, n
+
+
+def reachable(store: Store) -> set[tuple[str, str]]:
+    """Every artifact a ref reaches, following inputs (and `derived` keys) upstream."""
+    keep: set[tuple[str, str]] = set()
+    todo = [v for v in store.refs().values() if v is not None]
+    while todo:
+        stage, key = todo.pop()
+        if (stage, key) in keep or not store.exists(stage, key):
+            continue
+        keep.add((stage, key))
+        m = store.manifest(stage, key)
+        if stage == "ingest":
+            continue
+        ups = []
+        for ref in m.spec.inputs.values():
+            ups.extend(ref if isinstance(ref, list) else [ref])
+        ups.extend(v for v in m.derived.values() if isinstance(v, str) and len(v) == 64)
+        for k in ups:
+            try:
+                todo.append((store.find(k), k))
+            except DppipeError:
+                pass
+    return keep
+
+
+def gc_store(store: Store, dry_run: bool = False, staging_age_s: float = 3600.0):
+    """Remove artifacts no ref reaches, old staging folders and quarantined artifacts."""
+    keep = reachable(store)
+    removed = []
+    for stage, key in list(store.iter_keys()):
+        if (stage, key) not in keep:
+            removed.append((stage, key))
+            if not dry_run:
+                store.remove(stage, key)
+    if store.local and not dry_run:
+        staging = Path(store.root) / ".staging"
+        now = time.time()
+        for d in staging.iterdir() if staging.exists() else []:
+            if now - d.stat().st_mtime > staging_age_s:
+                shutil.rmtree(d, ignore_errors=True)
+        shutil.rmtree(Path(store.root) / ".corrupt", ignore_errors=True)
+        locks = Path(store.root) / ".locks"
+        for f in locks.iterdir() if locks.exists() else []:
+            try:
+                os.unlink(f)
+            except OSError:
+                pass
+    return removed, keep

@@ -1,0 +1,149 @@
+"""The cache-behaviour matrix, asserted on the runner's events (never on timings)."""
+
+from __future__ import annotations
+
+import shutil
+
+import pytest
+
+import tests.stagelib  # noqa: F401  (registers the test stages)
+from dppipe.manifest import load_pipeline
+from dppipe.run import Runner, make_executor, plan
+from dppipe.store import Store
+from tests.engine_fixtures import make_videos, write_pipeline
+
+
+def _run(tmp_path, store, sources, workers=1, **params):
+    pipe, _ = load_pipeline(write_pipeline(tmp_path / "pipe.yaml", **params))
+    ex = make_executor(workers)
+    try:
+        return Runner(store, ex).run(plan(pipe, store, sources))
+    finally:
+        ex.close()
+
+
+def kinds(summary, kind):
+    return sorted((e.step, e.episode) for e in summary.events if e.kind == kind)
+
+
+@pytest.fixture
+def world(tmp_path):
+    videos = make_videos(tmp_path / "videos")
+    store = Store(tmp_path / "cache")
+    first = _run(tmp_path, store, videos)
+    assert first.ok
+    return tmp_path, store, videos, first
+
+
+ALL_EPISODE_ITEMS = [(s, f"ep{i}") for s in ("ingest", "t_double") for i in range(3)]
+
+
+def test_first_run_runs_everything(world):
+    _, _, _, first = world
+    assert kinds(first, "RUN") == sorted(ALL_EPISODE_ITEMS + [("t_sum", None)])
+    assert not kinds(first, "HIT")
+
+
+def test_same_inputs_hit(world):
+    tmp_path, store, videos, first = world
+    again = _run(tmp_path, store, videos)
+    assert kinds(again, "RUN") == [] and kinds(again, "MISS") == []
+    assert kinds(again, "HIT") == sorted(ALL_EPISODE_ITEMS + [("t_sum", None)])
+    assert again.keys == first.keys
+
+
+def test_param_change_recomputes(world):
+    tmp_path, store, videos, _ = world
+    s = _run(tmp_path, store, videos, t_double={"factor": 3.0})
+    assert kinds(s, "RUN") == sorted([("t_double", f"ep{i}") for i in range(3)] + [("t_sum", None)])
+    assert kinds(s, "HIT") == [("ingest", f"ep{i}") for i in range(3)]
+    reasons = {e.reason for e in s.events if e.kind == "MISS" and e.step == "t_double"}
+    assert reasons == {"new params (factor)"}
+
+
+def test_downstream_param_change_recomputes_only_downstream(world):
+    tmp_path, store, videos, _ = world
+    s = _run(tmp_path, store, videos, t_sum={"offset": 1.0})
+    assert kinds(s, "RUN") == [("t_sum", None)]
+
+
+def test_input_change_recomputes(world):
+    tmp_path, store, videos, _ = world
+    from dppipe.testing import make_episode
+
+    make_episode(videos, name="ep1", layout="mono", n_frames=4, size=(32, 24), seed=99)  # new bytes for ep1
+    s = _run(tmp_path, store, videos)
+    assert kinds(s, "RUN") == [("ingest", "ep1"), ("t_double", "ep1"), ("t_sum", None)]
+    miss = {(e.step, e.episode): e.reason for e in s.events if e.kind == "MISS"}
+    assert miss[("ingest", "ep1")] == "new input (content)"
+    assert miss[("t_double", "ep1")] == "new input (source)"
+
+
+def test_version_bump_recomputes(world, monkeypatch):
+    tmp_path, store, videos, _ = world
+    monkeypatch.setattr(tests.stagelib.TDouble, "version", "2")
+    s = _run(tmp_path, store, videos)
+    assert kinds(s, "RUN") == sorted([("t_double", f"ep{i}") for i in range(3)] + [("t_sum", None)])
+    assert {e.reason for e in s.events if e.kind == "MISS" and e.step == "t_double"} == {"version bump 1 -> 2"}
+
+
+def test_failed_run_leaves_no_entry(tmp_path):
+    videos = make_videos(tmp_path / "videos")
+    store = Store(tmp_path / "cache")
+    s = _run(tmp_path, store, videos, t_double={"fail_on": ["ep1"]})
+    assert not s.ok
+    fail = [e for e in s.events if e.kind == "FAIL"]
+    assert [(e.step, e.episode) for e in fail] == [("t_double", "ep1")]
+    assert "ep1: told to fail" in fail[0].reason
+    assert not store.exists("t_double", fail[0].key)
+    assert store.failure("t_double", fail[0].key)["reason"] == fail[0].reason
+    # the others went on, and the set stage ran over the episodes that made it
+    assert ("t_double", "ep0") in kinds(s, "RUN") and ("t_double", "ep2") in kinds(s, "RUN")
+    total = store.open("t_sum", s.keys[("t_sum", None)])
+    assert total.attrs["episodes"] == ["ep0", "ep2"]
+    # a rerun retries the failed one, and says why
+    again = _run(tmp_path, store, videos, t_double={"fail_on": ["ep1"]})
+    miss = [e for e in again.events if e.kind == "MISS" and e.step == "t_double"]
+    assert [e.episode for e in miss] == ["ep1"] and miss[0].reason.startswith("failed before: ")
+
+
+def test_bad_schema_is_a_failure_and_leaves_no_entry(tmp_path):
+    import yaml
+
+    videos = make_videos(tmp_path / "videos", n=1)
+    store = Store(tmp_path / "cache")
+    (tmp_path / "p.yaml").write_text(yaml.safe_dump({"name": "b", "steps": [{"stage": "ingest"}, {"stage": "t_bad_schema"}]}))
+    pipe, _ = load_pipeline(tmp_path / "p.yaml")
+    s = Runner(store).run(plan(pipe, store, videos))
+    fail = s.failed
+    assert len(fail) == 1 and "break its schema" in fail[0].reason and "declared dims ('T', 3)" in fail[0].reason
+    assert not store.exists("t_bad_schema", fail[0].key)
+
+
+def test_plan_reports_reasons_before_running(world):
+    tmp_path, store, videos, _ = world
+    pipe, _ = load_pipeline(write_pipeline(tmp_path / "p2.yaml", t_double={"factor": 5.0}))
+    pl = plan(pipe, store, videos)
+    status = {(it.step.step_id, it.episode): ("cached" if it.cached else it.reason) for it in pl.items}
+    assert status[("ingest", "ep0")] == "cached"
+    assert status[("t_double", "ep0")] == "new params (factor)"
+    assert status[("t_sum", None)] == "new input (parts)"
+    assert all(not store.exists(it.stage.name, it.key) for it in pl.items if not it.cached)
+
+
+def test_keys_do_not_depend_on_paths_or_workers(world):
+    tmp_path, store, videos, first = world
+    other = tmp_path / "elsewhere" / "vids"
+    shutil.copytree(videos, other)
+    store2 = Store(tmp_path / "another-store")
+    s = _run(tmp_path, store2, other, workers=2)
+    assert s.ok and s.keys == first.keys
+
+
+def test_process_pool_gives_same_artifacts(world):
+    tmp_path, store, videos, first = world
+    store2 = Store(tmp_path / "pool-store")
+    s = _run(tmp_path, store2, videos, workers=2)
+    key = first.keys[("t_double", "ep0")]
+    assert (store2.open("t_double", key).array("value") == store.open("t_double", key).array("value")).all()
+    assert s.keys == first.keys
