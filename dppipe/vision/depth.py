@@ -88,8 +88,9 @@ def disparity_in_box(
     x0, y0, x1, y1 = box
     m = cfg.block_size // 2 + 2
     a = x0 - num_disp
-    L = _crop(left_gray, a, x1, y0 - m, y1 + m)
-    R = _crop(right_gray, a - min_disp, x1 - min_disp, y0 - m, y1 + m)
+    b = x1 + 2 * m  # a few columns past the box: SGBM's border and left-right check need them
+    L = _crop(left_gray, a, b, y0 - m, y1 + m)
+    R = _crop(right_gray, a - min_disp, b - min_disp, y0 - m, y1 + m)
     bs = cfg.block_size
     sgbm = cv2.StereoSGBM_create(
         minDisparity=0,

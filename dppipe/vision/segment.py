@@ -90,15 +90,23 @@ def _hsv_index(rgb: np.ndarray) -> np.ndarray:
 
 
 class ColourModel:
-    """P(object | colour) from HSV histograms of object and surrounding pixels (Laplace-smoothed)."""
+    """P(object | colour) from HSV histograms of object and surrounding pixels.
+
+    Both histograms are blurred over neighbouring bins (small lighting changes), and the background one
+    gets a floor of one count per bin, so a colour seen in neither (a hand moving in front) counts as
+    background, not object."""
 
     def __init__(self, idx: np.ndarray, fg: np.ndarray, bg: np.ndarray):
+        from scipy.ndimage import gaussian_filter
+
         n = _HB * _SB * _VB
-        hf = np.bincount(idx[fg].ravel(), minlength=n).astype(np.float64) + 0.5
-        hb = np.bincount(idx[bg].ravel(), minlength=n).astype(np.float64) + 0.5
-        hf /= hf.sum()
-        hb /= hb.sum()
-        self.post = (hf / (hf + hb)).astype(np.float32)
+        shape = (_HB, _SB, _VB)
+        cf = np.bincount(idx[fg].ravel(), minlength=n).astype(np.float64).reshape(shape)
+        cb = np.bincount(idx[bg].ravel(), minlength=n).astype(np.float64).reshape(shape)
+        mode = ("wrap", "nearest", "nearest")  # hue is circular
+        hf = gaussian_filter(cf, 0.7, mode=mode) / max(cf.sum(), 1.0)
+        hb = (gaussian_filter(cb, 0.7, mode=mode) + 1.0) / max(cb.sum() + n, 1.0)
+        self.post = (hf / (hf + hb)).astype(np.float32).ravel()
 
     def posterior(self, idx: np.ndarray) -> np.ndarray:
         return self.post[idx]
@@ -183,6 +191,7 @@ class _Track:
         self.colour: ColourModel | None = None
         self.ref_area = 0.0
         self.lost_for = 0
+        self.skipped = 0  # corrupt frames since the last accepted mask
         self.last_box = None
 
     # first frame ----------------------------------------------------------------------------------
@@ -237,14 +246,14 @@ class _Track:
         self.mask, self.gray = mask, gray
         self.last_box = _bbox(mask)
         self.lost_for = 0
+        self.skipped = 0
 
     # following frames -------------------------------------------------------------------------------
     def step(self, rgb: np.ndarray, idx: np.ndarray, gray: np.ndarray) -> tuple[np.ndarray, float] | None:
         if self.mask is None or self.colour is None:
             return None
-        if self.lost_for == 0:
-            cand = self._follow(rgb, idx, gray)
-        else:
+        cand = self._follow(rgb, idx, gray) if self.lost_for == 0 else None
+        if cand is None:  # flow failed, or the object was lost: look for it by colour near its last place
             cand = self._search(rgb, idx, gray)
         if cand is None:
             self.lost_for += 1
@@ -323,7 +332,7 @@ class _Track:
 
         h, w = gray.shape
         bx = self.last_box
-        grow = min(self.cfg.search_growth ** self.lost_for, max(w, h))
+        grow = min(self.cfg.search_growth ** (self.lost_for + self.skipped + 1), max(w, h))
         x0, y0, x1, y1 = _grow(bx, 0.5 * grow, 8, w, h)
         post = self.colour.posterior(idx[y0:y1, x0:x1])
         cand = (post > 0.6).astype(np.uint8)
@@ -391,11 +400,17 @@ def segment_prompted(
     tracks = [_Track(config) for _ in prompts]
     started = [False] * K
     seen = set()
+    last_t = -1
     for t, rgb in frames:
-        if t < 0 or t >= n_frames:
-            raise StageError(f"frame index {t} outside 0..{n_frames - 1}")
+        if t < 0 or t >= n_frames or t <= last_t:
+            raise StageError(f"frame index {t} outside 0..{n_frames - 1} or out of order (after {last_t})")
+        for tr in tracks:
+            tr.skipped += t - last_t - 1  # frames the decoder never delivered
+        last_t = t
         seen.add(t)
         if rgb is None or t in bad:
+            for tr in tracks:
+                tr.skipped += 1
             continue
         if rgb.shape[:2] != (h, w):
             raise StageError(f"frame {t} is {rgb.shape[1]}x{rgb.shape[0]}, expected {w}x{h}")

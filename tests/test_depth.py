@@ -1,0 +1,253 @@
+"""Stereo depth in regions of interest, lifting masks to 128 world points, and the depth_lift stage."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from dppipe.errors import ConfigError, DppipeError, StageError
+from dppipe.vision import depth as D
+
+W, H, F = 320, 240, 300.0
+K = np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1.0]])
+
+
+def render(R_cam_from_world=np.eye(3), C=np.zeros(3), z_fg=0.5, z_bg=1.0, r=0.06, centre=(0.0, 0.0), seed=0):
+    """A textured disc (radius r, at depth z_fg) in front of a textured wall (z_bg), seen by a pinhole
+    camera at centre C (world = left camera frame). Returns the image and the disc's pixel mask."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    tex = [cv2.GaussianBlur(rng.integers(0, 255, (700, 700)).astype(np.float32), (0, 0), 1.5) for _ in range(2)]
+    u, v = np.meshgrid(np.arange(W) + 0.0, np.arange(H) + 0.0)
+    rays = np.stack([(u - K[0, 2]) / F, (v - K[1, 2]) / F, np.ones_like(u)], -1) @ R_cam_from_world  # world dirs
+
+    def hit(z):
+        s = (z - C[2]) / rays[..., 2]
+        return C[0] + s * rays[..., 0], C[1] + s * rays[..., 1]
+
+    def look(t, X, Y):
+        return cv2.remap(t, (X * 1000 + 350).astype(np.float32), (Y * 1000 + 350).astype(np.float32), cv2.INTER_LINEAR)
+
+    Xf, Yf = hit(z_fg)
+    disc = (Xf - centre[0]) ** 2 + (Yf - centre[1]) ** 2 < r * r
+    Xb, Yb = hit(z_bg)
+    img = np.where(disc, look(tex[0], Xf, Yf), look(tex[1], Xb, Yb))
+    return np.clip(img, 0, 255).astype(np.uint8), disc
+
+
+def T_right(b=0.06, R=np.eye(3), t_extra=(0, 0, 0)):
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = np.array([-b, 0, 0]) + np.asarray(t_extra)
+    return T
+
+
+def test_disparity_range_covers_the_working_distance():
+    lo, num = D.disparity_range(F, 0.06, 0.3, 1.5)
+    assert num % 16 == 0
+    assert lo <= F * 0.06 / 1.5 and lo + num >= F * 0.06 / 0.3
+    with pytest.raises(StageError, match="positive baseline"):
+        D.disparity_range(F, 0.0, 0.3, 1.5)
+    with pytest.raises(ConfigError, match="0 < z_min < z_max"):
+        D.disparity_range(F, 0.06, 1.0, 0.5)
+
+
+def test_roi_disparity_equals_full_frame_sgbm_inside_the_box():
+    import cv2
+
+    left, _ = render()
+    right, _ = render(C=np.array([0.06, 0, 0]))
+    lo, num = D.disparity_range(F, 0.06, 0.3, 1.5)
+    box = (120, 80, 200, 160)
+    roi = D.disparity_in_box(left, right, box, lo, num)
+    sg = cv2.StereoSGBM_create(minDisparity=lo, numDisparities=num, blockSize=5, P1=200, P2=800, disp12MaxDiff=1,
+                               uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
+                               mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+    full = sg.compute(left, right)[80:160, 120:200].astype(np.float32) / 16
+    have = full >= lo
+    both = np.isfinite(roi) & have
+    assert both.sum() > 0.95 * have.sum() and have.mean() > 0.8
+    assert np.median(np.abs(roi[both] - full[both])) < 0.1
+
+
+def test_stereo_depth_of_a_disc_in_its_roi():
+    left, disc = render()
+    right, _ = render(C=np.array([0.06, 0, 0]))
+    geo = D.StereoDepth(K, T_right(), (W, H), (0.3, 1.5))
+    assert geo.rectified
+    uv = D.mask_pixels(disc, 2)
+    (pts,) = geo.points_for_pixels(left, right, [uv])
+    ok = np.isfinite(pts).all(axis=1)
+    assert ok.mean() > 0.95
+    assert np.median(np.abs(pts[ok, 2] - 0.5)) < 0.002  # mm-level on a textured surface
+    # x, y follow the intrinsics: the disc is centred on the optical axis
+    assert abs(np.median(pts[ok, 0])) < 0.003 and abs(np.median(pts[ok, 1])) < 0.003
+
+
+def test_a_pair_that_is_not_rectified_is_rectified_first():
+    import cv2
+
+    R = cv2.Rodrigues(np.array([0.0, math.radians(1.0), 0.0]))[0]  # right camera yawed by 1 degree
+    C_right = np.array([0.06, 0.002, 0.0])
+    left, disc = render()
+    right, _ = render(R_cam_from_world=R, C=C_right)
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = -R @ C_right
+    geo = D.StereoDepth(K, T, (W, H), (0.3, 1.5))
+    assert not geo.rectified
+    (pts,) = geo.points_for_pixels(left, right, [D.mask_pixels(disc, 3)])
+    ok = np.isfinite(pts).all(axis=1)
+    assert ok.mean() > 0.8
+    assert np.median(np.abs(pts[ok, 2] - 0.5)) < 0.005
+
+
+def test_no_baseline_is_a_clear_failure():
+    with pytest.raises(StageError, match="no baseline"):
+        D.StereoDepth(K, np.eye(4), (W, H))
+
+
+@settings(max_examples=40, deadline=None)
+@given(u=st.floats(0, W - 1), v=st.floats(0, H - 1), z=st.floats(0.25, 1.4))
+def test_project_of_lift_is_the_pixel(u, v, z):
+    depth = np.full((H, W), z, np.float32)
+    uv = np.array([[round(u), round(v)]], float)
+    p = D.points_from_depth(depth, uv, K, (0.2, 1.5))[0]
+    proj = K @ p / p[2]
+    assert np.allclose(proj[:2], uv[0], atol=1e-3)
+
+
+def _disc_mask(r=20, cx=W // 2, cy=H // 2):
+    yy, xx = np.mgrid[0:H, 0:W]
+    return ((xx - cx) ** 2 + (yy - cy) ** 2 <= r * r).astype(np.uint8)
+
+
+def _depth_fn(depth):
+    return lambda pix: [D.points_from_depth(depth, q, K, (0.2, 1.5)) for q in pix]
+
+
+def test_lift_samples_128_world_points_and_rejects_outliers():
+    depth = np.full((H, W), 0.6, np.float32)
+    ys, xs = np.nonzero(_disc_mask(16))
+    depth[ys[::37], xs[::37]] = 1.4  # sparse spikes inside the mask: outliers
+    masks = _disc_mask()[None, None]
+    T_wc = np.eye(4)[None].copy()
+    T_wc[0, :3, 3] = (1.0, 2.0, 3.0)
+    pts, ok, stats = D.lift_episode(masks, np.ones((1, 1), bool), [(0, _depth_fn(depth))], T_wc)
+    assert pts.shape == (1, 1, 128, 3) and pts.dtype == np.float32 and ok.all()
+    assert np.allclose(pts[0, 0, :, 2], 3.6, atol=1e-5)  # no outlier survived; world = cam + (1, 2, 3)
+    assert stats["object_frames_lifted"] == 1
+
+
+def test_too_few_valid_points_make_the_object_invalid_with_nan_points():
+    depth = np.full((H, W), np.nan, np.float32)
+    depth[H // 2, W // 2 - 5 : W // 2 + 5] = 0.5  # 10 pixels of depth only
+    masks = np.stack([_disc_mask(), _disc_mask()])[:, None]  # two frames
+    valid = np.array([[True], [False]])
+    pts, ok, _ = D.lift_episode(masks, valid, [(0, _depth_fn(depth)), (1, _depth_fn(depth))], np.eye(4)[None].repeat(2, 0))
+    assert not ok.any()
+    assert np.isnan(pts).all()
+
+
+def test_frames_without_depth_stay_invalid():
+    depth = np.full((H, W), 0.5, np.float32)
+    masks = np.stack([_disc_mask()] * 3)[:, None]
+    pts, ok, stats = D.lift_episode(masks, np.ones((3, 1), bool), [(0, _depth_fn(depth)), (2, _depth_fn(depth))],
+                                    np.eye(4)[None].repeat(3, 0))
+    assert ok[:, 0].tolist() == [True, False, True]
+    assert np.isnan(pts[1]).all() and stats["object_frames_without_depth"] == 1
+
+
+def test_farthest_point_sampling_spreads_points():
+    rng = np.random.default_rng(0)
+    cloud = np.concatenate([rng.normal(0, 0.001, (900, 3)), rng.normal(0.1, 0.001, (100, 3))])
+    idx = D.farthest_point_sampling(cloud, 16, np.random.default_rng(1))
+    far = (cloud[idx, 0] > 0.05).sum()
+    assert 4 <= far <= 12  # uniform sampling would give about 1.6 of 16 from the small cluster
+    assert len(set(idx.tolist())) == 16
+
+
+def test_sampling_is_deterministic():
+    depth = np.random.default_rng(0).uniform(0.5, 0.52, (H, W)).astype(np.float32)
+    run = lambda: D.lift_episode(_disc_mask()[None, None], np.ones((1, 1), bool), [(0, _depth_fn(depth))],  # noqa: E731
+                                 np.eye(4)[None])[0]
+    assert np.array_equal(run(), run())
+
+
+# --- the stage ----------------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def store(tmp_path):
+    from dppipe.store import Store
+
+    return Store(tmp_path / "store")
+
+
+def _segmented(store, tmp_path, **kw):
+    from dppipe.run import run_stage
+    from dppipe.testing import ingest_folder, make_episode
+
+    make_episode(tmp_path / "eps", **kw)
+    src = ingest_folder(store, tmp_path / "eps")["ep0"]
+    seg = run_stage(store, "segment", {}, inputs={"source": src}, episode="ep0")
+    return src, seg
+
+
+def test_stage_stereo_lifts_the_ball(store, tmp_path):
+    from dppipe.run import run_stage
+
+    src, seg = _segmented(store, tmp_path, layout="stereo_sbs", n_frames=4, size=(128, 96))
+    key = run_stage(store, "depth_lift", {}, inputs={"source": src, "masks": seg}, episode="ep0")
+    art = store.open("depth_lift", key)
+    pts, ok = art.array("points"), art.array("valid")
+    assert pts.shape == (4, 1, 128, 3) and ok.all()
+    assert art.attrs["names"] == ["ball"]
+    assert abs(float(np.median(pts[..., 2])) - 0.5) < 0.03  # make_episode puts the disc at 0.5 m
+
+
+def test_stage_sensor_depth(store, tmp_path):
+    from dppipe.run import run_stage
+
+    src, seg = _segmented(store, tmp_path, layout="rgbd", n_frames=3, size=(96, 64))
+    key = run_stage(store, "depth_lift", {"backend": "sensor"}, inputs={"source": src, "masks": seg}, episode="ep0")
+    pts = store.open("depth_lift", key).array("points")
+    for t in range(3):  # make_episode writes depth 500 + t mm
+        assert np.allclose(pts[t, 0, :, 2], 0.5 + t / 1000, atol=1e-6)
+
+
+def test_stage_stereo_on_a_mono_episode_fails_clearly(store, tmp_path):
+    from dppipe.run import run_stage
+
+    src, seg = _segmented(store, tmp_path, layout="mono", n_frames=3, size=(64, 48))
+    with pytest.raises(DppipeError, match="backend 'stereo' needs a stereo episode with a calibrated baseline"):
+        run_stage(store, "depth_lift", {}, inputs={"source": src, "masks": seg}, episode="ep0")
+
+
+def test_stage_stereo_without_baseline_fails_clearly(store, tmp_path):
+    import json
+
+    from dppipe.run import run_stage
+    from dppipe.testing import ingest_folder, make_episode
+
+    path = make_episode(tmp_path / "eps", layout="stereo_sbs", n_frames=3, size=(64, 48))
+    sc = json.loads(path.read_text())
+    sc["stereo"] = {"T_right_from_left": np.eye(4).tolist()}  # a pose, but no translation: no baseline
+    path.write_text(json.dumps(sc))
+    src = ingest_folder(store, tmp_path / "eps")["ep0"]
+    seg = run_stage(store, "segment", {}, inputs={"source": src}, episode="ep0")
+    with pytest.raises(DppipeError, match="no baseline"):
+        run_stage(store, "depth_lift", {}, inputs={"source": src, "masks": seg}, episode="ep0")
+
+
+def test_params_are_checked():
+    from dppipe.stage import get_stage
+
+    stage = get_stage("depth_lift")
+    with pytest.raises(ConfigError, match="must exceed z_min_m"):
+        stage.parse_params({"z_min_m": 1.0, "z_max_m": 0.5})
+    with pytest.raises(ConfigError, match="needs 'weights'"):
+        stage.parse_params({"backend": "depth-anything"})

@@ -1,0 +1,173 @@
+"""Prompted segmentation: tracking, lost objects, corrupt frames, explicit gap filling, and the stage."""
+
+import numpy as np
+import pytest
+
+from dppipe.errors import DppipeError
+from dppipe.vision.segment import PromptSpec, mask_iou, segment_prompted
+
+W, H = 160, 120
+
+
+def scene(T=16, hide=(), occlude=(), seed=0, r=14):
+    """A textured background and a red, cross-marked disc moving right and down; `hide`: frames without
+    it; `occlude`: frames where a skin-coloured bar covers its left part. Returns frames, true masks."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    bg = rng.integers(60, 200, size=(H // 8 + 1, W // 8 + 1, 3)).astype(np.uint8)
+    bg = cv2.resize(bg, (W, H), interpolation=cv2.INTER_NEAREST)
+    bg = np.clip(bg.astype(int) + rng.integers(-15, 15, size=(H, W, 3)), 0, 255).astype(np.uint8)
+    frames, gts = [], []
+    for t in range(T):
+        img = bg.copy()
+        cx, cy = int(40 + 3 * t), int(50 + 1.5 * t)
+        gt = np.zeros((H, W), np.uint8)
+        if t not in hide:
+            cv2.circle(gt, (cx, cy), r, 1, -1)
+            img[gt.astype(bool)] = (200, 40, 40)
+            cv2.line(img, (cx - r + 3, cy), (cx + r - 3, cy), (250, 220, 60), 2)
+            cv2.line(img, (cx, cy - r + 3), (cx, cy + r - 3), (250, 220, 60), 2)
+            gt = gt.astype(bool) & ~np.zeros_like(gt, bool)
+        if t in occlude:
+            bar = np.zeros((H, W), bool)
+            bar[:, cx - r - 4 : cx - 2] = True
+            img[bar] = (225, 180, 150)
+            gt = gt & ~bar
+        frames.append(img)
+        gts.append(gt.astype(bool))
+    return frames, np.stack(gts)
+
+
+BOX = PromptSpec("ball", box=(40 - 17, 50 - 17, 40 + 17, 50 + 17))
+
+
+def test_tracks_a_moving_disc():
+    frames, gt = scene()
+    res = segment_prompted(enumerate(frames), len(frames), (W, H), [BOX])
+    assert res.masks.shape == (16, 1, H, W) and res.masks.dtype == np.uint8
+    assert res.valid.all()
+    ious = [mask_iou(res.masks[t, 0], gt[t]) for t in range(16)]
+    assert min(ious) > 0.85, ious
+
+
+def test_click_prompt_works_too():
+    frames, gt = scene(T=6)
+    res = segment_prompted(enumerate(frames), 6, (W, H), [PromptSpec("ball", points=[(40, 50)])])
+    assert res.valid.all()
+    assert min(mask_iou(res.masks[t, 0], gt[t]) for t in range(6)) > 0.8
+
+
+def test_lost_object_is_invalid_not_guessed_and_is_found_again():
+    frames, gt = scene(hide=range(6, 9))
+    res = segment_prompted(enumerate(frames), 16, (W, H), [BOX])
+    assert not res.valid[6:9, 0].any()
+    assert res.masks[6:9].sum() == 0  # nothing drawn where the object is not seen
+    assert res.valid[9:, 0].all()  # picked up again
+    assert min(mask_iou(res.masks[t, 0], gt[t]) for t in range(9, 16)) > 0.85
+    assert not res.interpolated.any()
+
+
+def test_occluder_is_cut_out_of_the_mask():
+    frames, gt = scene(T=10, occlude=range(4, 7))
+    res = segment_prompted(enumerate(frames), 10, (W, H), [BOX])
+    assert res.valid.all()
+    for t in range(4, 7):
+        assert mask_iou(res.masks[t, 0], gt[t]) > 0.75
+
+
+def test_corrupt_frames_are_invalid_and_tracking_resumes():
+    frames, gt = scene()
+    # frame 4 is listed as bad; frame 5 never arrives from the decoder; frame 6 arrives as None
+    stream = [(t, (None if t == 6 else f)) for t, f in enumerate(frames) if t != 5]
+    res = segment_prompted(stream, 16, (W, H), [BOX], bad_frames=[4])
+    assert not res.valid[4:7, 0].any() and res.masks[4:7].sum() == 0
+    assert res.valid[7:, 0].all()
+    assert min(mask_iou(res.masks[t, 0], gt[t]) for t in range(7, 16)) > 0.85
+
+
+def test_fill_gaps_is_explicit_and_flagged():
+    frames, _ = scene(hide=range(6, 9))
+    res = segment_prompted(enumerate(frames), 16, (W, H), [BOX], fill_gaps=3)
+    assert res.valid.all()
+    assert res.interpolated[6:9, 0].all() and res.interpolated.sum() == 3
+    short = segment_prompted(enumerate(frames), 16, (W, H), [BOX], fill_gaps=2)  # gap too long: left invalid
+    assert not short.valid[6:9, 0].any() and not short.interpolated.any()
+
+
+def test_object_never_found_stays_invalid():
+    frames, _ = scene(T=5)
+    outside = PromptSpec("ghost", box=(W + 10, H + 10, W + 40, H + 40))
+    res = segment_prompted(enumerate(frames), 5, (W, H), [BOX, outside])
+    assert res.found() == [True, False]
+    assert not res.valid[:, 1].any() and res.masks[:, 1].sum() == 0
+
+
+def test_prompt_on_a_later_frame_starts_there():
+    frames, _ = scene(T=8)
+    late = PromptSpec("ball", box=(40 + 9 - 17, 50 + 4.5 - 17, 40 + 9 + 17, 50 + 4.5 + 17), frame=3)
+    res = segment_prompted(enumerate(frames), 8, (W, H), [late])
+    assert not res.valid[:3, 0].any() and res.valid[3:, 0].all()
+
+
+# --- the stage ----------------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def store(tmp_path):
+    from dppipe.store import Store
+
+    return Store(tmp_path / "store")
+
+
+def _ingest(store, tmp_path, **kw):
+    from dppipe.testing import ingest_folder, make_episode
+
+    make_episode(tmp_path / "eps", **kw)
+    return ingest_folder(store, tmp_path / "eps")["ep0"]
+
+
+def test_stage_writes_compressed_masks_target_first(store, tmp_path):
+    from dppipe.run import run_stage
+
+    src = _ingest(store, tmp_path, n_frames=6, size=(96, 64))
+    key = run_stage(store, "segment", {}, inputs={"source": src}, episode="ep0")
+    art = store.open("segment", key)
+    assert art.attrs["names"] == ["ball"]  # the sidecar lists ball, bowl; only the ball has a prompt
+    assert art.attrs["skipped"] == ["bowl"]
+    masks, valid = art.array("masks"), art.array("valid")
+    assert masks.shape == (6, 1, 64, 96) and masks.dtype == np.uint8 and valid.all()
+    assert art.array("interpolated").sum() == 0
+    # same inputs, same key: a hit
+    assert run_stage(store, "segment", {}, inputs={"source": src}, episode="ep0") == key
+
+
+def test_stage_fails_clearly_without_a_target_prompt(store, tmp_path):
+    from dppipe.run import run_stage
+
+    src = _ingest(store, tmp_path, n_frames=4, size=(64, 48))
+    params = {"prompts": {"ep0": [{"name": "bowl", "box": [1, 1, 10, 10]}]}}
+    with pytest.raises(DppipeError, match=r"prompt for the target 'ball' \(prompts exist for \['bowl'\]\)"):
+        run_stage(store, "segment", params, inputs={"source": src}, episode="ep0")
+
+
+def test_stage_fails_when_the_target_is_never_found(store, tmp_path):
+    from dppipe.run import run_stage
+
+    src = _ingest(store, tmp_path, n_frames=4, size=(64, 48))
+    params = {"prompts": {"ep0": [{"name": "ball", "box": [200, 200, 220, 220]}]}}
+    with pytest.raises(DppipeError, match="target object 'ball' was found in none of 4 frames"):
+        run_stage(store, "segment", params, inputs={"source": src}, episode="ep0")
+    ok = run_stage(store, "segment", {**params, "require_target": False}, inputs={"source": src}, episode="ep0")
+    assert not store.open("segment", ok).array("valid").any()
+
+
+def test_params_are_checked_before_running():
+    from dppipe.errors import ConfigError
+    from dppipe.stage import get_stage
+
+    stage = get_stage("segment")
+    with pytest.raises(ConfigError, match="backend 'sam3' needs 'weights'"):
+        stage.parse_params({"backend": "sam3"})
+    with pytest.raises(ConfigError, match="unknown key 'prompt'"):
+        stage.parse_params({"prompt": []})
