@@ -420,9 +420,9 @@ def _plot(history: dict, path: Path) -> None:
         if np.isfinite(bce).any():
             ax.plot(history["step"], bce, label="contact BCE")
         ax.set_yscale("log")
+        ax.legend(loc="upper right")
     ax.set_xlabel("step")
     ax.set_ylabel("training loss")
-    ax.legend(loc="upper right")
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path)

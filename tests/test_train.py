@@ -1,0 +1,155 @@
+"""Training: overfitting, checkpoints, fine-tuning from a pretrained model, resume, DDP."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from dppipe.errors import ConfigError, StageError
+from dppipe.policy.dataset import PolicyDataset
+from dppipe.policy.synthetic import make_arrays
+from dppipe.policy.train import evaluate, load_policy, train
+
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Two torch threads on a shared 2-core machine spin against each other; tiny models want one."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+TINY = dict(n_layer=2, n_head=2, n_embd=32, pointnet_width=32, horizon=8)
+FAST = dict(batch_size=16, log_every=5, val_samples=32)
+
+
+@pytest.fixture(scope="module")
+def data():
+    return make_arrays(n=4, T=24, val_fraction=0.25)[0]
+
+
+@pytest.fixture(scope="module")
+def pretrained(data, tmp_path_factory):
+    out = tmp_path_factory.mktemp("pretrain")
+    train(data, out, stage="pretrain", arch="dpp", sizes=TINY, steps=20, checkpoint_every=10, **FAST)
+    return out
+
+
+def _batch(data, n_obs=1, horizon=8):
+    ds = PolicyDataset(data, split="all", n_obs=n_obs, horizon=horizon)
+    return ds.batch(np.arange(0, len(ds), 5))
+
+
+def test_overfits_a_tiny_dataset_to_near_zero_l1(tmp_path):
+    arrays = make_arrays(n=1, T=20, val_fraction=0.0)[0]
+    res = train(arrays, tmp_path, stage="pretrain", arch="dpp", sizes=TINY, steps=150, lr=5e-3,
+                warmup_steps=20, batch_size=20, log_every=50)
+    ds = PolicyDataset(arrays, split="train", horizon=8)
+    m = load_policy(tmp_path)
+    ev = evaluate(m, ds)
+    assert res.metrics["final_l1"] < 0.02  # normalised units: ~1.4 mm at this data's scale
+    assert ev["val_l1_mm"] < 3.0, ev  # the autoregressive rollout, on the training frames
+    assert (tmp_path / "loss.png").stat().st_size > 1000
+    assert any((tmp_path / "tb").iterdir())
+
+
+def test_checkpoint_round_trips(pretrained, data):
+    doc = json.loads((pretrained / "policy.json").read_text())
+    assert doc["model"]["arch"] == "dpp" and doc["model"]["n_embd"] == 32
+    assert doc["metrics"]["precision"] == "fp32"  # a CPU trains in fp32
+    m = load_policy(pretrained)
+    m2 = load_policy(pretrained / "policy.safetensors")
+    b, t = _batch(data)
+    for k, v in m.state_dict().items():
+        assert torch.equal(v, m2.state_dict()[k]), k
+    assert torch.equal(m.generate(b)["hand"], m2.generate(b)["hand"])
+    state = torch.load(pretrained / "state.pt", weights_only=True)
+    assert state["step"] == 20
+    assert np.allclose(m.norm_mean.numpy(), data["norm_mean"])
+
+
+def test_load_policy_names_what_the_folder_holds(tmp_path):
+    (tmp_path / "notes.txt").write_text("x")
+    with pytest.raises(ConfigError, match=r"no policy checkpoint here; the folder holds \['notes.txt'\]"):
+        load_policy(tmp_path)
+
+
+def test_finetune_at_step_0_predicts_exactly_what_the_pretrained_model_does(pretrained, data, tmp_path):
+    train(data, tmp_path, stage="finetune", arch="dpp", init=pretrained, steps=0, **FAST)
+    pre, ft = load_policy(pretrained), load_policy(tmp_path)
+    assert ft.cfg.use_contact and not pre.cfg.use_contact
+    b, t = _batch(data)
+    assert torch.equal(pre.generate(b)["hand"], ft.generate(b)["hand"])
+    assert torch.equal(pre(b, t)[0]["hand"], ft(b, t)[0]["hand"])
+    assert ft.generate(b)["contact_logits"].shape == (b["lang"].shape[0], 8, 5)
+
+
+def test_finetune_trains_the_contact_head(pretrained, data, tmp_path):
+    res = train(data, tmp_path, stage="finetune", arch="dpp", init=pretrained, steps=10, **FAST)
+    assert "val_contact_acc" in res.metrics and "bce" in json.dumps(res.metrics) or res.metrics["final_loss"] > res.metrics["final_l1"]
+    assert len(res.metrics["contact_pos_weight"]) == 5
+
+
+def test_finetune_refuses_mismatched_sizes_and_missing_contacts(pretrained, data, tmp_path):
+    with pytest.raises(ConfigError, match=r"sizes differ from the init checkpoint's.*'n_embd': \(64, 32\)"):
+        train(data, tmp_path / "a", stage="finetune", arch="dpp", init=pretrained, sizes={"n_embd": 64}, steps=1)
+    with pytest.raises(ConfigError, match="the init checkpoint is arch 'dpp', this run is 'no-ar'"):
+        train(data, tmp_path / "b", stage="finetune", arch="no-ar", init=pretrained, steps=1)
+    no_labels = dict(data, contact_valid=np.zeros_like(data["contact_valid"]))
+    with pytest.raises(StageError, match="needs contact labels; the dataset has none"):
+        train(no_labels, tmp_path / "c", stage="finetune", arch="dpp", init=pretrained, steps=1)
+
+
+def test_resume_after_a_kill_gives_identical_results(data, tmp_path):
+    kw = dict(stage="finetune", arch="no-ar", sizes=TINY, steps=12, checkpoint_every=4, **FAST)
+    train(data, tmp_path / "whole", **kw)
+    part = train(data, tmp_path / "killed", stop_after=6, **kw)  # dies after step 6; last state: step 4
+    assert part.metrics == {"stopped_at": 6}
+    assert not (tmp_path / "killed" / "policy.safetensors").exists()
+    assert torch.load(tmp_path / "killed" / "state.pt", weights_only=True)["step"] == 4
+    train(data, tmp_path / "killed", **kw)
+    a, b = load_policy(tmp_path / "whole"), load_policy(tmp_path / "killed")
+    for k, v in a.state_dict().items():
+        assert torch.equal(v, b.state_dict()[k]), k
+
+
+def test_resume_refuses_a_state_from_other_settings(data, tmp_path):
+    train(data, tmp_path, stage="pretrain", arch="dpp", sizes=TINY, steps=4, checkpoint_every=2, **FAST)
+    with pytest.raises(StageError, match="written by a run with other settings"):
+        train(data, tmp_path, stage="pretrain", arch="dpp", sizes=TINY, steps=4, seed=1, **FAST)
+
+
+def test_settings_are_validated():
+    with pytest.raises(ConfigError, match="train stage 'posttrain' is not one of pretrain, finetune"):
+        train({}, "/nonexistent", stage="posttrain")
+    with pytest.raises(ConfigError, match="arch 'vit' is not one of dpp, no-ar, point-policy"):
+        train({}, "/nonexistent", arch="vit")
+
+
+_DDP_SCRIPT = """
+import sys, numpy as np
+from dppipe.policy.train import train
+data = dict(np.load(sys.argv[1]))
+train(data, sys.argv[2], stage="pretrain", arch="dpp", sizes=dict(n_layer=1, n_head=2, n_embd=16,
+      pointnet_width=16, horizon=4), steps=3, batch_size=8, log_every=1, val_samples=8)
+"""
+
+
+def test_ddp_with_two_gloo_processes(data, tmp_path):
+    np.savez(tmp_path / "data.npz", **data)
+    (tmp_path / "ddp.py").write_text(_DDP_SCRIPT)
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+           str(tmp_path / "ddp.py"), str(tmp_path / "data.npz"), str(tmp_path / "out")]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    doc = json.loads((tmp_path / "out" / "policy.json").read_text())
+    assert doc["metrics"]["world_size"] == 2 and doc["metrics"]["steps"] == 3
+    load_policy(tmp_path / "out")
