@@ -40,9 +40,9 @@ closing_offsets:
   - {finger: pinky, joints: {pinky_mcp: 0.45}}
 ramp_time_s: 0.3
 # Arm pose above the table near its edge, palm down, hand open: the null-space pull target.
-rest_posture: {j1: 0.9, j2: 0.25, j3: 0.0, j4: 1.6, j5: 0.0, j6: 0.0, j7: 0.0,
-               thumb_yaw: 1.0, thumb_bend: 0.0, index_mcp: 0.0, middle_mcp: 0.0, ring_mcp: 0.0,
+rest_posture: {j1: -0.435, j2: 0.244, j3: -0.631, j4: 2.101, j5: -0.072, j6: 0.04, j7: -0.664,
+               thumb_yaw: 0.3, thumb_bend: 0.0, index_mcp: 0.0, middle_mcp: 0.0, ring_mcp: 0.0,
                pinky_mcp: 0.0}
-base_pos: [0.14, -0.34, 0.30]
+base_pos: [0.14, -0.20, 0.40]
 base_quat: [0.7071068, 0.0, 0.0, 0.7071068]
 camera: ego_left

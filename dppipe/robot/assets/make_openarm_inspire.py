@@ -155,8 +155,9 @@ def _arm() -> str:
 
 def _hand(indent: str) -> str:
     fingers = "".join(_finger(n) for n in ("index", "middle", "ring", "pinky"))
-    # hand frame: z = arm -z (continues the forearm), x = arm +x (palm forward at zero pose)
-    return f"""{indent}<body name="hand" pos="0 0 -0.04" quat="0 1 0 0" gravcomp="1">
+    # hand frame: z = arm -z (continues the forearm), x = arm -x (palm backward at zero pose, palm down
+    # when the arm reaches forward)
+    return f"""{indent}<body name="hand" pos="0 0 -0.04" quat="0 0 1 0" gravcomp="1">
 {indent}  <inertial pos="0 0 0.055" mass="0.35" diaginertia="4e-4 3e-4 2e-4"/>
 {indent}  <geom class="link" type="cylinder" fromto="0 0 -0.012 0 0 0.008" size="0.028"/>
 {indent}  <geom class="palm" type="box" pos="0 0 0.058" size="0.016 0.036 0.050"/>

@@ -84,7 +84,7 @@
                     <inertial pos="0 0 -0.02" mass="0.3" diaginertia="0.002 0.002 0.001"/>
                     <joint name="j7" class="arm" axis="1 0 0" range="-1.5708 1.5708" actuatorfrcrange="-7 7"/>
                     <geom class="link" type="capsule" fromto="0 0 0 0 0 -0.04" size="0.03"/>
-                    <body name="hand" pos="0 0 -0.04" quat="0 1 0 0" gravcomp="1">
+                    <body name="hand" pos="0 0 -0.04" quat="0 0 1 0" gravcomp="1">
                       <inertial pos="0 0 0.055" mass="0.35" diaginertia="4e-4 3e-4 2e-4"/>
                       <geom class="link" type="cylinder" fromto="0 0 -0.012 0 0 0.008" size="0.028"/>
                       <geom class="palm" type="box" pos="0 0 0.058" size="0.016 0.036 0.050"/>

@@ -1,0 +1,133 @@
+"""The oracle: a privileged scripted robot controller that picks and places each object.
+
+It reads the object's true pose, plans a top-down grasp with a designed pre-shape per category, moves
+the hand's grasp centre along minimum-jerk segments with wrist-pose DLS IK (`control.ArmIK`), and
+closes the fingers to targets *beyond* contact (the force-limited servos cap the squeeze), which is
+what contact-force injection supplies at deployment. It proves the tasks are solvable with this hand
+in this physics; it is not a learned policy.
+
+    ok = run_oracle(RobotEnv("pick-place", "ball", cell=0, seed=0))
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from dppipe.sim import world as W
+from dppipe.sim.control import ArmIK, hand_rotation
+
+HAND = ["thumb_yaw", "thumb_bend", "index_mcp", "middle_mcp", "ring_mcp", "pinky_mcp"]
+
+
+@dataclass(frozen=True)
+class Grasp:
+    """Per-category grasp design (hand joint order: thumb yaw, thumb bend, index, middle, ring, pinky)."""
+
+    preshape: tuple[float, ...]
+    closed: tuple[float, ...]  # beyond contact
+    height: float  # grasp-centre height above the object's centre (m)
+    back: float = 0.0  # grasp centre offset along the finger direction (m, + = fingers further out)
+    squeeze_axis: str = "any"  # which object axis the thumb-finger squeeze runs along: x | y | any
+    close_time: float = 0.6
+
+
+GRASPS = {
+    "ball": Grasp(preshape=(1.10, 0.0, 0.25, 0.25, 0.25, 0.25), closed=(1.25, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.004),
+    "bottle": Grasp(preshape=(1.10, 0.0, 0.2, 0.2, 0.2, 0.2), closed=(1.25, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.045),
+    "box": Grasp(preshape=(1.10, 0.0, 0.2, 0.2, 0.2, 0.2), closed=(1.25, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.01,
+                 squeeze_axis="x"),
+    "towel": Grasp(preshape=(1.10, 0.0, 0.3, 0.3, 0.3, 0.3), closed=(1.25, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.012),
+    "teddy": Grasp(preshape=(1.10, 0.0, 0.2, 0.2, 0.2, 0.2), closed=(1.25, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.02,
+                   squeeze_axis="y"),
+}
+
+
+def min_jerk(s: np.ndarray) -> np.ndarray:
+    return 10 * s**3 - 15 * s**4 + 6 * s**5
+
+
+def _finger_dir(env, obj: str, axis: str, base_xy: np.ndarray) -> np.ndarray:
+    """Horizontal finger direction: from the shoulder towards the object, snapped to the object's axis."""
+    m, d = env.model, env.data
+    p = W.object_position(m, d, obj)
+    fwd = p[:2] - base_xy
+    fwd /= np.linalg.norm(fwd)
+    if axis == "any":
+        return np.array([fwd[0], fwd[1], 0.0])
+    R = d.xmat[m.body(obj).id].reshape(3, 3)
+    a = R[:2, 0] if axis == "x" else R[:2, 1]
+    a = a / (np.linalg.norm(a) + 1e-9)
+    cands = [a, -a, np.array([-a[1], a[0]]), np.array([a[1], -a[0]])]
+    # prefer the object axis, but never point the fingers back at the robot
+    best = max(cands[:2], key=lambda c: c @ fwd)
+    if best @ fwd < 0.35:
+        best = max(cands, key=lambda c: c @ fwd)
+    return np.array([best[0], best[1], 0.0])
+
+
+class Oracle:
+    def __init__(self, env, rng: np.random.Generator | None = None):
+        self.env = env
+        self.rng = rng or np.random.default_rng(0)
+        self.ik = ArmIK(env.model, env.robot.arm_joints, rest=env.robot.rest_posture)
+        self.hand_idx = [env.actuated_joints.index(j) for j in HAND]
+        self.arm_idx = [env.actuated_joints.index(j) for j in env.robot.arm_joints]
+        self.q_arm = env.qpos()[self.arm_idx]
+        self.hand = env.qpos()[self.hand_idx]
+        self.log: list[dict] = []
+
+    def _send(self, q_arm, hand):
+        ctrl = np.zeros(len(self.env.actuated_joints))
+        ctrl[self.arm_idx] = q_arm
+        ctrl[self.hand_idx] = hand
+        self.env.step(ctrl)
+
+    def move(self, pos, R, duration: float, hand=None):
+        """Min-jerk from the current grasp-centre position to `pos`, hand joints interpolated too."""
+        env = self.env
+        n = max(1, int(round(duration * 20)))
+        p0, _ = self.ik.fk(self.q_arm, env.data.qpos)
+        h0 = np.array(self.hand)
+        h1 = h0 if hand is None else np.asarray(hand, float)
+        for k in range(1, n + 1):
+            s = min_jerk(np.array(k / n))
+            target = p0 + s * (np.asarray(pos) - p0)
+            self.q_arm, _ = self.ik.solve(env.data.qpos, target, R, q0=self.q_arm, iters=15)
+            self.hand = h0 + s * (h1 - h0)
+            self._send(self.q_arm, self.hand)
+
+    def hold(self, duration: float):
+        for _ in range(max(1, int(round(duration * 20)))):
+            self._send(self.q_arm, self.hand)
+
+    def pick_place(self) -> bool:
+        env, rng = self.env, self.rng
+        obj = env.target
+        spec = env.placements[0].spec
+        g = GRASPS[spec.category]
+        shoulder = np.asarray(W.ROBOT_BASE_POS[:2]) + np.array([0.06, 0.0])
+        fdir = _finger_dir(env, obj, g.squeeze_axis, shoulder)
+        R = hand_rotation([0, 0, -1.0], fdir)
+        p = W.object_position(env.model, env.data, obj)
+        grasp = p + np.array([0, 0, g.height * spec.scale]) + fdir * g.back
+        above = grasp + np.array([0, 0, 0.10])
+        self.move(above, R, 1.2 + 0.2 * rng.random(), hand=g.preshape)
+        self.move(grasp, R, 0.8)
+        self.move(grasp, R, g.close_time, hand=g.closed)
+        self.hold(0.2)
+        lift = grasp + np.array([0, 0, 0.14])
+        self.move(lift, R, 0.8)
+        drop = np.array([*W.CONTAINER_XY, max(lift[2], 0.16)])
+        R2 = hand_rotation([0, 0, -1.0], [0.3, 1.0, 0.0])
+        self.move(drop, R2, 1.2)
+        self.move(drop + np.array([0, 0, -0.03]), R2, 0.4)
+        self.move(drop, R2, 0.5, hand=g.preshape)
+        self.move(drop + np.array([0, 0, 0.06]), R2, 0.5)
+        self.hold(1.0)
+        return env.success()
+
+
+def run_oracle(env, rng: np.random.Generator | None = None) -> bool:
+    return Oracle(env, rng).pick_place()
