@@ -9,7 +9,9 @@ annotator (dppipe.annotate) lets a person correct it.
 The proposal, per frame and fingertip:
 
 1. distance: the mean distance from the fingertip keypoint to its k nearest target points, so one
-   stray point from a noisy mask cannot make a contact on its own;
+   stray point from a noisy mask cannot make a contact on its own; depth-lifted points cover only the
+   side the camera sees, so a mirrored back side is added first (`complete_back`), or fingertips
+   wrapped round the object would never touch it;
 2. hysteresis: contact starts when that distance falls below `on_m` and ends only when it rises
    above `off_m` (>= on_m), so a fingertip hovering at the threshold does not flicker;
 3. gaps: frames where the hand or the target is not seen hold the previous state for at most
@@ -86,6 +88,45 @@ def fingertip_distances(
     return out
 
 
+def complete_back(points: np.ndarray, camera: np.ndarray | None = None) -> np.ndarray:
+    """Add a mirrored back side to depth-lifted object points, which only cover the side the camera sees.
+
+    A fingertip wrapped round the back of an object (the thumb opposite the index, the ring finger
+    behind a bottle) is far from every visible point although it touches the object. Assuming the object
+    is about as deep as its narrower visible width (true for balls, bottles, boxes), each visible point is
+    reflected through a plane across the line of sight, as far behind the object's centre as the nearest
+    surface is in front of it. The midpoints between each point and its image fill in the sides that
+    the camera sees edge-on (a box's side faces); the ones that fall inside the object never bring a
+    fingertip outside it closer than the surface would.
+
+    points: (T, N, 3) NaN where invalid; camera: (T, 3) or (3,) camera centres in the same frame (default
+    the origin: world = camera). Returns (T, 3N, 3): the points, their mirror images, the midpoints
+    (NaN stays NaN).
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    T = pts.shape[0]
+    cam = np.zeros((T, 3)) if camera is None else np.broadcast_to(np.asarray(camera, dtype=np.float64), (T, 3))
+    back = np.full_like(pts, np.nan)
+    for t in range(T):
+        good = np.isfinite(pts[t]).all(-1)
+        if good.sum() < 3:
+            continue
+        p = pts[t, good] - cam[t]  # (M, 3) relative to the camera
+        m = np.median(p, axis=0)
+        u = m / max(np.linalg.norm(m), 1e-9)  # line of sight to the object
+        depth = p @ u  # (M,)
+        lateral = p - depth[:, None] * u - (m - (m @ u) * u)  # (M, 3) across the line of sight, about the median
+        # the narrower of the two principal lateral half-extents (robust percentiles)
+        _, _, vt = np.linalg.svd(lateral - lateral.mean(0), full_matrices=False)
+        half = [np.percentile(np.abs(lateral @ vt[i]), 95) for i in range(2)]
+        radius = float(min(half))
+        near = float(np.percentile(depth, 5))
+        centre_depth = near + radius
+        mirrored = p + (2.0 * (centre_depth - depth))[:, None] * u
+        back[t, good] = mirrored + cam[t]
+    return np.concatenate([pts, back, 0.5 * (pts + back)], axis=1)
+
+
 def hysteresis(distance: np.ndarray, on_m: float, off_m: float, max_gap_frames: int = 5) -> np.ndarray:
     """(T, F) distances -> (T, F) bool: on below `on_m`, off above `off_m`, NaN gaps held briefly.
 
@@ -152,11 +193,16 @@ def propose_contacts(
     min_on_frames: int = 3,
     min_off_frames: int = 3,
     max_gap_frames: int = 5,
+    back: bool = True,
+    camera: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Contact proposals for one episode and one target object.
 
+    `back`: complete the object's unseen back side first (`complete_back`, with camera centres `camera`).
     Returns (contacts (T, 5) uint8, distance (T, 5) float64 with NaN where unseen).
     """
+    if back:
+        points = complete_back(points, camera)
     dist = fingertip_distances(keypoints, points, points_valid, hand_valid, k=k)
     on = hysteresis(dist, on_m, off_m, max_gap_frames=max_gap_frames)
     on = enforce_durations(on, min_on_frames=min_on_frames, min_off_frames=min_off_frames)

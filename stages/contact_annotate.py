@@ -5,8 +5,9 @@ contact head to the policy (paper, "Policy"). The paper has a person label it, a
 demonstration, and notes it can be inferred from fingertip-object proximity. This stage does both:
 
 - `mode: auto` proposes labels from the hand keypoints and the target's object points
-  (`dppipe.contacts.propose_contacts`: mean distance to the k nearest points, an on and a larger off
-  threshold, brief gaps held, short contacts and short breaks removed). The target is the object to be
+  (`dppipe.contacts.propose_contacts`: the object's unseen back side mirrored from the visible points,
+  mean distance to the k nearest points, an on and a larger off threshold, brief gaps held, short
+  contacts and short breaks removed). The target is the object to be
   grasped: the first of the objects artifact's `names` (they come target-first from the instruction).
 - `mode: manual` stores labels a person made in the annotator (`dppipe annotate-contacts --serve`), and
   `mode: import` labels made elsewhere (`--import FILE`, CSV or JSON intervals). The labels live in the
@@ -43,6 +44,9 @@ class Params(Frozen):
     min_off_frames: int = Field(3, ge=0, description="Breaks shorter than this many frames between two contacts are filled.")
     max_gap_frames: int = Field(
         5, ge=0, description="Frames without hand or target hold the previous state for at most this many frames."
+    )
+    back: bool = Field(
+        True, description="Mirror the visible object points to the unseen back side first (depth-lifted points cover one side)."
     )
     target: str | None = Field(None, description="Object name to test contact against; default the first of `names`.")
 
@@ -96,6 +100,16 @@ class ContactAnnotate(Stage):
             ),
         }
 
+    @staticmethod
+    def _camera_centres(source, T: int) -> np.ndarray | None:
+        """(T, 3) camera centres in the world frame from the source's extrinsics; None = world is camera."""
+        if source is None or not source.has("T_world_from_cam"):
+            return None
+        T_wc = np.asarray(source.array("T_world_from_cam"), dtype=np.float64)
+        if T_wc.shape[0] != T:
+            raise StageError(f"source has {T_wc.shape[0]} camera poses but the hand has {T} frames")
+        return T_wc[:, :3, 3]
+
     def run(self, ctx: Context) -> Outputs:
         p: Params = ctx.params
         hand, objects = ctx.inputs["hand"], ctx.inputs["objects"]
@@ -129,6 +143,8 @@ class ContactAnnotate(Stage):
                 min_on_frames=p.min_on_frames,
                 min_off_frames=p.min_off_frames,
                 max_gap_frames=p.max_gap_frames,
+                back=p.back,
+                camera=self._camera_centres(ctx.inputs.get("source"), T),
             )
             arrays["distance"] = dist.astype(np.float32)
         else:

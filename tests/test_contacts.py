@@ -224,3 +224,32 @@ def test_f1_and_edges():
     assert e["onset_mean"] == 2 and e["offset_mean"] == 0 and e["matched"] == 1 and e["missed"] == 0
     e2 = C.edge_errors(np.zeros_like(g), g)
     assert e2["missed"] == 1 and np.isnan(e2["onset_mean"])
+
+
+def test_back_completion_finds_a_finger_behind_the_object():
+    # only the camera-facing half of a 3 cm ball at 0.5 m is seen; the thumb touches its back
+    ball = sphere_points([0, 0, 0.5], 0.03, n=600, seed=1)
+    front = ball[ball[:, 2] < 0.5][:128][None]  # (1, 128, 3)
+    kp = np.zeros((1, 6, 3))
+    kp[0, :] = [0.2, 0.0, 0.5]  # everything far away ...
+    kp[0, 1] = [0.0, 0.0, 0.5 + 0.03 + 0.006]  # ... but the thumb, 6 mm behind the ball
+    without = C.fingertip_distances(kp, front, k=4)[0, 0]
+    completed = C.complete_back(front)
+    assert completed.shape == (1, 384, 3)
+    with_back = C.fingertip_distances(kp, completed, k=4)[0, 0]
+    assert without > 0.03 and with_back < 0.02
+    # the mirrored side sits behind the object, not in front of it
+    assert np.nanmax(completed[0, 128:256, 2]) > 0.52 and np.nanmin(completed[0, 128:256, 2]) > 0.49
+    # and the camera may be elsewhere: the same scene seen from a moved camera gives the same answer
+    shift = np.array([0.1, -0.05, 0.02])
+    moved = C.complete_back(front + shift, camera=shift)
+    np.testing.assert_allclose(moved - shift, completed, atol=1e-9)
+
+
+def test_back_completion_keeps_nan_and_sparse_frames():
+    pts = np.full((2, 8, 3), np.nan)
+    pts[0, :2] = [[0, 0, 0.5], [0.01, 0, 0.5]]  # too few points to estimate a shape
+    out = C.complete_back(pts)
+    assert out.shape == (2, 24, 3)
+    np.testing.assert_array_equal(out[0, :8][:2], pts[0, :2])
+    assert np.isnan(out[0, 8:]).all() and np.isnan(out[1]).all()

@@ -1,0 +1,290 @@
+"""Contact benchmarks: proposal agreement with ground-truth contacts, and the annotator's load time.
+
+Figures (one JSON line each on stdout):
+- contact_f1, contact_f1_<finger>: frame-level F1 of the automatic proposals (stage defaults) against
+  ground-truth contacts (goal >= 0.9 on synthesized pick-and-place);
+- contact_onset_error_frames (and contact_offset_error_frames): mean |start| (|stop|) difference between
+  each true contact and the proposed one overlapping it most;
+- annotator_load_s: from opening the annotator page on a 10 s 640x360 episode until its first frame,
+  overlay and timeline are drawn, in headless Chromium (goal < 1 s); annotator_all_frames_s: until every
+  frame of it has loaded.
+
+Ground truth: the simulated world's synthesizer (`dppipe.sim.synth.synthesize`) when it is there; until
+then a synthetic pick-and-place trajectory fixture defined below (said on stderr and in `settings`).
+
+    python bench/contacts.py [--quick] [--no-browser]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from dppipe import contacts as C  # noqa: E402
+
+MACHINE = f"{os.cpu_count()} cpu, gpu none"
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = [
+    "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+]
+
+
+def emit(figure: str, value, unit: str, goal: str, settings: dict) -> None:
+    print(json.dumps({"figure": figure, "value": value, "unit": unit, "goal": goal, "machine": MACHINE, "settings": settings}), flush=True)
+
+
+# --- a synthetic pick-and-place fixture ------------------------------------------------------------------
+
+# which fingers close on each object (pre-shapes), and the object's size
+OBJECTS = {
+    "ball": ("sphere", 0.035, (1, 1, 1, 0, 0)),
+    "bottle": ("cylinder", 0.033, (1, 1, 1, 1, 1)),
+    "box": ("box", 0.04, (1, 1, 1, 1, 0)),
+    "towel": ("box", 0.05, (1, 1, 1, 0, 0)),
+    "teddy": ("sphere", 0.05, (1, 1, 1, 1, 1)),
+}
+
+
+def _surface(kind: str, r: float, n: int, rng) -> tuple[np.ndarray, np.ndarray]:
+    """n points and outward normals on an object's surface, centred at the origin."""
+    if kind == "sphere":
+        v = rng.normal(size=(n, 3))
+        v /= np.linalg.norm(v, axis=1, keepdims=True)
+        return r * v, v
+    if kind == "cylinder":  # axis along y (upright in the camera frame), height 4r
+        a = rng.uniform(0, 2 * np.pi, n)
+        nrm = np.stack([np.cos(a), np.zeros(n), np.sin(a)], 1)
+        return r * nrm + np.stack([np.zeros(n), rng.uniform(-2 * r, 2 * r, n), np.zeros(n)], 1), nrm
+    face = rng.integers(0, 6, n)  # a cube of half-size r
+    p = rng.uniform(-r, r, (n, 3))
+    nrm = np.zeros((n, 3))
+    axis, sign = face // 2, np.where(face % 2 == 0, 1.0, -1.0)
+    p[np.arange(n), axis] = sign * r
+    nrm[np.arange(n), axis] = sign
+    return p, nrm
+
+
+def fixture_episode(seed: int, obj: str, fps: float = 30.0):
+    """One pick-and-place as extraction would see it: noisy tracked keypoints and the target's 128
+    depth-lifted points (visible side only, depth noise, a few mask-bleed outliers), with ground truth.
+
+    Returns (keypoints (T, 6, 3), points (T, 128, 3), points_valid (T,), hand_valid (T,), truth (T, 5))."""
+    rng = np.random.default_rng(seed)
+    kind, r, fingers = OBJECTS[obj]
+    # timing (seconds): approach, close, hold+lift+carry, release, retreat; randomised like many people
+    t_app, t_close, t_hold, t_rel, t_ret = rng.uniform([0.8, 0.15, 1.2, 0.15, 0.5], [1.6, 0.4, 2.5, 0.4, 1.0])
+    T = int(round((t_app + t_close + t_hold + t_rel + t_ret) * fps))
+    t = np.arange(T) / fps
+    start = np.array([rng.uniform(-0.1, 0.05), rng.uniform(0.0, 0.05), rng.uniform(0.45, 0.6)])
+    goal = start + np.array([rng.uniform(0.15, 0.25), rng.uniform(-0.08, -0.03), rng.uniform(-0.03, 0.03)])
+    # object path: rests, then lifted and carried during the hold, rests at the goal
+    s_hold = np.clip((t - t_app - t_close) / t_hold, 0, 1)
+    s = 0.5 - 0.5 * np.cos(np.pi * s_hold)
+    lift = 0.06 * np.sin(np.pi * s_hold)
+    centre = start + (goal - start) * s[:, None]
+    centre[:, 1] -= lift
+    # grasp directions per fingertip: around the object, mostly sideways (as seen from the camera)
+    yaw0 = rng.uniform(-0.4, 0.4)
+    spread = np.array([np.pi, 0.0, 0.45, 0.9, 1.35]) * rng.uniform(0.8, 1.1)
+    tilt = rng.uniform(-0.5, 0.5, 5)
+    ang = yaw0 + spread
+    dirs = np.stack([np.cos(ang) * np.cos(tilt), np.sin(tilt), np.sin(ang) * np.cos(tilt)], 1)  # (5, 3)
+    pad = 0.008  # fingertip keypoint to the surface when touching
+    # per-finger contact onsets / offsets (fingers close and open at slightly different times)
+    on = t_app + t_close * rng.uniform(0.6, 1.0, 5)
+    off = t_app + t_close + t_hold + t_rel * rng.uniform(0.0, 0.4, 5)
+    truth = np.zeros((T, 5), np.uint8)
+    kp = np.zeros((T, 6, 3))
+    for f in range(5):
+        if fingers[f]:
+            truth[:, f] = (t >= on[f]) & (t < off[f])
+        # gap to the surface: far on approach, closing to pad at onset, opening after offset
+        far = 0.06 + 0.15 * np.clip((t_app - t) / t_app, 0, 1)
+        closing = np.clip((t - (on[f] - 0.25)) / 0.25, 0, 1)
+        opening = np.clip((t - off[f]) / 0.3, 0, 1)
+        gap = far + (pad - far) * closing
+        gap = gap + (0.07 - gap) * opening
+        if not fingers[f]:
+            gap = np.maximum(gap, 0.03 + 0.02 * rng.uniform())  # curled away, not touching
+        if kind == "sphere":
+            reach = r
+        elif kind == "cylinder":
+            reach = r / max(1e-3, np.hypot(dirs[f, 0], dirs[f, 2])) * 1.0
+            reach = min(reach, 2 * r)
+        else:
+            reach = r / np.abs(dirs[f]).max()
+        kp[:, f + 1] = centre + dirs[f] * (reach + gap)[:, None]
+    kp[:, 0] = centre + np.array([0.0, -0.09, -0.03]) + (kp[:, 1:].mean(1) - centre) * 0.3
+    kp += rng.normal(scale=0.004, size=kp.shape)  # tracker noise
+    hand_valid = np.ones(T, bool)
+    for _ in range(rng.integers(0, 3)):  # short tracking dropouts
+        a = rng.integers(0, T - 4)
+        hand_valid[a : a + rng.integers(1, 4)] = False
+    kp[~hand_valid] = np.nan
+    # object points: the camera-facing side only, depth noise, a few outliers from mask bleeding
+    pts = np.full((T, 128, 3), np.nan)
+    base, nrm = _surface(kind, r, 2048, rng)
+    for i in range(T):
+        world = centre[i] + base
+        visible = (nrm * (-world)).sum(1) > 0  # facing the camera at the origin
+        cand = world[visible]
+        pick = cand[rng.choice(len(cand), 128, replace=len(cand) < 128)]
+        pick = pick + rng.normal(scale=[0.001, 0.001, 0.004], size=pick.shape)
+        bleed = rng.random(128) < 0.02
+        pick[bleed, 2] += rng.uniform(0.03, 0.2, bleed.sum())
+        pts[i] = pick
+    pts_valid = np.ones(T, bool)
+    occluded = (truth.sum(1) > 0) & (rng.random(T) < 0.03)  # the hand hides the object now and then
+    pts_valid[occluded] = False
+    return kp.astype(np.float32), pts.astype(np.float32), pts_valid, hand_valid, truth
+
+
+def ground_truth_episodes(n: int, seed: int):
+    """(source description, list of episodes) from the synthesizer if it is there, else the fixture."""
+    try:
+        from dppipe.sim import synth  # noqa: F401
+
+        have_synth = hasattr(synth, "synthesize")
+    except ImportError:
+        have_synth = False
+    if have_synth:
+        print("bench/contacts: dppipe.sim.synth is present but its ground-truth layout is not wired into this "
+              "bench yet; using the synthetic pick-and-place fixture", file=sys.stderr)
+    else:
+        print("bench/contacts: dppipe.sim.synth.synthesize is not there yet; using the synthetic "
+              "pick-and-place fixture in bench/contacts.py", file=sys.stderr)
+    names = list(OBJECTS)
+    return "fixture", [fixture_episode(seed + i, names[i % len(names)]) for i in range(n)]
+
+
+def bench_f1(n: int, seed: int) -> None:
+    from stages.contact_annotate import Params
+
+    p = Params()
+    origin, eps = ground_truth_episodes(n, seed)
+    preds, truths = [], []
+    t0 = time.perf_counter()
+    for kp, pts, pv, hv, truth in eps:
+        c, _ = C.propose_contacts(kp, pts, pv, hv, on_m=p.on_m, off_m=p.off_m, k=p.k, min_on_frames=p.min_on_frames,
+                                  min_off_frames=p.min_off_frames, max_gap_frames=p.max_gap_frames, back=p.back)
+        preds.append(c)
+        truths.append(truth)
+    secs = time.perf_counter() - t0
+    pred, truth = np.concatenate(preds), np.concatenate(truths)
+    f1 = C.f1_scores(pred, truth)
+    edges = C.edge_errors(pred, truth)  # across episode boundaries runs do not merge: truth is 0 at both ends
+    settings = {"ground_truth": origin, "episodes": n, "frames": int(pred.shape[0]), "seed": seed,
+                "params": {k: getattr(p, k) for k in ("on_m", "off_m", "k", "min_on_frames", "min_off_frames", "max_gap_frames", "back")},
+                "propose_s": round(secs, 3)}
+    emit("contact_f1", round(f1["all"], 4), "fraction", ">= 0.9 on synthesized pick-and-place", settings)
+    for name in C.FINGERS:
+        emit(f"contact_f1_{name}", round(f1[name], 4), "fraction", ">= 0.9", settings)
+    es = {**settings, "matched": edges["matched"], "missed": edges["missed"], "true_contacts": edges["true_contacts"]}
+    emit("contact_onset_error_frames", round(edges["onset_mean"], 3), "frames", "small (a few frames)", es)
+    emit("contact_offset_error_frames", round(edges["offset_mean"], 3), "frames", "small (a few frames)", es)
+
+
+# --- annotator load time -----------------------------------------------------------------------------------
+
+
+def _episode_store(tmp: Path, n_frames: int, size: tuple[int, int]):
+    """A store with one ingested 640x360 episode, hand and object artifacts, and its auto proposal."""
+    from dppipe.manifest import KeySpec
+    from dppipe.run import run_stage
+    from dppipe.store import Store
+    from dppipe.testing import ingest_folder, make_episode
+
+    make_episode(tmp / "videos", name="ep0", n_frames=n_frames, size=size)
+    store = Store(tmp / "store")
+    src = ingest_folder(store, tmp / "videos")["ep0"]
+    kp, pts, pv, hv, _ = fixture_episode(0, "bottle")
+    T = n_frames
+    idx = np.arange(T) % kp.shape[0]
+    kp, pts, pv, hv = kp[idx], pts[idx], pv[idx], hv[idx]
+    joints = np.repeat(kp[:, :1], 21, axis=1)  # a 21-joint skeleton: joints along wrist -> tip lines
+    for f in range(5):
+        for j in range(4):
+            joints[:, 1 + 4 * f + j] = kp[:, 0] + (kp[:, f + 1] - kp[:, 0]) * (j + 1) / 4
+    with store.writer(KeySpec(stage="hand_track", version="bench", inputs={"source": src}), "ep0") as w:
+        w.write_array("keypoints", kp)
+        w.write_array("joints", joints)
+        w.write_array("joints_cam", joints)
+        w.write_array("valid", hv)
+        hand = w.key
+    points = np.stack([pts, pts + np.float32(0.2)], axis=1)  # (T, 2, 128, 3)
+    with store.writer(KeySpec(stage="depth_lift", version="bench", inputs={"source": src}), "ep0") as w:
+        w.write_array("points", points)
+        w.write_array("valid", np.stack([pv, pv], 1))
+        w.attrs["names"] = ["bottle", "bowl"]
+        obj = w.key
+    run_stage(store, "contact_annotate", {}, inputs={"objects": obj, "hand": hand, "source": src}, episode="ep0")
+    return store
+
+
+def bench_load(quick: bool) -> None:
+    if not os.path.exists(CHROMIUM):
+        print(f"bench/contacts: no Chromium at {CHROMIUM}; annotator_load_s not measured", file=sys.stderr)
+        return
+    from playwright.sync_api import sync_playwright
+
+    from dppipe.annotate.server import make_server
+
+    fps, seconds, size = 30.0, 10.0, (640, 360)
+    n = int(fps * seconds)
+    with tempfile.TemporaryDirectory() as d:
+        store = _episode_store(Path(d), n, size)
+        runs = 1 if quick else 3
+        cold, warm, full = [], [], []
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+            for _ in range(runs):
+                srv = make_server(store)  # a fresh server: nothing decoded or projected yet
+                threading.Thread(target=srv.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True).start()
+                for label in ("cold", "warm"):
+                    ctx = browser.new_context(viewport={"width": 1280, "height": 900})
+                    page = ctx.new_page()
+                    t0 = time.perf_counter()
+                    page.goto(srv.url + "#ep0")
+                    page.wait_for_function("document.body.dataset.ready === 'ep0'", timeout=60000, polling=5)
+                    t_ready = time.perf_counter() - t0
+                    page.wait_for_function(f"Number(document.body.dataset.framesLoaded || 0) >= {n}", timeout=120000, polling=20)
+                    t_all = time.perf_counter() - t0
+                    ctx.close()
+                    (cold if label == "cold" else warm).append(t_ready)
+                    if label == "cold":
+                        full.append(t_all)
+                srv.shutdown()
+                srv.server_close()
+            browser.close()
+    settings = {"frames": n, "fps": fps, "size": list(size), "runs": runs, "browser": "chromium headless (Debian)",
+                "warm_s": round(float(np.median(warm)), 3), "measured": "page open -> first frame, overlay and timeline drawn"}
+    emit("annotator_load_s", round(float(np.median(cold)), 3), "s", "< 1 s for a 10 s 640x360 episode", settings)
+    emit("annotator_all_frames_s", round(float(np.median(full)), 3), "s", "(all 300 frames loaded; no goal)", settings)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer episodes and one browser run")
+    ap.add_argument("--no-browser", action="store_true", help="skip annotator_load_s")
+    ap.add_argument("--episodes", type=int, default=None)
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args()
+    bench_f1(a.episodes or (10 if a.quick else 50), a.seed)
+    if not a.no_browser:
+        bench_load(a.quick)
+
+
+if __name__ == "__main__":
+    main()
