@@ -31,6 +31,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -403,8 +404,8 @@ class PointPolicy(nn.Module):
 
     # --- normalisation --------------------------------------------------------------------------------
     def set_normalisation(self, mean, scale):
-        self.norm_mean.copy_(torch.as_tensor(mean, dtype=torch.float32).reshape(3))
-        self.norm_scale.copy_(torch.as_tensor(scale, dtype=torch.float32).reshape(1))
+        self.norm_mean.copy_(torch.tensor(np.asarray(mean, np.float32).reshape(3)))
+        self.norm_scale.copy_(torch.tensor(np.asarray(scale, np.float32).reshape(1)))
 
     def denormalise_hand(self, hand):
         """(..., 18) normalised -> (..., 6, 3) metres."""

@@ -82,6 +82,7 @@ class TrainResult:
     weights: Path
     config: dict  # the contents of policy.json
     metrics: dict
+    history: dict = dataclasses.field(default_factory=dict)  # step, loss, l1, bce per log
 
 
 # --- checkpoints -------------------------------------------------------------------------------------
@@ -400,7 +401,7 @@ def train(
         (out / CONFIG).write_text(json.dumps(doc, indent=2, sort_keys=True, default=str))
     if world > 1:
         dist.barrier()
-    return TrainResult(out, out / WEIGHTS, doc, metrics)
+    return TrainResult(out, out / WEIGHTS, doc, metrics, history)
 
 
 def _jsonable(d: dict) -> dict:

@@ -1,0 +1,117 @@
+"""The tokenize and train stages in a store: extraction artifacts -> dataset -> pretrain -> finetune."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from dppipe.manifest import Frozen
+from dppipe.policy.synthetic import make_episodes
+from dppipe.policy.train import load_policy
+from dppipe.run import run_stage
+from dppipe.stage import ArraySpec, Outputs, Slot, Stage, register, unregister
+from dppipe.store import Store
+from dppipe.testing import ingest_folder, make_episode
+
+N_FRAMES = 12
+TINY = dict(n_layer=1, n_head=2, n_embd=16, pointnet_width=16, horizon=4)
+
+
+class _P(Frozen):
+    pass
+
+
+def _synthetic(ep_name):
+    return make_episodes(3, seed=7, T=N_FRAMES)[int(ep_name[-1])]
+
+
+class FakeHand(Stage):  # shaped like hand_track's outputs
+    name, version, Params, mode = "t_hand", "1", _P, "episode"
+    slots = {"source": Slot(default="ingest")}
+
+    def outputs(self, p):
+        return {"keypoints": ArraySpec("float32", ("T", 6, 3), doc="NaN where invalid"), "valid": ArraySpec("bool", ("T",))}
+
+    def run(self, ctx):
+        ep = _synthetic(ctx.episode)
+        kp = ep.keypoints.copy()
+        kp[2] = np.nan
+        return Outputs(arrays={"keypoints": kp, "valid": np.isfinite(kp).all(axis=(1, 2))})
+
+
+class FakeObjects(Stage):  # shaped like depth_lift's outputs
+    name, version, Params, mode = "t_objects", "1", _P, "episode"
+    slots = {"source": Slot(default="ingest")}
+
+    def outputs(self, p):
+        return {"points": ArraySpec("float32", ("T", "K", 128, 3), doc="NaN where invalid"), "valid": ArraySpec("bool", ("T", "K"))}
+
+    def run(self, ctx):
+        ep = _synthetic(ctx.episode)
+        return Outputs(arrays={"points": ep.points, "valid": ep.obj_valid}, attrs={"names": list(ep.obj_names)})
+
+
+class FakeContacts(Stage):  # shaped like contact_annotate's outputs
+    name, version, Params, mode = "t_contacts", "1", _P, "episode"
+    slots = {"source": Slot(default="ingest")}
+
+    def outputs(self, p):
+        return {"contacts": ArraySpec("uint8", ("T", 5))}
+
+    def run(self, ctx):
+        return Outputs(arrays={"contacts": _synthetic(ctx.episode).contacts}, attrs={"origin": "auto"})
+
+
+@pytest.fixture(scope="module")
+def store_and_dataset(tmp_path_factory):
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    for cls in (FakeHand, FakeObjects, FakeContacts):
+        register(cls)
+    root = tmp_path_factory.mktemp("store")
+    vids = root / "videos"
+    for i in range(3):
+        make_episode(vids, name=f"ep{i}", n_frames=N_FRAMES, size=(32, 24), seed=i, instruction=f"pick the thing {i % 2}")
+    store = Store(root / "cache")
+    src = ingest_folder(store, vids)
+    eps = sorted(src)
+    keys = {s: [run_stage(store, s, {}, {"source": src[e]}, episode=e) for e in eps]
+            for s in ("t_hand", "t_objects", "t_contacts")}
+    ds = run_stage(store, "tokenize", {"language": "hashed", "val_fraction": 0.34},
+                   {"hand": keys["t_hand"], "objects": keys["t_objects"], "contacts": keys["t_contacts"],
+                    "source": [src[e] for e in eps]})
+    yield store, ds
+    for cls in (FakeHand, FakeObjects, FakeContacts):
+        unregister(cls.name)
+    torch.set_num_threads(n)
+
+
+def test_tokenize_stage_writes_the_dataset(store_and_dataset):
+    store, ds = store_and_dataset
+    art = store.open("tokenize", ds)
+    assert art.array("episode_ends").tolist() == [12, 24, 36]
+    assert art.attrs["episodes"] == ["ep0", "ep1", "ep2"]
+    assert set(art.attrs["texts"]) >= {"pick the thing 0", "pick the thing 1"}
+    assert not art.array("hand_valid")[2] and art.array("contact_valid").all()
+    assert art.manifest.metrics["n_val_episodes"] == 1
+    assert art.spec.backend.name == "hashed"
+
+
+def test_pretrain_then_finetune_stages_rebuild_from_their_artifacts(store_and_dataset):
+    store, ds = store_and_dataset
+    common = dict(steps=3, batch_size=8, checkpoint_every=2, val_samples=8, **TINY)
+    pre = run_stage(store, "train", {"stage": "pretrain", **common}, {"dataset": ds})
+    assert run_stage(store, "train", {"stage": "pretrain", **common}, {"dataset": ds}) == pre  # cached
+    art = store.open("train", pre)
+    assert {"policy.safetensors", "policy.json", "loss.png"} <= set(art.manifest.files)
+    assert art.attrs["model"]["n_embd"] == 16 and art.manifest.metrics["precision"] == "fp32"
+    assert art.array("history").shape[1] == 3
+    assert not (Path(store.root) / ".resume" / "train" / pre).exists()  # the resume folder is cleaned up
+    ft = run_stage(store, "train", {"stage": "finetune", "steps": 2, "batch_size": 8, "val_samples": 8},
+                   {"dataset": ds, "init": pre})
+    fa = store.open("train", ft)
+    assert fa.attrs["init"] == pre and fa.attrs["model"]["use_contact"] and fa.attrs["model"]["n_embd"] == 16
+    m = load_policy(fa.file_path("policy.safetensors"))
+    assert m.cfg.use_contact and json.loads(fa.read_file("policy.json"))["train"]["stage"] == "finetune"
