@@ -55,10 +55,10 @@ class PlanItem:
     source: Any = None
     cached: bool = False
     reason: str = ""
+    key: str = ""  # computed once from `spec`
 
-    @property
-    def key(self) -> str:
-        return self.spec.key
+    def __post_init__(self):
+        self.key = self.spec.key
 
 
 @dataclasses.dataclass
@@ -425,7 +425,7 @@ class Runner:
                     if store.exists(it.stage.name, it.key):
                         self._emit(Event("HIT", step_id, it.stage.name, it.episode, it.key))
                         done[node] = it.key
-                        self._after_success(it)
+                        self._after_success(it, hit=True)
                         continue
                     self._emit(Event("MISS", step_id, it.stage.name, it.episode, it.key, it.reason or _why(store, it)))
                     t = Task(store.url, it.stage.name, step_id, it.episode, it.spec.model_dump_json(),
@@ -451,9 +451,11 @@ class Runner:
                     bar.advance(job)
         return RunSummary(list(self.events), pl, done)
 
-    def _after_success(self, it: PlanItem) -> None:
-        self.store.index_episode(it.step.step_id, it.episode or "_set", it.spec)
-        if it.step.ref:
+    def _after_success(self, it: PlanItem, hit: bool = False) -> None:
+        # the episode index only feeds `plan`'s reasons; a hit leaves it as it is (no write per item)
+        if not hit:
+            self.store.index_episode(it.step.step_id, it.episode or "_set", it.spec)
+        if it.step.ref and self.store.get_ref(it.step.ref) != (it.stage.name, it.key):
             self.store.set_ref(it.step.ref, it.stage.name, it.key)
 
     def _rekey_without(self, it: PlanItem, failed, done) -> PlanItem | None:

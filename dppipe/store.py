@@ -303,7 +303,7 @@ class Writer:
     """Collects one artifact in a staging folder; `commit` puts it in place atomically."""
 
     def __init__(self, store: Store, spec: KeySpec, episode: str | None):
-        import zarr
+        from dppipe import zarrio
 
         self.store = store
         self.spec = spec
@@ -315,7 +315,7 @@ class Writer:
         else:
             self.staging = Path(tempfile.mkdtemp(prefix="dppipe-staging-"))
         self.staging.mkdir(parents=True, exist_ok=True)
-        self.group = zarr.open_group(str(self.staging), mode="w", zarr_format=3)
+        zarrio.write_group(self.staging)
         self.arrays: dict[str, ArrayInfo] = {}
         self.files: dict[str, str] = {}
         self.attrs: dict[str, Any] = {}
@@ -325,26 +325,17 @@ class Writer:
         self.committed = False
 
     def write_array(self, name: str, arr: np.ndarray, compress: bool = True) -> None:
-        import zarr
-        from zarr.codecs import BloscCodec, BloscShuffle
+        from dppipe import zarrio
 
         arr = np.ascontiguousarray(arr)
         if arr.dtype == object:
             raise StoreError(f"array '{name}' has dtype object; store JSON in attrs instead")
-        row = max(1, int(np.prod(arr.shape[1:], dtype=np.int64)) * arr.dtype.itemsize)
-        rows = max(1, min(arr.shape[0] if arr.ndim else 1, CHUNK_BYTES // row))
-        chunks = (rows, *arr.shape[1:]) if arr.ndim else ()
-        compressors = (
-            [BloscCodec(cname="lz4", clevel=1, shuffle=BloscShuffle.shuffle if arr.dtype.itemsize > 1 else BloscShuffle.bitshuffle)]
-            if compress
-            else None
-        )
-        a = self.group.create_array(
-            name, shape=arr.shape, dtype=arr.dtype, chunks=chunks or None, compressors=compressors, fill_value=0
-        )
-        if arr.size:
-            a[...] = arr
-        del zarr
+        if name in self.arrays or "/" in name or name.startswith(".") or name in ("files", MANIFEST, "zarr.json"):
+            raise StoreError(f"bad or duplicate array name '{name}'")
+        try:
+            zarrio.write_array(self.staging, name, arr, CHUNK_BYTES, compress)
+        except TypeError as exc:
+            raise StoreError(str(exc)) from None
         self.arrays[name] = ArrayInfo(shape=tuple(int(s) for s in arr.shape), dtype=str(arr.dtype), checksum=checksum(arr))
 
     def write_file(self, name: str, data: bytes | str | os.PathLike) -> None:
@@ -435,7 +426,6 @@ class Artifact:
         self.key = key
         self.manifest = manifest
         self.path = store.artifact_path(stage, key)
-        self._group = None
         self._local_files: Path | None = None
 
     def __repr__(self) -> str:
@@ -456,30 +446,49 @@ class Artifact:
     def has(self, name: str) -> bool:
         return name in self.manifest.arrays
 
-    def _zgroup(self):
-        if self._group is None:
-            import zarr
-
+    def _get(self, rel: str) -> bytes | None:
+        path = f"{self.path}/{rel}"
+        try:
             if self.store.local:
-                self._group = zarr.open_group(self.path, mode="r", zarr_format=3)
-            else:
-                from zarr.storage import FsspecStore
+                with open(path, "rb") as f:
+                    return f.read()
+            return self.store.fs.cat_file(path)
+        except FileNotFoundError:
+            return None
 
-                zs = FsspecStore.from_url(f"{self.store.url.split('://', 1)[0]}://{self.path}", read_only=True)
-                self._group = zarr.open_group(zs, mode="r", zarr_format=3)
-        return self._group
+    def _zarr_read(self, name: str) -> np.ndarray:
+        """Fallback for arrays written by another zarr writer (other codecs)."""
+        import zarr
+
+        if self.store.local:
+            group = zarr.open_group(self.path, mode="r", zarr_format=3)
+        else:
+            from zarr.storage import FsspecStore
+
+            zs = FsspecStore.from_url(f"{self.store.url.split('://', 1)[0]}://{self.path}", read_only=True)
+            group = zarr.open_group(zs, mode="r", zarr_format=3)
+        return np.asarray(group[name][...])
 
     def array(self, name: str, verify: bool = True) -> np.ndarray:
+        """The array, read-only; its checksum is checked unless `verify=False`."""
+        from dppipe import zarrio
+
         info = self.manifest.arrays.get(name)
         if info is None:
             raise StoreError(
                 f"artifact {self.stage}/{self.key[:12]} has no array '{name}'; arrays: {', '.join(self.manifest.arrays)}"
             )
         try:
-            data = self._zgroup()[name][...] if int(np.prod(info.shape)) else np.zeros(info.shape, info.dtype)
+            raw_meta = self._get(f"{name}/zarr.json")
+            if raw_meta is None:
+                raise StoreError(f"{self.path}/{name}: missing zarr.json")
+            data = zarrio.read_array(lambda rel: self._get(f"{name}/{rel}"), json.loads(raw_meta))
+            if data is None:
+                data = self._zarr_read(name)
+        except StoreError:
+            raise
         except Exception as exc:
             raise StoreError(f"{self.path}/{name}: unreadable array: {exc}") from exc
-        data = np.asarray(data)
         if data.shape != tuple(info.shape) or str(data.dtype) != info.dtype:
             raise StoreError(f"{self.path}/{name}: stored {data.shape} {data.dtype}, manifest says {info.shape} {info.dtype}")
         if verify and checksum(data) != info.checksum:

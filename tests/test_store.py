@@ -197,3 +197,39 @@ def test_cli_show_lineage_status(tmp_path):
     assert r.exit_code == 0 and "total: (1,) float64" in r.output and "parts: t_double/" in r.output
     r = CliRunner().invoke(app, ["status", "--store", store])
     assert r.exit_code == 0 and "t_double" in r.output and "refs: t/sum" in r.output
+
+
+@pytest.mark.parametrize("compress", [False, True])
+def test_artifacts_are_plain_zarr_v3(tmp_path, compress):
+    """What the fast writer writes, zarr-python reads; and the reader accepts zarr-python's own chunks."""
+    import zarr
+
+    store = Store(tmp_path / "s")
+    spec = _spec(factor=float(compress))
+    rng = np.random.default_rng(1)
+    arrays = {
+        "f": rng.normal(size=(7, 5, 3)).astype(np.float32),
+        "m": rng.integers(0, 2, size=(9, 2, 6, 4)).astype(np.uint8),
+        "b": rng.integers(0, 2, size=(5, 3)).astype(bool),
+        "i": np.arange(4, dtype=np.int64),
+    }
+    with store.writer(spec) as w:
+        for k, v in arrays.items():
+            w.write_array(k, v, compress=compress)
+    g = zarr.open_group(store.artifact_path("t_double", spec.key), mode="r", zarr_format=3)
+    art = store.open("t_double", spec.key)
+    for k, v in arrays.items():
+        assert np.array_equal(np.asarray(g[k][...]), v), k
+        assert np.array_equal(art.array(k), v), k
+
+
+def test_multi_chunk_arrays_roundtrip(tmp_path, monkeypatch):
+    import dppipe.store as S
+
+    monkeypatch.setattr(S, "CHUNK_BYTES", 100)
+    store = Store(tmp_path / "s")
+    spec = _spec(factor=42.0)
+    x = np.arange(7 * 9, dtype=np.float64).reshape(7, 9)  # 72 bytes a row: one row per chunk
+    with store.writer(spec) as w:
+        w.write_array("x", x)
+    assert np.array_equal(store.open("t_double", spec.key).array("x"), x)

@@ -25,14 +25,14 @@ class HashCache:
                 self._data = {}
 
     def digest(self, path: str | Path) -> str:
-        p = Path(path).resolve()
-        st = p.stat()
+        p = os.path.abspath(path)
+        st = os.stat(p)
         stamp = [st.st_size, st.st_mtime_ns, st.st_ino]
-        hit = self._data.get(str(p))
+        hit = self._data.get(p)
         if hit and hit[:3] == stamp:
             return hit[3]
         h = sha256_file(p)
-        self._data[str(p)] = [*stamp, h]
+        self._data[p] = [*stamp, h]
         self._dirty = True
         return h
 
