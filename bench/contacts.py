@@ -245,12 +245,12 @@ def bench_load(quick: bool) -> None:
     n = int(fps * seconds)
     with tempfile.TemporaryDirectory() as d:
         store = _episode_store(Path(d), n, size)
-        runs = 1 if quick else 3
-        cold, warm, full = [], [], []
+        runs = 1 if quick else 5
+        cold, warm, full, wall = [], [], [], []
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
             for _ in range(runs):
-                srv = make_server(store)  # a fresh server: nothing decoded or projected yet
+                srv = make_server(store)  # a fresh server: nothing read, projected or decoded yet
                 threading.Thread(target=srv.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True).start()
                 for label in ("cold", "warm"):
                     ctx = browser.new_context(viewport={"width": 1280, "height": 900})
@@ -258,20 +258,26 @@ def bench_load(quick: bool) -> None:
                     t0 = time.perf_counter()
                     page.goto(srv.url + "#ep0")
                     page.wait_for_function("document.body.dataset.ready === 'ep0'", timeout=60000, polling=5)
-                    t_ready = time.perf_counter() - t0
+                    t_wall = time.perf_counter() - t0
                     page.wait_for_function(f"Number(document.body.dataset.framesLoaded || 0) >= {n}", timeout=120000, polling=20)
-                    t_all = time.perf_counter() - t0
+                    timing = page.evaluate("window.dppAnnot.S.timing")  # ms since the navigation started
                     ctx.close()
-                    (cold if label == "cold" else warm).append(t_ready)
                     if label == "cold":
-                        full.append(t_all)
+                        cold.append(timing["ready"] / 1000)
+                        full.append(timing["allFrames"] / 1000)
+                        wall.append(t_wall)
+                    else:
+                        warm.append(timing["ready"] / 1000)
                 srv.shutdown()
                 srv.server_close()
             browser.close()
+    med = lambda xs: round(float(np.median(xs)), 3)  # noqa: E731
     settings = {"frames": n, "fps": fps, "size": list(size), "runs": runs, "browser": "chromium headless (Debian)",
-                "warm_s": round(float(np.median(warm)), 3), "measured": "page open -> first frame, overlay and timeline drawn"}
-    emit("annotator_load_s", round(float(np.median(cold)), 3), "s", "< 1 s for a 10 s 640x360 episode", settings)
-    emit("annotator_all_frames_s", round(float(np.median(full)), 3), "s", "(all 300 frames loaded; no goal)", settings)
+                "measured": "navigation start -> first frame, overlay and timeline drawn (browser clock), fresh server",
+                "cold_runs_s": [round(x, 3) for x in cold], "warm_s": med(warm),
+                "with_playwright_roundtrip_s": med(wall), "load_average": round(os.getloadavg()[0], 2)}
+    emit("annotator_load_s", med(cold), "s", "< 1 s for a 10 s 640x360 episode", settings)
+    emit("annotator_all_frames_s", med(full), "s", "(all 300 frames decoded and loaded; no goal)", settings)
 
 
 def main() -> None:

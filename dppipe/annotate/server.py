@@ -54,6 +54,9 @@ class AnnotatorServer(ThreadingHTTPServer):
     allow_reuse_address = True
 
     def __init__(self, annotator: Annotator, host: str = "127.0.0.1", port: int = 0, log: Callable[[str], None] | None = None):
+        import av  # noqa: F401  (imported now, not on the first episode's clock)
+        import cv2  # noqa: F401
+
         self.annotator = annotator
         self.assets = _load_assets()
         self.log = log
@@ -68,26 +71,56 @@ class AnnotatorServer(ThreadingHTTPServer):
         )
         self._episode_cache: dict[str, tuple[dict, bytes]] = {}
         self._cache_lock = threading.Lock()
+        self._prefetching: set[str] = set()
+        self._episode_locks: dict[str, threading.Lock] = {}
 
-    def episode(self, ep: str) -> tuple[dict, bytes]:
+    def episode(self, ep: str, prefetch_next: bool = True) -> tuple[dict, bytes]:
         """The episode's description and overlay, computed once per shown label set."""
         entry = self.annotator.entry(ep)
         token = f"{ep}\0{entry.labels_key}"
         with self._cache_lock:
-            hit = self._episode_cache.get(token)
-        if hit is None:
-            hit = self.annotator.load(ep)
+            ep_lock = self._episode_locks.setdefault(ep, threading.Lock())
+        with ep_lock:  # the description and the overlay are asked for at once: compute them once
             with self._cache_lock:
-                self._episode_cache = {k: v for k, v in self._episode_cache.items() if not k.startswith(ep + "\0")}
-                self._episode_cache[token] = hit
+                hit = self._episode_cache.get(token)
+            if hit is None:
+                hit = self.annotator.load(ep)
+                with self._cache_lock:
+                    self._episode_cache = {k: v for k, v in self._episode_cache.items() if not k.startswith(ep + "\0")}
+                    self._episode_cache[token] = hit
         desc = dict(hit[0])
         desc["next"] = self.annotator._next_episode(ep)
+        if prefetch_next and desc["next"] and desc["next"] != ep:
+            self._prefetch(desc["next"])
         return desc, hit[1]
+
+    def _prefetch(self, ep: str) -> None:
+        """Load the next episode in the background, so 'accept and next' shows it at once."""
+        with self._cache_lock:
+            if ep in self._prefetching or any(k.startswith(ep + "\0") for k in self._episode_cache):
+                return
+            self._prefetching.add(ep)
+
+        def work():
+            try:
+                self.episode_quiet(ep)
+            finally:
+                with self._cache_lock:
+                    self._prefetching.discard(ep)
+
+        threading.Thread(target=work, daemon=True).start()
+
+    def episode_quiet(self, ep: str) -> None:
+        try:
+            self.episode(ep, prefetch_next=False)
+        except DppipeError:
+            pass
 
 
 class Handler(BaseHTTPRequestHandler):
     server: AnnotatorServer
     protocol_version = "HTTP/1.1"
+    disable_nagle_algorithm = True  # headers and body go out at once, no 40 ms delayed-ACK stalls
     server_version = "dppipe-annotate"
     sys_version = ""
 

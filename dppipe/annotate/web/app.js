@@ -22,6 +22,7 @@ const S = {
   frame: 0, finger: 1, playing: false, lastTick: 0,
   images: [], loaded: 0, overlay: null, ov: null,
   undo: [], mark: null, drag: null, pendingSwitch: null,
+  timing: {},  // ms since navigation: list fetched, episode described, first frame drawn
 };
 
 const $ = (id) => document.getElementById(id);
@@ -70,6 +71,7 @@ function toIntervals(lab, T) {
 async function loadEpisodes() {
   const r = await fetch("/api/episodes");
   S.episodes = (await r.json()).episodes;
+  S.timing.list = performance.now();
   renderList();
 }
 
@@ -115,6 +117,7 @@ async function openEpisode(ep) {
   if (!descR.ok) { status("cannot open " + ep + ": " + (await descR.json()).error, true); return; }
   const desc = await descR.json();
   if (S.ep !== ep) return;  // another episode was opened meanwhile
+  S.timing.desc = performance.now();
   S.desc = desc; S.T = desc.n_frames; S.fingers = desc.fingers;
   S.labels = fromIntervals(desc.labels, S.T);
   S.saved = S.labels.slice();
@@ -133,6 +136,7 @@ async function openEpisode(ep) {
   const ready = () => {
     if (S.ep !== ep) return;
     draw();
+    S.timing.ready = performance.now();
     document.body.dataset.ready = ep;
     document.body.dataset.loadMs = String(Math.round(performance.now() - t0));
   };
@@ -149,6 +153,7 @@ function loadFrame(ep, base, i) {
   img.onload = () => {
     if (S.ep !== ep) return;
     S.loaded++;
+    if (S.loaded === S.T) S.timing.allFrames = performance.now();
     document.body.dataset.framesLoaded = String(S.loaded);
     if (i === S.frame) drawView();
   };
