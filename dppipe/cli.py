@@ -119,6 +119,10 @@ def _run_pipeline(pipe, base: Path, store_url: str | None, sources, workers: int
     from dppipe.run import Runner, make_executor, plan
 
     store = _store(store_url or pipe.store or str(Path.cwd() / "cache"))
+    if sources is None and pipe.synth:
+        from dppipe.demo import ensure_synth
+
+        ensure_synth(pipe, base)
     srcs = resolve_sources(pipe, base, sources)
     pl = plan(pipe, store, srcs)
     err = _stderr_console()

@@ -203,6 +203,17 @@ class Step(Frozen):
         return self.id or self.stage
 
 
+class SynthSpec(Frozen):
+    """Episodes the simulated world films when a source folder does not exist yet (`dppipe synth`)."""
+
+    task: str = Field("pick-place", description="Task name in the sim registry.")
+    objects: list[str] = Field(default_factory=lambda: ["bottle", "box", "ball", "towel", "teddy"])
+    episodes: int = Field(4, ge=1, description="Episodes (per object for pick-place).")
+    seed: int = 0
+    diverse: bool = Field(False, description="A pretraining corpus of many shapes and tasks.")
+    resolution: tuple[int, int] = (640, 360)
+
+
 class Pipeline(Frozen):
     """A pipeline manifest (YAML under manifests/)."""
 
@@ -211,6 +222,9 @@ class Pipeline(Frozen):
         default=None, description="Folder of episodes (or name -> folder), relative to the manifest."
     )
     store: str | None = Field(default=None, description="Store root or fsspec URL; default ./cache.")
+    synth: dict[str, SynthSpec] = Field(
+        default_factory=dict, description="source name -> episodes to synthesize into it if it is missing."
+    )
     steps: list[Step]
     kind: Literal["pipeline"] = "pipeline"
 

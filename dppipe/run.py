@@ -53,6 +53,8 @@ class PlanItem:
     deps: list[tuple[str, str | None]]  # (step id, episode) this item reads
     input_stages: dict[str, str]  # slot -> stage name of the upstream artifact(s)
     source: Any = None
+    set_episodes: list[str] = dataclasses.field(default_factory=list)
+    many_slots: dict[str, str] = dataclasses.field(default_factory=dict)  # slot -> upstream step id
     cached: bool = False
     reason: str = ""
     key: str = ""  # computed once from `spec`
@@ -172,24 +174,27 @@ def plan(
                 if ok:
                     spec = KeySpec(stage=stage.name, version=stage.version, params=pdict, inputs=inputs, backend=backend)
                     made[ep] = PlanItem(step, stage, ep, spec, params, deps, in_stages)
-        else:  # set
+        else:  # set: `many` slots list the same episodes, in the same order (those every such slot has)
             inputs, deps, in_stages = {}, [], {}
+            many = {slot: up for slot, up in slot_steps.items() if up is not None and stage.slots[slot].many}
+            per_ep = [set(keys[up]) - {None} for up in many.values()]
+            set_eps = sorted(set.intersection(*per_ep)) if per_ep else []
             for slot, up in slot_steps.items():
                 if up is None:
                     continue
                 upstream = keys[up]
                 in_stages[slot] = stage_of[up]
-                if stage.slots[slot].many:
-                    eps = sorted(e for e in upstream if e is not None)
-                    inputs[slot] = [upstream[e].key for e in eps]
-                    deps.extend((up, e) for e in eps)
+                if slot in many:
+                    inputs[slot] = [upstream[e].key for e in set_eps]
+                    deps.extend((up, e) for e in set_eps)
                 else:
                     if None not in upstream:
                         raise ConfigError(f"step '{step.step_id}' slot '{slot}' needs a set step, '{up}' maps over episodes")
                     inputs[slot] = upstream[None].key
                     deps.append((up, None))
             spec = KeySpec(stage=stage.name, version=stage.version, params=pdict, inputs=inputs, backend=backend)
-            made[None] = PlanItem(step, stage, None, spec, params, deps, in_stages)
+            made[None] = PlanItem(step, stage, None, spec, params, deps, in_stages, set_episodes=set_eps,
+                                  many_slots=many)
         keys[step.step_id] = made
         items.extend(made.values())
     hash_cache.save()
@@ -459,20 +464,22 @@ class Runner:
             self.store.set_ref(it.step.ref, it.stage.name, it.key)
 
     def _rekey_without(self, it: PlanItem, failed, done) -> PlanItem | None:
-        """A set stage runs over the episodes that made it; its key then names only those."""
-        inputs = {}
-        for slot, ref in it.spec.inputs.items():
-            if isinstance(ref, list):
-                up = it.step.inputs.get(slot, it.stage.slots[slot].default)
-                inputs[slot] = [done[(up, e)] for (s, e) in it.deps if s == up and (s, e) in done]
-                if not inputs[slot] and not it.stage.slots[slot].optional:
-                    self._emit(Event("SKIP", it.step.step_id, it.stage.name, None, it.key, f"no episode made it through '{up}'"))
-                    return None
-            else:
-                inputs[slot] = ref
+        """A set stage runs over the episodes that made it through every `many` slot; its key then
+        names only those."""
+        good = [e for e in it.set_episodes if all((up, e) in done for up in it.many_slots.values())]
+        if not good:
+            self._emit(Event("SKIP", it.step.step_id, it.stage.name, None, it.key, "no episode made it through upstream"))
+            return None
+        inputs = dict(it.spec.inputs)
+        for slot, up in it.many_slots.items():
+            inputs[slot] = [done[(up, e)] for e in good]
+        for (up, e) in it.deps:
+            if e is None and (up, None) in failed:
+                self._emit(Event("SKIP", it.step.step_id, it.stage.name, None, it.key, f"upstream failed: {up}"))
+                return None
         spec = it.spec.model_copy(update={"inputs": inputs})
-        n_bad = sum(1 for d in it.deps if d in failed)
-        return dataclasses.replace(it, spec=spec, reason=f"{n_bad} upstream item(s) failed; running over the rest")
+        n_bad = len(it.set_episodes) - len(good)
+        return dataclasses.replace(it, spec=spec, reason=f"{n_bad} episode(s) failed upstream; running over {len(good)}")
 
 
 # --- one stage, outside a pipeline -------------------------------------------------------------------

@@ -1,0 +1,42 @@
+# The paper's pick-and-place at full settings: 100 demonstrations per object (500), 640x360 stereo,
+# the 24-trial protocol per object. `dppipe run manifests/pick_place.yaml` (see the README for the time).
+name: pick_place
+sources:
+  pretrain: ../cache/pick_place/videos_pretrain   # the diverse synthetic corpus (no contacts)
+  task: ../cache/pick_place/videos_task           # pick-and-place demonstrations of the five objects
+synth:
+  pretrain: {task: pick-place, diverse: true, episodes: 200, seed: 100, resolution: [640, 360],
+             objects: [bottle, box, ball, towel, teddy]}
+  task: {task: pick-place, episodes: 100, seed: 0, resolution: [640, 360],
+         objects: [bottle, box, ball, towel, teddy]}
+steps:
+  # --- pretraining corpus: extraction without contacts, then pretrain
+  - {id: ingest_pre, stage: ingest, sources: pretrain}
+  - {id: segment_pre, stage: segment, inputs: {source: ingest_pre}}
+  - {id: depth_lift_pre, stage: depth_lift, inputs: {source: ingest_pre, masks: segment_pre}}
+  - {id: hand_track_pre, stage: hand_track, inputs: {source: ingest_pre}}
+  - id: tokenize_pre
+    stage: tokenize
+    inputs: {objects: depth_lift_pre, hand: hand_track_pre, source: ingest_pre}
+  - id: pretrain
+    stage: train
+    params: {stage: pretrain, steps: 20000, batch_size: 64}
+    inputs: {dataset: tokenize_pre}
+    ref: pick_place/pretrain
+  # --- task demonstrations: extraction, automatic contacts, fine-tuning with the contact channel
+  - {id: ingest, stage: ingest, sources: task}
+  - {id: segment, stage: segment}
+  - {id: depth_lift, stage: depth_lift}
+  - {id: hand_track, stage: hand_track}
+  - {id: contact_annotate, stage: contact_annotate, params: {mode: auto}}
+  - {id: tokenize, stage: tokenize}
+  - id: finetune
+    stage: train
+    params: {stage: finetune, steps: 40000, batch_size: 64}
+    inputs: {dataset: tokenize, init: pretrain}
+    ref: pick_place/finetune
+  # --- the robot in simulation, the paper's protocol (4 cells x 6 trials per object)
+  - id: deploy
+    stage: deploy
+    inputs: {policy: finetune}
+    ref: pick_place/deploy

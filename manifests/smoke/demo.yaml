@@ -1,0 +1,42 @@
+# `make demo` / `dppipe demo`: the whole path on the embedded default, small enough for a 2-core CPU.
+# Human demonstrations are filmed in the simulated world (synth), then every stage runs on them.
+name: demo
+sources:
+  pretrain: ../../cache/demo/videos_pretrain   # the diverse synthetic corpus (no contacts)
+  task: ../../cache/demo/videos_task           # pick-and-place demonstrations of the five objects
+synth:
+  pretrain: {task: pick-place, diverse: true, episodes: 4, seed: 100, resolution: [320, 180],
+             objects: [bottle, box, ball, towel, teddy]}
+  task: {task: pick-place, episodes: 2, seed: 0, resolution: [320, 180],
+         objects: [bottle, box, ball, towel, teddy]}
+steps:
+  # --- pretraining corpus: extraction without contacts, then pretrain
+  - {id: ingest_pre, stage: ingest, sources: pretrain}
+  - {id: segment_pre, stage: segment, inputs: {source: ingest_pre}}
+  - {id: depth_lift_pre, stage: depth_lift, inputs: {source: ingest_pre, masks: segment_pre}}
+  - {id: hand_track_pre, stage: hand_track, inputs: {source: ingest_pre}}
+  - id: tokenize_pre
+    stage: tokenize
+    inputs: {objects: depth_lift_pre, hand: hand_track_pre, source: ingest_pre}
+  - id: pretrain
+    stage: train
+    params: {stage: pretrain, steps: 300, batch_size: 32, warmup_steps: 50}
+    inputs: {dataset: tokenize_pre}
+    ref: demo/pretrain
+  # --- task demonstrations: extraction, automatic contacts, fine-tuning with the contact channel
+  - {id: ingest, stage: ingest, sources: task}
+  - {id: segment, stage: segment}
+  - {id: depth_lift, stage: depth_lift}
+  - {id: hand_track, stage: hand_track}
+  - {id: contact_annotate, stage: contact_annotate, params: {mode: auto}}
+  - {id: tokenize, stage: tokenize}
+  - id: finetune
+    stage: train
+    params: {stage: finetune, steps: 300, batch_size: 32, warmup_steps: 50}
+    inputs: {dataset: tokenize, init: pretrain}
+    ref: demo/finetune
+  # --- the robot in simulation, the paper's protocol at a small size
+  - id: deploy
+    stage: deploy
+    inputs: {policy: finetune}
+    ref: demo/deploy
