@@ -263,11 +263,12 @@ def from_intervals(intervals: Mapping[str, Iterable[Iterable[int]]], n_frames: i
 
 
 def labels_digest(intervals: Mapping[str, Iterable[Iterable[int]]]) -> str:
-    """sha256 of the canonical JSON of the normalised intervals."""
+    """'sha256:<hex>' of the canonical JSON of the normalised intervals."""
     from dppipe.manifest import canonical_json, sha256_hex
 
     norm = normalize_intervals(intervals)
-    return sha256_hex(canonical_json({k: [list(r) for r in v] for k, v in norm.items()}))
+    # prefixed, so that nothing mistakes it for an artifact key
+    return "sha256:" + sha256_hex(canonical_json({k: [list(r) for r in v] for k, v in norm.items()}))
 
 
 # --- files ---------------------------------------------------------------------------------------------
@@ -386,6 +387,23 @@ def read_intervals(path: str | Path) -> dict[str, tuple[Intervals, int | None]]:
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: cannot read labels: {exc}") from exc
     return loads_json(text, str(path)) if suffix == ".json" else loads_csv(text, str(path))
+
+
+# --- labels in a store (the annotator's data side does the work) ---------------------------------------
+
+
+def import_labels(store, proposals: Mapping[str, str] | None, path: str | Path) -> dict[str, str]:
+    """Import a .csv/.json interval file as `origin: import` artifacts; {episode: key}. See dppipe.annotate.data."""
+    from dppipe.annotate.data import import_labels as _import
+
+    return _import(store, proposals, path)
+
+
+def export_labels(store, proposals: Mapping[str, str] | None, path: str | Path, episodes: list[str] | None = None) -> Path:
+    """Export each episode's current labels (newest review, else proposal) to a .csv/.json interval file."""
+    from dppipe.annotate.data import export_labels as _export
+
+    return _export(store, proposals, path, episodes)
 
 
 # --- agreement -----------------------------------------------------------------------------------------

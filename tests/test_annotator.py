@@ -107,6 +107,7 @@ def test_manual_labels_are_a_new_artifact_derived_from_the_proposal(built):
     assert art.attrs["origin"] == "manual"
     assert art.manifest.derived["proposal"] == props["ep0"]
     assert art.manifest.derived["labels_digest"] == C.labels_digest(labels)
+    assert art.manifest.derived["labels_digest"].startswith("sha256:")  # not mistaken for a key by gc/lineage
     assert art.spec.params["labels"]["index"] == [[3, 9]]  # rebuildable from the manifest alone
     expected = np.zeros((30, 5), np.uint8)
     expected[3:9, 1] = 1
@@ -159,19 +160,22 @@ def test_annotator_lists_states_and_loads_an_episode(tmp_path):
 
 def test_export_then_import_round_trips(tmp_path):
     store, props = build_store(tmp_path, episodes=("a",), n_frames=12)
-    out = export_labels(store, tmp_path / "labels.csv")
+    out = export_labels(store, None, tmp_path / "labels.csv")
     back = C.read_intervals(out)
     assert back["a"][0]["index"] == [(4, 8)] and back["a"][0]["middle"] == []
     (tmp_path / "mine.json").write_text(json.dumps(
         {"format": "dppipe.contacts/1", "episodes": {"a": {"n_frames": 12, "intervals": {"middle": [[1, 4]]}}}}))
-    keys = import_labels(store, tmp_path / "mine.json")
+    keys = import_labels(store, props, tmp_path / "mine.json")
     art = store.open("contact_annotate", keys["a"])
     assert art.attrs["origin"] == "import" and art.manifest.derived["proposal"] == props["a"]
     assert art.array("contacts")[1:4, 2].all() and art.array("contacts").sum() == 3
     assert Annotator(store).episodes()[0]["state"] == "reviewed"
+    # the same through dppipe.contacts (what the CLI calls), with the JSON format: the import now shows
+    js = C.export_labels(store, props, tmp_path / "now.json")
+    assert C.read_intervals(js)["a"] == ({**{f: [] for f in C.FINGERS}, "middle": [(1, 4)]}, 12)
     (tmp_path / "other.csv").write_text("episode,finger,start,stop\nnope,index,1,2\n")
     with pytest.raises(ConfigError, match=r"episode\(s\) \['nope'\] have no contact proposal"):
-        import_labels(store, tmp_path / "other.csv")
+        import_labels(store, None, tmp_path / "other.csv")
 
 
 # --- HTTP API ----------------------------------------------------------------------------------------

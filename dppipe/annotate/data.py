@@ -316,9 +316,9 @@ class Annotator:
 # --- import and export ---------------------------------------------------------------------------------
 
 
-def export_labels(store, path: str | Path, episodes: list[str] | None = None, proposals: Mapping[str, str] | None = None) -> Path:
+def export_labels(store, proposals: Mapping[str, str] | None, path: str | Path, episodes: list[str] | None = None) -> Path:
     """Write the shown labels (newest review, else proposal) of every episode (or `episodes`) to a .json or
-    .csv interval file."""
+    .csv interval file. `proposals`: episode -> auto key, or None for every proposal in the store."""
     ann = Annotator(store, proposals)
     names = [e["episode"] for e in ann.episodes()]
     if episodes is not None:
@@ -329,9 +329,10 @@ def export_labels(store, path: str | Path, episodes: list[str] | None = None, pr
     return C.write_intervals(path, {ep: ann.labels(ep) for ep in names})
 
 
-def import_labels(store, path: str | Path, proposals: Mapping[str, str] | None = None) -> dict[str, str]:
+def import_labels(store, proposals: Mapping[str, str] | None, path: str | Path) -> dict[str, str]:
     """Read a .json or .csv interval file and write one `origin: import` artifact per episode in it,
-    derived from that episode's proposal. Returns {episode: new key}."""
+    derived from that episode's proposal (`proposals`: episode -> auto key, or None for every proposal in
+    the store). Returns {episode: new key}."""
     found = C.read_intervals(path)
     ann = Annotator(store, proposals)
     known = {e["episode"] for e in ann.episodes()}

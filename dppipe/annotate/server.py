@@ -235,20 +235,21 @@ class Handler(BaseHTTPRequestHandler):
 
 def make_server(
     store,
+    proposals: Mapping[str, str] | None = None,
     host: str = "127.0.0.1",
     port: int = 0,
-    proposals: Mapping[str, str] | None = None,
     log: Callable[[str], None] | None = None,
 ) -> AnnotatorServer:
-    """A server over `store` (not yet serving; call `serve_forever()`, e.g. in a thread). Port 0 picks a free one."""
+    """A server over `store` (not yet serving; call `serve_forever()`, e.g. in a thread). Port 0 picks a
+    free one. `proposals`: episode -> auto contact key; None = every proposal in the store."""
     return AnnotatorServer(Annotator(store, proposals), host=host, port=port, log=log)
 
 
 def serve(
     store,
+    proposals: Mapping[str, str] | None = None,
     host: str = "127.0.0.1",
     port: int = 8765,
-    proposals: Mapping[str, str] | None = None,
     open_browser: bool = False,
     quiet: bool = True,
 ) -> None:
