@@ -131,7 +131,7 @@ class SelfAttention(nn.Module):
         self.c_proj = nn.Linear(cfg.n_embd, cfg.n_embd)
         self.n_head = cfg.n_head
         self.dropout = cfg.dropout
-        self.resid_dropout = nn.Dropout(cfg.dropout)
+        self.resid_dropout = nn.Dropout(cfg.dropout) if cfg.dropout > 0 else nn.Identity()
 
     def forward(self, x, causal: bool, cache: KVCache | None = None, layer: int = 0):
         B, T, C = x.size()
@@ -165,7 +165,7 @@ class MLP(nn.Module):
         super().__init__()
         self.c_fc = nn.Linear(cfg.n_embd, 4 * cfg.n_embd)
         self.c_proj = nn.Linear(4 * cfg.n_embd, cfg.n_embd)
-        self.dropout = nn.Dropout(cfg.dropout)
+        self.dropout = nn.Dropout(cfg.dropout) if cfg.dropout > 0 else nn.Identity()
 
     def forward(self, x):
         return self.dropout(self.c_proj(F.gelu(self.c_fc(x))))
@@ -212,7 +212,7 @@ class PointPolicy(nn.Module):
         self.extr_proj = nn.Linear(12, C)
         self.hand_proj = nn.Linear(HAND_DIM, C)  # hand projector 18 -> d
         self.wpe = nn.Embedding(cfg.block_size, C)
-        self.drop = nn.Dropout(cfg.dropout)
+        self.drop = nn.Dropout(cfg.dropout) if cfg.dropout > 0 else nn.Identity()
         self.h = nn.ModuleList([Block(cfg) for _ in range(cfg.n_layer)])
         self.ln_f = nn.LayerNorm(C)
         if cfg.arch == "dpp":
@@ -286,8 +286,7 @@ class PointPolicy(nn.Module):
     def backbone(self, tok, causal: bool, cache: KVCache | None = None):
         """tok (B, T, C) without positions -> final hidden states (B, T, C)."""
         past = 0 if cache is None else cache.length
-        pos = torch.arange(past, past + tok.size(1), device=tok.device)
-        x = self.drop(tok + self.wpe(pos))
+        x = self.drop(tok + self.wpe.weight[past : past + tok.size(1)])  # (B, T, C) + (T, C)
         for i, block in enumerate(self.h):
             x = block(x, causal, cache, i)
         return self.ln_f(x)
@@ -359,7 +358,7 @@ class PointPolicy(nn.Module):
         return losses
 
     # --- inference ------------------------------------------------------------------------------------
-    @torch.no_grad()
+    @torch.inference_mode()
     def generate(self, batch, use_cache: bool = True, teacher=None):
         """One chunk: {"hand": (B, H, 18) normalised, "contact_logits": (B, H, 5) | None}.
 

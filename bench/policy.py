@@ -1,0 +1,126 @@
+"""Policy benchmarks: training throughput, chunk latency with and without the KV cache, held-out L1.
+
+Figures (one JSON line each on stdout):
+- train_samples_per_s: training samples per second at the default size (batch 64, fp32 on a CPU);
+- chunk_latency_ms_kv / chunk_latency_ms_nokv: one 16-step autoregressive chunk (batch 1, default size,
+  contact channel on), with the KV cache and recomputing the whole sequence per step (goal <= 20 ms
+  with the cache, so 20 Hz control has room); the median of repeated runs, the best run in settings;
+- val_l1_mm_<arch> for dpp, no-ar, point-policy: mean absolute keypoint error (mm, per coordinate) of
+  the autoregressive (dpp) or parallel (baselines) 16-step chunk on held-out fine-tuning episodes;
+  dpp and no-ar are pretrained on a contact-free corpus and fine-tuned with the contact channel,
+  point-policy is trained from scratch on the fine-tuning episodes;
+- val_l1_mm_dpp_without_contact_input: dpp with the same pretraining, fine-tuned without the contact
+  channel (the paper reports lower trajectory loss with it); and contact_l1_ratio = with / without.
+
+Demonstrations: the simulated world's synthesizer (`dppipe.sim.synth.synthesize`) is not on main yet, so
+the val-L1 figures train on `dppipe.policy.synthetic` reach-grasp-lift trajectories (ground-truth
+keypoints, object points and contacts; said in `settings.data`). The machine is shared: the load average
+at the start is in `settings`, and torch runs `--threads` threads (default 1: two threads on two busy
+cores spin against each other).
+
+    python bench/policy.py [--quick] [--threads N]
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench.common import figure, note, parser  # noqa: E402
+
+
+def _latency(model, batch, use_cache: bool, reps: int) -> tuple[float, float]:
+    for _ in range(3):
+        model.generate(batch, use_cache=use_cache)
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        model.generate(batch, use_cache=use_cache)
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts)) * 1000, float(np.min(ts)) * 1000
+
+
+def main() -> None:
+    ap = parser(__doc__.split("\n")[0])
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args()
+    import torch
+
+    torch.set_num_threads(args.threads)
+    from dppipe.policy.dataset import PolicyDataset
+    from dppipe.policy.model import PointPolicy, PolicyConfig
+    from dppipe.policy.synthetic import make_arrays
+    from dppipe.policy.train import evaluate, load_policy, train
+
+    load = os.getloadavg()[0]
+    common = {"threads": args.threads, "load_avg_1min": round(load, 2), "quick": args.quick}
+    default = PolicyConfig()
+    sizes = {} if not args.quick else dict(n_layer=2, n_head=2, n_embd=64, pointnet_width=64)
+
+    # --- latency (default size even in --quick: it is the figure's definition) ---
+    arrays, _ = make_arrays(n=2, T=40)
+    ds = PolicyDataset(arrays, split="all")
+    batch, _ = ds.batch(np.arange(1))
+    torch.manual_seed(0)
+    m = PointPolicy(PolicyConfig(use_contact=True)).eval()
+    reps = 10 if args.quick else 40
+    kv, kv_best = _latency(m, batch, True, reps)
+    nokv, nokv_best = _latency(m, batch, False, reps)
+    lat = dict(common, n_layer=default.n_layer, n_embd=default.n_embd, n_head=default.n_head,
+               horizon=default.horizon, n_params=m.n_params(), batch=1, reps=reps)
+    figure("chunk_latency_ms_kv", round(kv, 2), "ms", "<= 20 ms on this CPU", best_ms=round(kv_best, 2), **lat)
+    figure("chunk_latency_ms_nokv", round(nokv, 2), "ms", "(reference for the KV cache)", best_ms=round(nokv_best, 2), **lat)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        # --- training throughput at the default size ---
+        steps = 8 if args.quick else 30
+        res = train(arrays, tmp / "speed", stage="pretrain", arch="dpp", steps=steps, batch_size=64, log_every=steps)
+        figure("train_samples_per_s", round(res.metrics["train_samples_per_s"], 1), "samples/s",
+               "(measure; paper: 100k steps x 256 in 36 A100-hours)", batch=64, steps=steps,
+               precision=res.metrics["precision"], n_params=res.metrics["n_params"], **common)
+
+        # --- held-out L1 per arch ---
+        n_pre, n_ft = (16, 8) if args.quick else (96, 32)
+        s_pre, s_ft = (40, 40) if args.quick else (400, 400)
+        pre_arrays, _ = make_arrays(n=n_pre, T=40, contacts=False, val_fraction=0.0, seed=1)
+        ft_arrays, _ = make_arrays(n=n_ft, T=40, contacts=True, val_fraction=0.25, seed=2)
+        # fine-tuning keeps the pretrained normalisation; use one for all runs so the numbers compare
+        ft_arrays["norm_mean"], ft_arrays["norm_scale"] = pre_arrays["norm_mean"], pre_arrays["norm_scale"]
+        opt = dict(lr=1e-3, warmup_steps=50, batch_size=32, log_every=50, val_samples=256)
+        settings = dict(common, data="dppipe.policy.synthetic (no synthesizer on main yet)",
+                        pretrain_episodes=n_pre, finetune_episodes=n_ft, pretrain_steps=s_pre,
+                        finetune_steps=s_ft, **{k: v for k, v in opt.items() if k != "log_every"}, **sizes)
+        pre = {}
+        for arch in ("dpp", "no-ar"):
+            t0 = time.perf_counter()
+            train(pre_arrays, tmp / f"pre-{arch}", stage="pretrain", arch=arch, sizes=sizes, steps=s_pre, **opt)
+            pre[arch] = tmp / f"pre-{arch}"
+            note(f"pretrained {arch} in {time.perf_counter() - t0:.0f} s")
+        runs = {
+            "dpp": dict(arch="dpp", init=pre["dpp"]),
+            "no-ar": dict(arch="no-ar", init=pre["no-ar"]),
+            "point-policy": dict(arch="point-policy", sizes=sizes),
+            "dpp_without_contact_input": dict(arch="dpp", init=pre["dpp"], contact=False),
+        }
+        val = {}
+        for name, kw in runs.items():
+            t0 = time.perf_counter()
+            r = train(ft_arrays, tmp / f"ft-{name}", stage="finetune", steps=s_ft, **opt, **kw)
+            val[name] = r.metrics["val_l1_mm"]
+            note(f"{name}: val L1 {val[name]:.2f} mm ({time.perf_counter() - t0:.0f} s)")
+            figure(f"val_l1_mm_{name}", round(val[name], 3), "mm", "lower is better (paper: dpp best)", **settings,
+                   val_contact_acc=r.metrics.get("val_contact_acc"))
+        figure("contact_l1_ratio", round(val["dpp"] / val["dpp_without_contact_input"], 3), "ratio",
+               "< 1 (the contact input lowers trajectory L1)", **settings)
+
+
+if __name__ == "__main__":
+    main()
