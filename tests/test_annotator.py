@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from dppipe import contacts as C
-from dppipe.annotate.data import Annotator, export_labels, import_labels
+from dppipe.annotate.data import Annotator, current_labels, export_labels, import_labels
 from dppipe.annotate.server import make_server
 from dppipe.errors import ConfigError, DppipeError
 from dppipe.manifest import KeySpec
@@ -153,6 +153,8 @@ def test_annotator_lists_states_and_loads_an_episode(tmp_path):
     key = ann.save("a", {"index": [[2, 5]]})
     assert [(e["episode"], e["state"]) for e in ann.episodes()] == [("a", "reviewed"), ("b", "proposed")]
     assert ann.entry("a").labels_key == key
+    assert store.get_ref("contacts/a") == ("contact_annotate", key)  # kept from gc
+    assert current_labels(store, props) == {"a": key, "b": props["b"]}
     assert ann.labels("a")[2:5, 1].all() and ann.labels("a").sum() == 3
     with pytest.raises(ConfigError, match="no episode 'zz' with a contact proposal .*; episodes: a, b"):
         ann.entry("zz")

@@ -14,6 +14,7 @@ An episode is *reviewed* when a manual or import artifact derived from its propo
 from __future__ import annotations
 
 import dataclasses
+import re
 import threading
 from pathlib import Path
 from typing import Any, Callable, Mapping
@@ -79,6 +80,17 @@ def overlay_bytes(uv: np.ndarray) -> bytes:
     good = np.isfinite(a).all(-1, keepdims=True)
     a = np.where(good, np.clip(np.round(a), -32767, 32767), NO_PIXEL)
     return a.astype("<i2").tobytes()
+
+
+def review_ref(episode: str) -> str:
+    """The ref naming an episode's newest reviewed labels: `contacts/<episode>` (unsafe characters as _)."""
+    return "contacts/" + re.sub(r"[^A-Za-z0-9._=-]", "_", episode).lstrip(".")
+
+
+def current_labels(store, proposals: Mapping[str, str]) -> dict[str, str]:
+    """{episode: key of the labels to train on}: the newest review derived from each proposal, else the
+    proposal itself. For a planner that wants reviewed labels in place of the pipeline's auto step."""
+    return {ep: e.labels_key for ep, e in Annotator(store, proposals)._entries.items()}
 
 
 class FrameCache:
@@ -309,6 +321,8 @@ class Annotator:
         if prop.attrs.get("target"):
             params["target"] = prop.attrs["target"]
         key = run_stage(self.store, STAGE, params, inputs=dict(prop.spec.inputs), episode=episode)
+        # a person's labels are never garbage: a ref keeps them (and, through `derived`, the proposal)
+        self.store.set_ref(review_ref(episode), STAGE, key)
         self.refresh()
         return key
 
