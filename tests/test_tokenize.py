@@ -113,3 +113,32 @@ def test_minilm_embeds_offline_and_caches_by_text(monkeypatch):
     assert e[0] @ e[1] > e[0] @ e[2] + 0.2  # related instructions are closer
     monkeypatch.setattr(language, "_model", lambda: pytest.fail("a cached text was encoded again"))
     np.testing.assert_array_equal(language.embed(["grasp the bottle"])[0], e[1])
+
+
+@pytest.mark.skipif(not VITRA_NPY.exists(), reason="../shared/data/vitra_example is absent")
+def test_vitra_objects_come_from_the_matching_video_frames():
+    from dppipe.policy.tokenize import vitra_frames, with_objects
+
+    ep = load_vitra(VITRA_NPY)[0]
+    video_pts = np.arange(30 * 2 * 128 * 3, dtype=np.float32).reshape(30, 2, 128, 3)
+    frames = vitra_frames(VITRA_NPY) + 3  # pretend the annotation starts at video frame 3
+    frames[-1] = 99  # outside the video: empty slots there
+    ep2 = with_objects(ep, video_pts, np.ones((30, 2), bool), ["spray bottle", "table"], frames)
+    arrays, attrs = tokenize([ep2], embed=hashed_embed)
+    np.testing.assert_array_equal(arrays["points"][0, :2], video_pts[3])
+    assert arrays["obj_valid"][:-1, :2].all() and not arrays["obj_valid"][-1].any()
+    assert [attrs["texts"][i] for i in arrays["obj_text"][0, :2]] == ["spray bottle", "table"]
+
+
+@pytest.mark.skipif(not VITRA_NPY.exists(), reason="../shared/data/vitra_example is absent")
+def test_tokenize_stage_reads_a_vitra_folder(tmp_path):
+    from dppipe.run import run_stage
+    from dppipe.store import Store
+
+    store = Store(tmp_path / "cache")
+    key = run_stage(store, "tokenize", {"language": "hashed", "vitra": str(VITRA)}, {})
+    art = store.open("tokenize", key)
+    assert art.attrs["episodes"] == ["03cc49c3-a7d1-445b-9a2a-545c4fae6843:right"]
+    assert art.array("keypoints").shape == (25, 6, 3) and art.manifest.metrics["n_frames"] == 25
+    with pytest.raises(Exception, match="holds no \\*.npy annotation"):
+        run_stage(store, "tokenize", {"language": "hashed", "vitra": str(tmp_path)}, {})

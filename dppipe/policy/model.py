@@ -17,8 +17,9 @@ arch "dpp" (causal): the output at hand_{t+j} predicts hand_{t+j+1}, j = 0 .. H-
 hand tokens are the ground truth (teacher forcing); `generate` feeds each prediction back, with a KV cache.
 arch "no-ar" (bidirectional): H learned query tokens follow the observation; each one's output is one
 future step, all decoded at once by an MLP head. It keeps the contact channel and can be pretrained.
-arch "point-policy" (bidirectional, Point Policy baseline): one readout token follows the observation; an
-MLP head reads the whole chunk (H x 18) from it. No contact channel.
+arch "point-policy" (bidirectional, the Point Policy baseline): the hand enters as six keypoint tokens
+(each keypoint's last n positions, projected) after the prefix, all tokens attend to each other, and an
+MLP head reads each keypoint's whole chunk (H x 3) from its token. No contact channel.
 
 Keypoints enter and leave the model normalised: (x - mean) / scale with a per-axis mean and one scalar
 scale, the same transform for hand and object points (they share the world frame). `stats` are stored
@@ -76,7 +77,7 @@ class PolicyConfig:
             return self.n_prefix + self.n_obs + self.horizon - 1
         if self.arch == "no-ar":
             return self.n_prefix + self.n_obs + self.horizon
-        return self.n_prefix + self.n_obs + 1
+        return self.n_prefix + 6  # six keypoint tokens
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -210,7 +211,10 @@ class PointPolicy(nn.Module):
         self.sem_proj = nn.Linear(cfg.text_dim, C)
         self.pointnet = PointNet(cfg)
         self.extr_proj = nn.Linear(12, C)
-        self.hand_proj = nn.Linear(HAND_DIM, C)  # hand projector 18 -> d
+        if cfg.arch == "point-policy":
+            self.kp_proj = nn.Linear(3 * cfg.n_obs, C)  # one token per keypoint: its last n positions
+        else:
+            self.hand_proj = nn.Linear(HAND_DIM, C)  # hand projector 18 -> d
         self.wpe = nn.Embedding(cfg.block_size, C)
         self.drop = nn.Dropout(cfg.dropout) if cfg.dropout > 0 else nn.Identity()
         self.h = nn.ModuleList([Block(cfg) for _ in range(cfg.n_layer)])
@@ -221,14 +225,13 @@ class PointPolicy(nn.Module):
             self.queries = nn.Parameter(torch.zeros(cfg.horizon, C))
             self.action_head = _head(C, HAND_DIM)
         else:
-            self.readout = nn.Parameter(torch.zeros(1, C))
-            self.action_head = _head(C, cfg.horizon * HAND_DIM)
+            self.action_head = _head(C, cfg.horizon * 3)  # per keypoint token: its H future positions
         self.apply(self._init_weights)
         for pn, p in self.named_parameters():  # GPT-2's scaled init of the residual projections
             if pn.endswith("c_proj.weight"):
                 nn.init.normal_(p, mean=0.0, std=0.02 / math.sqrt(2 * cfg.n_layer))
-        if cfg.arch != "dpp":
-            nn.init.normal_(self.queries if cfg.arch == "no-ar" else self.readout, std=0.02)
+        if cfg.arch == "no-ar":
+            nn.init.normal_(self.queries, std=0.02)
         # normalisation of keypoints and points: (x - mean) / scale, set from the dataset
         self.register_buffer("norm_mean", torch.zeros(3))
         self.register_buffer("norm_scale", torch.ones(1))
@@ -247,7 +250,7 @@ class PointPolicy(nn.Module):
         self.contact_head = _head(C, CONTACT_DIM)
         self.contact_head.apply(self._init_weights)
         self.register_buffer("contact_pos_weight", torch.ones(CONTACT_DIM))
-        ref = self.hand_proj.weight
+        ref = self.lang_proj.weight
         self.contact_proj.to(ref.device)
         self.contact_head.to(ref.device)
         self.contact_pos_weight = self.contact_pos_weight.to(ref.device)
@@ -298,8 +301,9 @@ class PointPolicy(nn.Module):
         cfg = self.cfg
         if cfg.arch == "point-policy":
             B = h.size(0)
-            hand = hand_in + self.action_head(h[:, -1]).view(B, cfg.horizon, HAND_DIM)  # (B, H, 18)
-            return hand, None
+            step = self.action_head(h).view(B, 6, cfg.horizon, 3)  # (B, 6, H, 3)
+            step = step.transpose(1, 2).reshape(B, cfg.horizon, HAND_DIM)  # (B, H, 18)
+            return hand_in + step, None
         hand = hand_in + self.action_head(h)  # (B, H, 18)
         logits = self.contact_head(h.detach()) if cfg.use_contact else None  # (B, H, 5)
         return hand, logits
@@ -311,8 +315,15 @@ class PointPolicy(nn.Module):
         cfg = self.cfg
         n, H = cfg.n_obs, cfg.horizon
         prefix = self.embed_prefix(batch)  # (B, P, C)
-        obs = self.embed_hand(batch["hand_obs"], batch.get("contact_obs"))  # (B, n, C)
         cur = batch["hand_obs"][:, -1:]  # (B, 1, 18)
+        if cfg.arch == "point-policy":
+            B = prefix.size(0)
+            kp = batch["hand_obs"].view(B, n, 6, 3).transpose(1, 2).reshape(B, 6, 3 * n)  # (B, 6, 3n)
+            h = self.backbone(torch.cat([prefix, self.kp_proj(kp)], dim=1), causal=False)[:, -6:]  # (B, 6, C)
+            hand, logits = self.heads(h, cur)
+            out = {"hand": hand, "contact_logits": logits}
+            return (out, None) if targets is None else (out, self.loss(out, targets))
+        obs = self.embed_hand(batch["hand_obs"], batch.get("contact_obs"))  # (B, n, C)
         if cfg.arch == "dpp":
             if targets is not None:
                 fut_in = targets["hand_fut"][:, : H - 1]  # (B, H-1, 18): teacher forcing
@@ -323,16 +334,11 @@ class PointPolicy(nn.Module):
             tok = torch.cat([prefix, obs, self.embed_hand(fut_in, c_in)], dim=1)  # (B, P + n + H-1, C)
             h = self.backbone(tok, causal=True)[:, -H:]  # (B, H, C): outputs at hand_t .. hand_{t+H-1}
             hand_in = torch.cat([cur, fut_in], dim=1)  # (B, H, 18)
-        elif cfg.arch == "no-ar":
+        else:  # no-ar: H learned queries, decoded in parallel
             B = prefix.size(0)
             q = self.queries[None].expand(B, -1, -1)  # (B, H, C)
             h = self.backbone(torch.cat([prefix, obs, q], dim=1), causal=False)[:, -H:]  # (B, H, C)
             hand_in = cur
-        else:
-            B = prefix.size(0)
-            r = self.readout[None].expand(B, -1, -1)  # (B, 1, C)
-            h = self.backbone(torch.cat([prefix, obs, r], dim=1), causal=False)  # (B, T, C)
-            hand_in = cur  # (B, 1, 18)
         hand, logits = self.heads(h, hand_in)
         out = {"hand": hand, "contact_logits": logits}
         if targets is None:
