@@ -257,9 +257,9 @@ def bench_load(quick: bool) -> None:
                     page = ctx.new_page()
                     t0 = time.perf_counter()
                     page.goto(srv.url + "#ep0")
-                    page.wait_for_function("document.body.dataset.ready === 'ep0'", timeout=60000, polling=5)
+                    page.wait_for_selector("body[data-ready='ep0']", state="attached", timeout=60000)
                     t_wall = time.perf_counter() - t0
-                    page.wait_for_function(f"Number(document.body.dataset.framesLoaded || 0) >= {n}", timeout=120000, polling=20)
+                    page.wait_for_selector(f"body[data-frames-loaded='{n}']", state="attached", timeout=120000)
                     timing = page.evaluate("window.dppAnnot.S.timing")  # ms since the navigation started
                     ctx.close()
                     if label == "cold":

@@ -133,6 +133,22 @@ def test_unknown_target_names_the_objects(built):
         run_stage(store, "contact_annotate", {"target": "cup"}, inputs=dict(prop.spec.inputs), episode="ep1")
 
 
+def test_params_are_checked_before_anything_runs():
+    from dppipe.manifest import parse
+    from stages.contact_annotate import Params
+
+    with pytest.raises(ConfigError, match=r"mode 'manual' needs 'labels'"):
+        parse(Params, {"mode": "manual"}, "params")
+    with pytest.raises(ConfigError, match=r"off_m \(0.01\) must be >= on_m \(0.02\)"):
+        parse(Params, {"off_m": 0.01}, "params")
+    with pytest.raises(ConfigError, match="mode 'auto' takes no 'labels' or 'proposal'"):
+        parse(Params, {"labels": {"index": [[0, 2]]}}, "params")
+    with pytest.raises(ConfigError, match=r"unknown key 'thresh'; valid keys: back, k, labels"):
+        parse(Params, {"thresh": 0.1}, "params")
+    p = parse(Params, {"mode": "import", "labels": {"index": [[5, 8], [0, 5]]}}, "params")
+    assert p.labels["index"] == [(0, 8)] and p.labels["thumb"] == []
+
+
 # --- the data side -----------------------------------------------------------------------------------
 
 
@@ -155,6 +171,11 @@ def test_annotator_lists_states_and_loads_an_episode(tmp_path):
     assert ann.entry("a").labels_key == key
     assert store.get_ref("contacts/a") == ("contact_annotate", key)  # kept from gc
     assert current_labels(store, props) == {"a": key, "b": props["b"]}
+    # a new proposal over the same inputs (other thresholds) still shows the person's labels
+    prop = store.open("contact_annotate", props["a"])
+    other = run_stage(store, "contact_annotate", {"on_m": 0.01, "off_m": 0.02}, inputs=dict(prop.spec.inputs), episode="a")
+    ann2 = Annotator(store, {"a": other})
+    assert ann2.episodes()[0]["state"] == "reviewed" and ann2.entry("a").labels_key == key
     assert ann.labels("a")[2:5, 1].all() and ann.labels("a").sum() == 3
     with pytest.raises(ConfigError, match="no episode 'zz' with a contact proposal .*; episodes: a, b"):
         ann.entry("zz")

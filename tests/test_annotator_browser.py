@@ -47,8 +47,9 @@ def test_paint_index_interval_and_save(served, browser):
     page = browser.new_page(viewport={"width": 1100, "height": 800})
     errors = []
     page.on("pageerror", lambda e: errors.append(str(e)))
+    page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)  # e.g. CSP violations
     page.goto(srv.url + "#ep0")
-    page.wait_for_function("document.body.dataset.ready === 'ep0'", timeout=20000)
+    page.wait_for_selector("body[data-ready='ep0']", state="attached", timeout=20000)  # selectors: the page's CSP forbids eval
     assert page.locator("#ep-state").inner_text() == "proposed"
     assert page.locator("#episode-list li").count() == 2
     T = page.evaluate("window.dppAnnot.S.T")
@@ -83,7 +84,7 @@ def test_paint_index_interval_and_save(served, browser):
     page.keyboard.press("Control+z")
     assert page.evaluate("window.dppAnnot.S.labels[30 * 5 + 2]") == 0
     page.locator("#save").click()
-    page.wait_for_function("document.body.dataset.savedKey", timeout=20000)
+    page.wait_for_selector("body[data-saved-key]", state="attached", timeout=20000)
     key = page.evaluate("document.body.dataset.savedKey")
     assert page.locator("#ep-state").inner_text() == "reviewed"
 
@@ -99,9 +100,10 @@ def test_paint_index_interval_and_save(served, browser):
 
     # Enter = accept and next: ep1 opens, and gets reviewed with the proposal's labels unchanged
     page.keyboard.press("Enter")
-    page.wait_for_function("document.body.dataset.ready === 'ep1'", timeout=20000)
+    page.wait_for_selector("body[data-ready='ep1']", state="attached", timeout=20000)
     page.keyboard.press("Enter")
-    page.wait_for_function("document.querySelectorAll('#episode-list .badge.reviewed').length === 2", timeout=20000)
+    page.wait_for_selector("#episode-list li:nth-child(2) .badge.reviewed", timeout=20000)
+    assert page.locator("#episode-list .badge.reviewed").count() == 2
     assert not errors, errors
 
 

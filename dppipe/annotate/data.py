@@ -148,26 +148,43 @@ class Annotator:
 
     # --- listing -----------------------------------------------------------------------------------
     def refresh(self) -> None:
-        """Re-read which proposals and reviews the store holds."""
+        """Re-read which proposals and reviews the store holds.
+
+        A review belongs to a proposal when it was derived from it, or when it labels the same inputs
+        (the same hand, objects and video): a person's labels outlive a change of the proposal's
+        thresholds."""
+        from dppipe.manifest import canonical_json
+
         autos: dict[str, list[tuple[str, str]]] = {}
-        reviews: dict[str, list[tuple[str, str, str]]] = {}
+        inputs_of: dict[str, str] = {}
+        by_proposal: dict[str, list[tuple[str, str, str]]] = {}
+        by_inputs: dict[str, list[tuple[str, str, str]]] = {}
         for _, key in self.store.iter_keys(STAGE):
             if not self.store.exists(STAGE, key):
                 continue
             m = self.store.manifest(STAGE, key)
             origin = m.attrs.get("origin")
+            inputs = canonical_json(m.spec.inputs)
             if origin == "auto":
                 autos.setdefault(m.episode or "", []).append((m.ended or "", key))
-            elif m.derived.get("proposal"):
-                reviews.setdefault(m.derived["proposal"], []).append((m.ended or "", key, origin))
+                inputs_of[key] = inputs
+            elif origin in ("manual", "import"):
+                item = (m.ended or "", key, origin)
+                by_inputs.setdefault(inputs, []).append(item)
+                if m.derived.get("proposal"):
+                    by_proposal.setdefault(m.derived["proposal"], []).append(item)
         if self._fixed is not None:
             chosen = dict(self._fixed)
             for ep, key in chosen.items():
                 if not self.store.exists(STAGE, key):
                     raise StoreError(f"episode '{ep}': no contact_annotate artifact {key[:12]} in {self.store.url}")
+                inputs_of.setdefault(key, canonical_json(self.store.manifest(STAGE, key).spec.inputs))
         else:
             chosen = {ep: max(found)[1] for ep, found in autos.items() if ep}
-        entries = {ep: EpisodeEntry(ep, key, sorted(reviews.get(key, []))) for ep, key in sorted(chosen.items())}
+        entries = {}
+        for ep, key in sorted(chosen.items()):
+            found = {item[1]: item for item in by_proposal.get(key, []) + by_inputs.get(inputs_of[key], [])}
+            entries[ep] = EpisodeEntry(ep, key, sorted(found.values()))
         with self._lock:
             self._entries = entries
 

@@ -4,6 +4,7 @@ Routes (everything else is 404; nothing maps a URL onto a file path):
 
     GET  /                                   the page (web/index.html)
     GET  /static/<name>                      one of the packaged assets in web/ (a fixed list)
+    GET  /favicon.ico                        204 (none)
     GET  /api/episodes                       [{episode, state, proposal, labels}]
     GET  /api/episodes/<ep>                  the episode: frames, fps, size, labels, proposal, overlay layout
     GET  /api/episodes/<ep>/overlay.bin      int16 pixels: hand joints (T, J, 2), then object points (T, K, N, 2)
@@ -132,8 +133,10 @@ class Handler(BaseHTTPRequestHandler):
     def _send(self, status: int, body: bytes, ctype: str, cache: bool = False) -> None:
         self.send_response(status)
         self.send_header("Content-Type", ctype)
-        self.send_header("Content-Length", str(len(body)))
+        if status != HTTPStatus.NO_CONTENT:
+            self.send_header("Content-Length", str(len(body)))
         self.send_header("X-Content-Type-Options", "nosniff")
+        self.send_header("Content-Security-Policy", "default-src 'self'; frame-ancestors 'none'")
         self.send_header("Cache-Control", "max-age=3600" if cache else "no-store")
         self.end_headers()
         if self.command != "HEAD":
@@ -173,6 +176,8 @@ class Handler(BaseHTTPRequestHandler):
         path = urlsplit(self.path).path
         if path == "/":
             return self._send(200, self.server.assets["index.html"], ASSETS["index.html"])
+        if path == "/favicon.ico":
+            return self._send(HTTPStatus.NO_CONTENT, b"", "image/x-icon", cache=True)
         if path.startswith("/static/"):
             name = path[len("/static/") :]
             if name in self.server.assets:
