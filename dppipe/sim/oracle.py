@@ -34,12 +34,13 @@ class Grasp:
 
 
 GRASPS = {
-    "ball": Grasp(preshape=(1.10, 0.0, 0.25, 0.25, 0.25, 0.25), closed=(1.25, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.004),
-    "bottle": Grasp(preshape=(1.10, 0.0, 0.2, 0.2, 0.2, 0.2), closed=(1.25, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.045),
-    "box": Grasp(preshape=(1.10, 0.0, 0.2, 0.2, 0.2, 0.2), closed=(1.25, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.01,
+    "ball": Grasp(preshape=(1.31, 0.0, 0.0, 0.0, 0.0, 0.0), closed=(1.31, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.03),
+    "bottle": Grasp(preshape=(1.31, 0.0, 0.0, 0.0, 0.0, 0.0), closed=(1.31, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.030),
+    "box": Grasp(preshape=(1.31, 0.15, 0.0, 0.0, 0.0, 0.0), closed=(1.31, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.017,
                  squeeze_axis="x"),
-    "towel": Grasp(preshape=(1.10, 0.0, 0.3, 0.3, 0.3, 0.3), closed=(1.25, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.012),
-    "teddy": Grasp(preshape=(1.10, 0.0, 0.2, 0.2, 0.2, 0.2), closed=(1.25, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.02,
+    "towel": Grasp(preshape=(1.31, 0.0, 0.0, 0.0, 0.0, 0.0), closed=(1.31, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.03,
+                   squeeze_axis="y"),
+    "teddy": Grasp(preshape=(1.31, 0.0, 0.0, 0.0, 0.0, 0.0), closed=(1.31, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.058,
                    squeeze_axis="y"),
 }
 
@@ -102,11 +103,11 @@ class Oracle:
         for _ in range(max(1, int(round(duration * 20)))):
             self._send(self.q_arm, self.hand)
 
-    def pick_place(self) -> bool:
+    def pick_place(self, grasp: Grasp | None = None) -> bool:
         env, rng = self.env, self.rng
         obj = env.target
         spec = env.placements[0].spec
-        g = GRASPS[spec.category]
+        g = grasp or GRASPS[spec.category]
         shoulder = np.asarray(W.ROBOT_BASE_POS[:2]) + np.array([0.06, 0.0])
         fdir = _finger_dir(env, obj, g.squeeze_axis, shoulder)
         R = hand_rotation([0, 0, -1.0], fdir)
@@ -117,14 +118,22 @@ class Oracle:
         self.move(grasp, R, 0.8)
         self.move(grasp, R, g.close_time, hand=g.closed)
         self.hold(0.2)
-        lift = grasp + np.array([0, 0, 0.14])
-        self.move(lift, R, 0.8)
-        drop = np.array([*W.CONTAINER_XY, max(lift[2], 0.16)])
+        # carry with the object's bottom 3 cm above the rim; place it 1.5 cm above the bowl's floor
+        hang = g.height * spec.scale + spec.half_height  # grasp centre above the object's bottom
+        carry_z = W.CONTAINER_WALL_H + 0.03 + hang
+        lift = np.array([grasp[0], grasp[1], max(carry_z, grasp[2] + 0.08)])
+        self.move(lift, R, 1.0)
+        self.log.append({"phase": "lifted", "height": float(W.object_position(env.model, env.data, obj)[2] - p[2])})
+        drop = np.array([*W.CONTAINER_XY, lift[2]])
+        place = np.array([*W.CONTAINER_XY, 0.006 + 0.015 + hang])
         R2 = hand_rotation([0, 0, -1.0], [0.3, 1.0, 0.0])
-        self.move(drop, R2, 1.2)
-        self.move(drop + np.array([0, 0, -0.03]), R2, 0.4)
-        self.move(drop, R2, 0.5, hand=g.preshape)
-        self.move(drop + np.array([0, 0, 0.06]), R2, 0.5)
+        self.move(drop, R2, 1.8)
+        self.move(place, R2, 0.6)
+        q = W.object_position(env.model, env.data, obj)
+        self.log.append({"phase": "over_container", "dist": float(np.linalg.norm(q[:2] - W.CONTAINER_XY))})
+        self.move(place, R2, 0.5, hand=g.preshape)
+        self.hold(0.3)
+        self.move(drop + np.array([0, 0, 0.04]), R2, 0.8)
         self.hold(1.0)
         return env.success()
 

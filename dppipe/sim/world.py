@@ -32,7 +32,7 @@ CELLS = np.array([[-0.05, -0.02], [0.07, -0.02], [-0.05, 0.10], [0.07, 0.10]])
 CELL_JITTER = 0.02
 CONTAINER_XY = np.array([0.25, 0.05])
 CONTAINER_INNER_R = 0.085
-CONTAINER_WALL_H = 0.045
+CONTAINER_WALL_H = 0.055
 CATEGORIES = ("bottle", "box", "ball", "towel", "teddy")
 CONTAINER_NAME = "bowl"
 
@@ -148,12 +148,12 @@ class ObjectSpec:
     @property
     def half_height(self) -> float:
         """Height of the object's centre above the table when it rests upright."""
-        return {"bottle": 0.085, "box": 0.035, "ball": 0.0335, "towel": 0.012, "teddy": 0.045}[self.category] * self.scale
+        return {"bottle": 0.065, "box": 0.030, "ball": 0.0335, "towel": 0.024, "teddy": 0.047}[self.category] * self.scale
 
     @property
     def radius(self) -> float:
         """Horizontal half-extent (for clearance and success)."""
-        return {"bottle": 0.032, "box": 0.045, "ball": 0.0335, "towel": 0.06, "teddy": 0.05}[self.category] * self.scale
+        return {"bottle": 0.030, "box": 0.040, "ball": 0.0335, "towel": 0.07, "teddy": 0.05}[self.category] * self.scale
 
 
 DEFAULT_OBJECTS = {
@@ -198,17 +198,16 @@ def _object_xml(spec: ObjectSpec, pos, yaw: float) -> tuple[str, str]:
         asset = f'<material name="{mat}" rgba="{_f(spec.rgba)}"/>'
     q = (math.cos(yaw / 2), 0, 0, math.sin(yaw / 2))
     cls = 'class="object"'
-    if spec.category == "bottle":
+    if spec.category == "bottle":  # a 13 cm bottle, 6 cm across; body origin at half height
         m = spec.mass or 0.15
         geoms = (
-            f'<geom name="{n}/body" {cls} type="cylinder" size="{0.032 * s} {0.062 * s}" pos="0 0 {-0.023 * s}" material="{mat}" mass="{m * 0.8}"/>'
-            f'<geom name="{n}/shoulder" {cls} type="cylinder" size="{0.024 * s} {0.012 * s}" pos="0 0 {0.051 * s}" material="{mat}" mass="{m * 0.1}"/>'
-            f'<geom name="{n}/neck" {cls} type="cylinder" size="{0.014 * s} {0.015 * s}" pos="0 0 {0.070 * s}" rgba="0.95 0.95 0.95 1" mass="{m * 0.1}"/>'
+            f'<geom name="{n}/body" {cls} type="cylinder" size="{0.030 * s} {0.045 * s}" pos="0 0 {-0.020 * s}" material="{mat}" mass="{m * 0.8}"/>'
+            f'<geom name="{n}/shoulder" {cls} type="cylinder" size="{0.022 * s} {0.010 * s}" pos="0 0 {0.035 * s}" material="{mat}" mass="{m * 0.1}"/>'
+            f'<geom name="{n}/neck" {cls} type="cylinder" size="{0.013 * s} {0.010 * s}" pos="0 0 {0.055 * s}" rgba="0.95 0.95 0.95 1" mass="{m * 0.1}"/>'
         )
-        # body origin at the centre of the total height 0.170 (pos z = half height)
     elif spec.category == "box":
         m = spec.mass or 0.10
-        geoms = f'<geom name="{n}/box" {cls} type="box" size="{0.030 * s} {0.045 * s} {0.035 * s}" material="{mat}" mass="{m}"/>'
+        geoms = f'<geom name="{n}/box" {cls} type="box" size="{0.0225 * s} {0.040 * s} {0.030 * s}" material="{mat}" mass="{m}"/>'
     elif spec.category == "ball":
         m = spec.mass or 0.058
         geoms = f'<geom name="{n}/ball" {cls} type="sphere" size="{0.0335 * s}" material="{mat}" mass="{m}" condim="6" friction="1.0 0.02 0.002"/>'
@@ -217,6 +216,7 @@ def _object_xml(spec: ObjectSpec, pos, yaw: float) -> tuple[str, str]:
         fur = f'material="{mat}"'
         geoms = (
             f'<geom name="{n}/torso" {cls} type="ellipsoid" size="{0.036 * s} {0.030 * s} {0.042 * s}" pos="0 0 {-0.003 * s}" {fur} mass="{m * 0.5}"/>'
+            f'<geom name="{n}/seat" {cls} type="cylinder" size="{0.030 * s} {0.006 * s}" pos="0 {0.004 * s} {-0.040 * s}" {fur} mass="{m * 0.05}"/>'
             f'<geom name="{n}/head" {cls} type="sphere" size="{0.027 * s}" pos="0 {-0.004 * s} {0.058 * s}" {fur} mass="{m * 0.2}"/>'
             f'<geom name="{n}/ear_l" {cls} type="sphere" size="{0.010 * s}" pos="{-0.020 * s} {-0.002 * s} {0.080 * s}" {fur} mass="{m * 0.01}"/>'
             f'<geom name="{n}/ear_r" {cls} type="sphere" size="{0.010 * s}" pos="{0.020 * s} {-0.002 * s} {0.080 * s}" {fur} mass="{m * 0.01}"/>'
@@ -226,31 +226,23 @@ def _object_xml(spec: ObjectSpec, pos, yaw: float) -> tuple[str, str]:
             f'<geom name="{n}/leg_l" {cls} type="capsule" fromto="{-0.018 * s} {-0.010 * s} {-0.032 * s} {-0.022 * s} {-0.040 * s} {-0.034 * s}" size="{0.012 * s}" {fur} mass="{m * 0.08}"/>'
             f'<geom name="{n}/leg_r" {cls} type="capsule" fromto="{0.018 * s} {-0.010 * s} {-0.032 * s} {0.022 * s} {-0.040 * s} {-0.034 * s}" size="{0.012 * s}" {fur} mass="{m * 0.08}"/>'
         )
-    else:  # towel: a folded hand towel, a 3x3 composite of soft pads joined by damped hinges
-        m = spec.mass or 0.06
-        px, py, pz = 0.021 * s, 0.019 * s, 0.012 * s
-        pad = lambda nm, p: (  # noqa: E731
-            f'<geom name="{n}/{nm}" {cls} type="box" size="{px} {py} {pz}" pos="{_f(p)}" material="{mat}" mass="{m / 9}"/>'
-        )
-        hinge = 'stiffness="0.05" damping="0.01" springref="0" range="-0.8 0.8"'
-        parts = [pad("c", (0, 0, 0))]
-        for side, (dx, dy, axis) in {"e": (1, 0, "0 1 0"), "w": (-1, 0, "0 -1 0"), "n": (0, 1, "-1 0 0"), "s": (0, -1, "1 0 0")}.items():
-            child = pad(side, (dx * px, dy * py, 0))
-            corners = ""
-            if side in "ew":
-                for cy in (1, -1):
-                    cax = "-1 0 0" if cy > 0 else "1 0 0"
-                    corners += (
-                        f'<body name="{n}/{side}{cy}" pos="{dx * px} {cy * py} 0">'
-                        f'<joint name="{n}/j_{side}{cy}" type="hinge" axis="{cax}" {hinge}/>'
-                        + pad(f"{side}{cy}", (0, cy * py, 0))
-                        + "</body>"
-                    )
-            parts.append(
-                f'<body name="{n}/{side}" pos="{dx * px} {dy * py} 0">'
-                f'<joint name="{n}/j_{side}" type="hinge" axis="{axis}" {hinge}/>{child}{corners}</body>'
-            )
-        geoms = "".join(parts)
+    else:  # towel: a rolled hand towel, a composite of 5 soft segments joined by damped ball joints
+        m = spec.mass or 0.08
+        r, half, gap = 0.024 * s, 0.010 * s, 0.026 * s
+
+        def seg(k):
+            return (f'<geom name="{n}/seg{k}" {cls} type="capsule" size="{r} {half}" quat="0.7071068 0 0.7071068 0" '
+                    f'material="{mat}" mass="{m / 5}"/>')
+
+        joint = 'type="ball" stiffness="0.08" damping="0.01" range="0 0.6"'
+
+        def chain(k, sign):
+            if k > 2:
+                return ""
+            return (f'<body name="{n}/s{"p" if sign > 0 else "m"}{k}" pos="{sign * gap} 0 0">'
+                    f'<joint name="{n}/j{"p" if sign > 0 else "m"}{k}" {joint}/>{seg(f"{sign * k:+d}")}{chain(k + 1, sign)}</body>')
+
+        geoms = seg("0") + chain(1, 1) + chain(1, -1)
     body = f'<body name="{n}" pos="{_f(pos)}" quat="{_f(q)}"><freejoint name="{n}/free"/>{geoms}</body>'
     return asset, body
 

@@ -163,7 +163,7 @@ def _hand(indent: str) -> str:
 {indent}  <geom class="palm" type="box" pos="0 0 0.058" size="0.016 0.036 0.050"/>
 {indent}  <site name="wrist" pos="0 0 0" size="0.006" rgba="0.2 0.2 1 1"/>
 {indent}  <site name="palm_center" pos="0.016 0 0.07" size="0.004" rgba="0.2 1 0.2 1"/>
-{indent}  <site name="grasp_center" pos="0.045 0 0.11" size="0.004" rgba="1 1 0.2 0.5"/>{fingers}{_thumb()}
+{indent}  <site name="grasp_center" pos="0.045 0.018 0.135" size="0.004" rgba="1 1 0.2 0.5"/>{fingers}{_thumb()}
 {indent}</body>
 """
 

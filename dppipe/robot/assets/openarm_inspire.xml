@@ -90,7 +90,7 @@
                       <geom class="palm" type="box" pos="0 0 0.058" size="0.016 0.036 0.050"/>
                       <site name="wrist" pos="0 0 0" size="0.006" rgba="0.2 0.2 1 1"/>
                       <site name="palm_center" pos="0.016 0 0.07" size="0.004" rgba="0.2 1 0.2 1"/>
-                      <site name="grasp_center" pos="0.045 0 0.11" size="0.004" rgba="1 1 0.2 0.5"/>
+                      <site name="grasp_center" pos="0.045 0.018 0.135" size="0.004" rgba="1 1 0.2 0.5"/>
             <body name="index_proximal" pos="0 0.0255 0.106">
               <inertial pos="0 0 0.01605" mass="0.012" diaginertia="1.2e-6 1.2e-6 3e-7"/>
               <joint name="index_mcp" class="finger" range="0 1.47"/>

@@ -1,0 +1,286 @@
+"""Writes `human_hand.xml`: a right human hand with MANO's kinematic topology and one smooth skin.
+
+Run `python -m dppipe.robot.assets.make_human_hand` (needs scikit-image, only here, at build time).
+
+Kinematics: wrist (a free body welded to a mocap body), thumb CMC (flexion + abduction), MCP, IP;
+fingers MCP (flexion + abduction), PIP, DIP: 20 position-controlled joints, 21 keypoints (bodies'
+origins + tip sites, MediaPipe order). Adult proportions (palm 95 mm wrist->middle MCP, middle finger
+45/28/24 mm, from anthropometric hand surveys, e.g. Buchholz et al. 1992 segment-length ratios of a
+~190 mm hand) that differ from the robot hand's (index 32.1 + 45.3 mm, palm 106 mm): that difference
+is the embodiment gap.
+
+Skin: one mesh made once by marching cubes on a smooth-union signed distance field of the rest pose
+(capsule phalanges, a rounded-box palm, a thenar pad, a tapered forearm; the smooth union makes the
+webbing), Taubin-smoothed, and bound to the bones with distance-based linear-blend weights; MuJoCo's
+<skin> deforms it with the bodies every frame. Collision geoms are capsules in geom group 3 (hidden
+when rendering); they move objects (contype 2 / conaffinity 1, like the robot).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).parent
+
+FINGERS = {  # name: MCP position in the hand frame, splay (rad), segment lengths, radius
+    "index": ((0.0, 0.028, 0.092), 0.10, (0.042, 0.025, 0.021), 0.0088),
+    "middle": ((0.0, 0.008, 0.095), 0.0, (0.046, 0.028, 0.023), 0.0092),
+    "ring": ((0.0, -0.012, 0.090), -0.10, (0.043, 0.027, 0.022), 0.0086),
+    "pinky": ((0.0, -0.030, 0.080), -0.22, (0.034, 0.020, 0.019), 0.0076),
+}
+THUMB_CMC = (0.010, 0.020, 0.022)
+THUMB_DIR = (0.35, 0.72, 0.60)
+THUMB_LEN = (0.046, 0.032, 0.026)
+THUMB_R = 0.0105
+FOREARM = 0.17
+HAND_NAMES = ("thumb", "index", "middle", "ring", "pinky")
+
+
+def _rot_to(d, x_hint=(1.0, 0.0, 0.0)) -> np.ndarray:
+    z = np.asarray(d, float)
+    z /= np.linalg.norm(z)
+    x = np.asarray(x_hint, float) - z * (np.asarray(x_hint) @ z)
+    x /= np.linalg.norm(x)
+    return np.stack([x, np.cross(z, x), z], axis=1)
+
+
+def _quat(R: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    x, y, z, w = Rotation.from_matrix(R).as_quat()
+    return np.array([w, x, y, z])
+
+
+def _f(v) -> str:
+    return " ".join(f"{float(x):.6g}" for x in np.ravel(v))
+
+
+def chains() -> dict[str, list[tuple[np.ndarray, np.ndarray, float, float]]]:
+    """Per finger: segments (start, end, r_start, r_end) in the hand frame at the rest pose."""
+    out = {}
+    for name, (mcp, splay, lens, r) in FINGERS.items():
+        d = np.array([0.0, np.sin(splay), np.cos(splay)])
+        p = np.array(mcp, float)
+        segs = []
+        for i, L in enumerate(lens):
+            q = p + d * L
+            segs.append((p, q, r * (1 - 0.07 * i), r * (1 - 0.07 * (i + 1))))
+            p = q
+        out[name] = segs
+    d = np.asarray(THUMB_DIR, float) / np.linalg.norm(THUMB_DIR)
+    p = np.array(THUMB_CMC, float)
+    segs = []
+    for i, L in enumerate(THUMB_LEN):
+        q = p + d * L
+        r0 = THUMB_R * (1.25 if i == 0 else 1 - 0.08 * i)
+        segs.append((p, q, r0, THUMB_R * (1 - 0.08 * (i + 1))))
+        p = q
+    out["thumb"] = segs
+    return out
+
+
+# ---- the signed distance field of the rest pose ------------------------------------------------------
+
+
+def _sd_round_cone(P, a, b, ra, rb):
+    ba = b - a
+    L = np.linalg.norm(ba)
+    t = np.clip(((P - a) @ ba) / (L * L), 0, 1)
+    r = ra + (rb - ra) * t
+    return np.linalg.norm(P - (a + t[:, None] * ba), axis=1) - r
+
+
+def _sd_round_box(P, c, half, r):
+    q = np.abs(P - c) - (np.asarray(half) - r)
+    return np.linalg.norm(np.maximum(q, 0), axis=1) + np.minimum(q.max(axis=1), 0) - r
+
+
+def _smin(a, b, k):
+    h = np.clip(0.5 + 0.5 * (b - a) / k, 0, 1)
+    return b + (a - b) * h - k * h * (1 - h)
+
+
+def sdf(P: np.ndarray) -> np.ndarray:
+    ch = chains()
+    palm = _sd_round_box(P, np.array([0.0, -0.001, 0.047]), (0.0135, 0.040, 0.050), 0.012)
+    d = palm
+    fore = _sd_round_cone(P, np.array([0.0, 0.0, 0.01]), np.array([0.0, 0.0, -FOREARM]), 0.024, 0.030)
+    d = _smin(d, fore, 0.015)
+    for name in ("index", "middle", "ring", "pinky"):
+        f = np.min([_sd_round_cone(P, *s) for s in ch[name]], axis=0)
+        d = _smin(d, f, 0.007)
+    th = np.min([_sd_round_cone(P, *s) for s in ch["thumb"]], axis=0)
+    d = _smin(d, th, 0.012)
+    return d
+
+
+def build_mesh(step: float = 0.003):
+    import trimesh
+    from skimage.measure import marching_cubes
+
+    lo = np.array([-0.035, -0.075, -FOREARM - 0.035])
+    hi = np.array([0.075, 0.115, 0.21])
+    axes = [np.arange(lo[i], hi[i] + step, step) for i in range(3)]
+    G = np.stack(np.meshgrid(*axes, indexing="ij"), -1)
+    vol = sdf(G.reshape(-1, 3)).reshape(G.shape[:3])
+    verts, faces, _, _ = marching_cubes(vol, 0.0, spacing=(step, step, step))
+    verts += lo
+    mesh = trimesh.Trimesh(verts, faces[:, ::-1], process=True)
+    trimesh.smoothing.filter_taubin(mesh, iterations=10)
+    return np.asarray(mesh.vertices), np.asarray(mesh.faces)
+
+
+def bone_weights(V: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Linear-blend weights: soft-min of the distance to each bone's segment, top 3 per vertex."""
+    ch = chains()
+    bones, dists = [], []
+    palm = _sd_round_box(V, np.array([0.0, -0.001, 0.047]), (0.0135, 0.040, 0.050), 0.012)
+    fore = _sd_round_cone(V, np.array([0.0, 0.0, 0.01]), np.array([0.0, 0.0, -FOREARM]), 0.024, 0.030)
+    bones.append("hh_palm")
+    dists.append(np.minimum(palm, fore) + 0.004)
+    for name, segs in ch.items():
+        for i, s in enumerate(segs):
+            bones.append(f"hh_{name}{i + 1}")
+            dists.append(_sd_round_cone(V, *s))
+    D = np.stack(dists, 1)
+    W = np.exp(-(D - D.min(1, keepdims=True)) / 0.0035)
+    top = np.argsort(-W, axis=1)[:, :3]
+    mask = np.zeros_like(W, bool)
+    np.put_along_axis(mask, top, True, axis=1)
+    W = np.where(mask & (W > 0.02), W, 0)
+    W /= W.sum(1, keepdims=True)
+    out = {}
+    for j, b in enumerate(bones):
+        ids = np.nonzero(W[:, j])[0]
+        out[b] = (ids, W[ids, j])
+    return out
+
+
+# ---- MJCF ---------------------------------------------------------------------------------------------
+
+
+def _finger_xml(name, segs, indent) -> tuple[str, list[str]]:
+    (mcp, splay, lens, r) = FINGERS[name]
+    d = np.array([0.0, np.sin(splay), np.cos(splay)])
+    R = _rot_to(d)
+    joints = [f"hh_{name}_abd", f"hh_{name}_mcp", f"hh_{name}_pip", f"hh_{name}_dip"]
+    xml = (
+        f'{indent}<body name="hh_{name}1" pos="{_f(mcp)}" quat="{_f(_quat(R))}">\n'
+        f'{indent}  <joint name="{joints[0]}" class="hh_abd" axis="1 0 0"/>\n'
+        f'{indent}  <joint name="{joints[1]}" class="hh_flex" axis="0 1 0"/>\n'
+        f'{indent}  <geom class="hh_col" fromto="0 0 0 0 0 {lens[0]}" size="{segs[0][2]:.4f}"/>\n'
+        f'{indent}  <body name="hh_{name}2" pos="0 0 {lens[0]}">\n'
+        f'{indent}    <joint name="{joints[2]}" class="hh_flex" axis="0 1 0"/>\n'
+        f'{indent}    <geom class="hh_col" fromto="0 0 0 0 0 {lens[1]}" size="{segs[1][2]:.4f}"/>\n'
+        f'{indent}    <body name="hh_{name}3" pos="0 0 {lens[1]}">\n'
+        f'{indent}      <joint name="{joints[3]}" class="hh_flex" axis="0 1 0"/>\n'
+        f'{indent}      <geom class="hh_col" fromto="0 0 0 0 0 {lens[2] - segs[2][3]}" size="{segs[2][2]:.4f}"/>\n'
+        f'{indent}      <site name="hh_{name}_tip" pos="0 0 {lens[2] - 0.002}" size="0.003"/>\n'
+        f"{indent}    </body>\n{indent}  </body>\n{indent}</body>\n"
+    )
+    return xml, joints
+
+
+def _thumb_xml(segs, indent) -> tuple[str, list[str]]:
+    R = _rot_to(THUMB_DIR, x_hint=(1.0, -0.3, 0.0))
+    L = THUMB_LEN
+    joints = ["hh_thumb_cmc_abd", "hh_thumb_cmc", "hh_thumb_mcp", "hh_thumb_ip"]
+    xml = (
+        f'{indent}<body name="hh_thumb1" pos="{_f(THUMB_CMC)}" quat="{_f(_quat(R))}">\n'
+        f'{indent}  <joint name="{joints[0]}" class="hh_tabd" axis="0 1 0"/>\n'
+        f'{indent}  <joint name="{joints[1]}" class="hh_tflex" axis="1 0 0"/>\n'
+        f'{indent}  <geom class="hh_col" fromto="0 0 0 0 0 {L[0]}" size="{segs[0][3]:.4f}"/>\n'
+        f'{indent}  <body name="hh_thumb2" pos="0 0 {L[0]}">\n'
+        f'{indent}    <joint name="{joints[2]}" class="hh_tflex" axis="1 0 0"/>\n'
+        f'{indent}    <geom class="hh_col" fromto="0 0 0 0 0 {L[1]}" size="{segs[1][2]:.4f}"/>\n'
+        f'{indent}    <body name="hh_thumb3" pos="0 0 {L[1]}">\n'
+        f'{indent}      <joint name="{joints[3]}" class="hh_tflex" axis="1 0 0"/>\n'
+        f'{indent}      <geom class="hh_col" fromto="0 0 0 0 0 {L[2] - segs[2][3]}" size="{segs[2][2]:.4f}"/>\n'
+        f'{indent}      <site name="hh_thumb_tip" pos="0 0 {L[2] - 0.002}" size="0.003"/>\n'
+        f"{indent}    </body>\n{indent}  </body>\n{indent}</body>\n"
+    )
+    return xml, joints
+
+
+def build(skin: bool = True, step: float = 0.003) -> str:
+    import mujoco
+
+    ch = chains()
+    parts, joints = [], []
+    x, j = _thumb_xml(ch["thumb"], "      ")
+    parts.append(x)
+    joints += j
+    for n in ("index", "middle", "ring", "pinky"):
+        x, j = _finger_xml(n, ch[n], "      ")
+        parts.append(x)
+        joints += j
+    acts = "\n".join(
+        f'    <position name="act_{jn}" joint="{jn}" class="{"hh_act_abd" if "abd" in jn else "hh_act"}"/>'
+        for jn in joints
+    )
+    body = f"""
+  <default>
+    <default class="human">
+      <geom type="capsule" contype="2" conaffinity="1" group="3" rgba="0.9 0.7 0.6 0.3" density="1000"
+            friction="1.5 0.02 0.0002" condim="4" solref="0.006 1" solimp="0.95 0.99 0.001 0.5 2"/>
+      <default class="hh_col"/>
+      <default class="hh_flex"><joint range="-0.15 1.7" damping="0.05" armature="0.0005"/></default>
+      <default class="hh_abd"><joint range="-0.3 0.3" damping="0.05" armature="0.0005"/></default>
+      <default class="hh_tflex"><joint range="-0.4 1.3" damping="0.05" armature="0.0005"/></default>
+      <default class="hh_tabd"><joint range="-0.4 1.4" damping="0.05" armature="0.0005"/></default>
+      <default class="hh_act"><position kp="8" kv="0.12" forcerange="-1.5 1.5"/></default>
+      <default class="hh_act_abd"><position kp="4" kv="0.08" forcerange="-0.6 0.6"/></default>
+    </default>
+  </default>
+  <worldbody>
+    <body name="human_mocap" mocap="true" pos="0 0 0.5"/>
+    <body name="hh_palm" pos="0 0 0.5" childclass="human" gravcomp="1">
+      <freejoint name="hh_free"/>
+      <inertial pos="0 0 0.04" mass="0.45" diaginertia="6e-4 5e-4 2e-4"/>
+      <geom name="hh_palm_col" type="box" pos="0 0 0.047" size="0.014 0.040 0.048"/>
+      <geom name="hh_forearm" type="capsule" fromto="0 0 -0.02 0 0 {-FOREARM}" size="0.026" contype="0" conaffinity="0"/>
+      <site name="hh_wrist" pos="0 0 0" size="0.004"/>
+{"".join(parts)}    </body>
+  </worldbody>
+  <equality>
+    <weld name="hh_weld" body1="human_mocap" body2="hh_palm" solref="0.005 1" solimp="0.95 0.99 0.001 0.5 2"/>
+  </equality>
+  <actuator>
+{acts}
+  </actuator>
+"""
+    xml = f'<mujoco model="human_hand">\n<!--{__doc__}-->\n  <compiler angle="radian" autolimits="true"/>{body}</mujoco>\n'
+    if not skin:
+        return xml
+    # bind pose: the bodies at qpos0 with the palm at the origin
+    m = mujoco.MjModel.from_xml_string(xml.replace('pos="0 0 0.5"', 'pos="0 0 0"'))
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    V, F = build_mesh(step)
+    weights = bone_weights(V)
+    bones = []
+    for b, (ids, w) in weights.items():
+        if not len(ids):
+            continue
+        bid = m.body(b).id
+        bones.append(
+            f'      <bone body="{b}" bindpos="{_f(d.xpos[bid])}" bindquat="{_f(d.xquat[bid])}" '
+            f'vertid="{" ".join(map(str, ids))}" vertweight="{" ".join(f"{x:.4f}" for x in w)}"/>'
+        )
+    skin_xml = (
+        f'  <deformable>\n    <skin name="hh_skin" rgba="0.87 0.68 0.57 1" inflate="0.0005" '
+        f'vertex="{" ".join(f"{x:.5f}" for x in V.ravel())}" face="{" ".join(map(str, F.ravel()))}">\n'
+        + "\n".join(bones)
+        + "\n    </skin>\n  </deformable>\n"
+    )
+    return xml.replace("</mujoco>\n", skin_xml + "</mujoco>\n")
+
+
+def main() -> None:
+    (HERE / "human_hand.xml").write_text(build())
+
+
+if __name__ == "__main__":
+    main()

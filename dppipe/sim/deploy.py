@@ -1,0 +1,709 @@
+"""Deploy a policy on the simulated robot, with the paper's protocol, and replay demonstrations open loop.
+
+The closed loop (paper, "Deployment"), once per policy call:
+
+1. Perception from the simulation's own sensors: the rendered stereo pair and segmentation masks of the
+   left view, through the extraction's own depth-lift code (`dppipe.vision.depth`: ROI stereo SGBM, the
+   eroded mask, outlier removal, 128 points per object), in the left camera frame, which is the world
+   frame (identity extrinsics). Options: `depth` (the rendered depth map instead of stereo matching, the
+   RGB-D path) and `privileged` (128 points on the camera-facing side of the objects' true geometry).
+2. The observation, built by the tokenizer and the training dataset themselves (`tokenize` on a one-call
+   episode, then `PolicyDataset.batch`), so that it is exactly what a training sample looks like: the
+   instruction's embedding, each object's name embedding and points (target first), identity
+   extrinsics, the robot's six keypoints from forward kinematics of the current joint state as the
+   hand token, and the last contact bits (the grip bits in force).
+3. The policy predicts a chunk of H future keypoint sets (and contact logits); each step of the chunk is
+   one frame at `policy_fps` after the observation.
+4. At every control step (20 Hz; physics at 2 ms, 25 steps per control period) the keypoint target for
+   that moment is taken from the chunk (linear interpolation between its frames), turned into joint
+   targets by position-only DLS IK on the wrist and five fingertip sites (`MujocoIK`, warm-started from
+   the previous solution, in the robot model's frame), and contact-force injection adds the per-finger
+   closing offsets ramped in while the sigmoid of the contact logit is over the threshold
+   (`ForceInjector`). Policies without a contact head (Point Policy) get the same IK without offsets.
+5. Re-planning: a new chunk when the current one is used up (`control: replan`, the paper's), or every
+   `replan_every` steps with temporal ensembling (`control: ensemble`, ACT's: every chunk that covers the
+   moment votes, weights exp(-m * i) with i = 0 the oldest).
+
+A trial ends on success (the env's check holds for `success_hold_s`), when the target falls off the
+table, or at the timeout (paper: 1 minute for pick and place).
+
+The protocol: per object, the start cells x trials per cell (paper: 4 x 6 = 24), each trial seeded by
+(seed, object, cell, trial); the results table has one row per method and one column per object plus
+the average, as success rates with Wilson 95% intervals (`results_table`).
+
+Open-loop replay (`replay`): a demonstration's ground-truth six keypoints and contacts, through the
+same IK and force injection, on the robot: the ceiling of what the representation allows.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+from typing import Any, Callable, Literal, Sequence
+
+import numpy as np
+from pydantic import Field, model_validator
+
+from dppipe.errors import ConfigError, StageError
+from dppipe.manifest import Frozen
+
+CONTROL_HZ = 20.0
+PERCEPTION = ("stereo", "depth", "privileged")
+
+
+# --- settings ------------------------------------------------------------------------------------------
+
+
+class DeployConfig(Frozen):
+    """How one trial runs (the control loop)."""
+
+    # --- time ---
+    timeout_s: float = Field(60.0, gt=0, description="Seconds of simulated time per trial (paper: 1 min for pick and place).")
+    policy_fps: float = Field(
+        30.0, gt=0, description="Frame rate of the training demonstrations: chunk step j is (j + 1) / fps after the observation."
+    )
+    success_hold_s: float = Field(0.5, ge=0, description="The env's success check must hold this long to end a trial early.")
+
+    # --- re-planning ---
+    control: Literal["replan", "ensemble"] = Field(
+        "replan", description="replan: a new chunk when the current one is used up (paper); ensemble: temporal ensembling."
+    )
+    replan_every: int | None = Field(
+        None, ge=1, description="Control steps between policy calls (default: the whole chunk for replan, 1 for ensemble)."
+    )
+    ensemble_m: float = Field(0.01, ge=0, description="ensemble: weight exp(-m * i) of the i-th oldest chunk (ACT).")
+
+    # --- perception ---
+    perception: Literal["stereo", "depth", "privileged"] = Field(
+        "stereo", description="stereo: SGBM on the rendered pair (paper); depth: the rendered depth map; "
+        "privileged: points on the objects' true geometry (camera-facing side, no occlusion)."
+    )
+    resolution: tuple[int, int] = Field((640, 360), description="Rendered (width, height) of each view.")
+    z_range_m: tuple[float, float] = Field((0.2, 1.5), description="Working depth range for lifting (m).")
+
+    # --- robot ---
+    contact_threshold: float = Field(0.5, gt=0, lt=1, description="Grip bit: sigmoid(contact logit) above this.")
+    ik_iterations: int = Field(50, ge=1, description="Online IK: first-phase iterations per control step (warm-started).")
+    ik_polish_iterations: int = Field(25, ge=0, description="Online IK: second-phase iterations.")
+
+    @model_validator(mode="after")
+    def _check(self):
+        w, h = self.resolution
+        if w < 32 or h < 32 or w % 2 or h % 2:
+            raise ValueError(f"resolution must be even and at least 32x32, got {w}x{h}")
+        if not 0 < self.z_range_m[0] < self.z_range_m[1]:
+            raise ValueError(f"z_range_m must satisfy 0 < near < far, got {self.z_range_m}")
+        return self
+
+
+class Protocol(Frozen):
+    """Which trials run (paper: every object from each of 4 cells, 6 trials each)."""
+
+    task: str = Field("pick-place", description="Task kind (pick-place | multi-object | novel) or a registered task name.")
+    objects: tuple[str, ...] = Field(
+        ("bottle", "box", "ball", "towel", "teddy"), min_length=1, description="Target objects, one table column each."
+    )
+    cells: tuple[int, ...] = Field((0, 1, 2, 3), min_length=1, description="Start cells of the 2x2 grid.")
+    trials_per_cell: int = Field(6, ge=1, description="Trials per object and cell (paper: 6, so 24 per object).")
+    seed: int = Field(0, description="Seed of the trials (start poses, looks, point sampling).")
+
+    @model_validator(mode="after")
+    def _check(self):
+        from dppipe.sim import tasks as TK
+        from dppipe.sim import world as W
+
+        bad = [c for c in self.cells if not 0 <= c < len(W.CELLS)]
+        if bad:
+            raise ValueError(f"cells must be in 0..{len(W.CELLS) - 1}, got {list(self.cells)}")
+        if len(set(self.cells)) != len(self.cells) or len(set(self.objects)) != len(self.objects):
+            raise ValueError(f"cells {list(self.cells)} and objects {list(self.objects)} must not repeat")
+        for o in self.objects:
+            try:
+                TK.resolve(self.task, o)
+            except ConfigError as exc:
+                raise ValueError(str(exc)) from None
+        return self
+
+
+def trial_seed(seed: int, object_index: int, cell: int, trial: int) -> int:
+    """The env seed of one trial: independent streams per (seed, object, cell, trial)."""
+    return int(np.random.SeedSequence([seed, object_index, cell, trial]).generate_state(1)[0])
+
+
+# --- statistics and the table --------------------------------------------------------------------------
+
+
+def wilson_interval(successes: int, trials: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (95% for the default z); (0, 1) without trials."""
+    k, n = int(successes), int(trials)
+    if n <= 0:
+        return 0.0, 1.0
+    if not 0 <= k <= n:
+        raise ConfigError(f"wilson_interval: successes must be in 0..{n}, got {k}")
+    p = k / n
+    z2 = z * z
+    denom = 1.0 + z2 / n
+    centre = (p + z2 / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def _cell(k: int, n: int) -> dict:
+    lo, hi = wilson_interval(k, n)
+    return {"successes": int(k), "trials": int(n), "rate": (k / n) if n else 0.0, "ci95": [lo, hi]}
+
+
+def results_table(rows: dict[str, dict[str, tuple[int, int]]], objects: Sequence[str], task: str = "pick-place",
+                  title: str | None = None) -> tuple[str, dict]:
+    """The paper's layout: one row per method, one column per object, then the average.
+
+    `rows`: method -> {object: (successes, trials)}. The average is the mean of the per-object rates (as
+    the paper's); its interval is Wilson's on the pooled trials (the same rate when every object has the
+    same number of trials). Returns (markdown, JSON-able dict)."""
+    objects = list(objects)
+    table: dict[str, Any] = {"task": task, "columns": [*objects, "avg"], "unit": "fraction", "rows": []}
+    head = ["Method", *[o.capitalize() for o in objects], "Avg."]
+    lines = []
+    if title:
+        lines += [f"**{title}**", ""]
+    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for method, per in rows.items():
+        cells = {}
+        for o in objects:
+            k, n = per.get(o, (0, 0))
+            cells[o] = _cell(k, n)
+        have = [c for c in cells.values() if c["trials"]]
+        K = sum(c["successes"] for c in have)
+        N = sum(c["trials"] for c in have)
+        avg = _cell(K, N)
+        avg["rate"] = float(np.mean([c["rate"] for c in have])) if have else 0.0
+        table["rows"].append({"method": method, "cells": cells, "avg": avg})
+
+        def fmt(c):
+            if not c["trials"]:
+                return "–"
+            lo, hi = c["ci95"]
+            return f"{100 * c['rate']:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]"
+
+        lines.append("| " + " | ".join([method, *[fmt(cells[o]) for o in objects], fmt(avg)]) + " |")
+    n_per = sorted({c["trials"] for r in table["rows"] for c in r["cells"].values() if c["trials"]})
+    lines += ["", f"Success rate (%) [Wilson 95% interval]; {task}; trials per object: "
+              + ", ".join(str(n) for n in n_per) + "."]
+    return "\n".join(lines) + "\n", table
+
+
+# --- the policy ----------------------------------------------------------------------------------------
+
+
+class PolicyRunner:
+    """A trained policy behind the deployment interface.
+
+    `act(instruction, names, points (K, 128, 3), obj_valid (K,), hand (n_obs, 6, 3), contacts (n_obs, 5))
+    -> (keypoints (H, 6, 3) metres, contact logits (H, 5) or None)`. The observation is built with the
+    tokenizer and `PolicyDataset` (see the module doc); `embed` is the text embedder the training set
+    was tokenized with.
+    """
+
+    def __init__(self, model, embed: Callable[[Sequence[str]], np.ndarray], name: str | None = None):
+        self.model = model.eval()
+        self.embed = embed
+        self.cfg = model.cfg
+        self.name = name or model.cfg.arch
+        self.mean = model.norm_mean.detach().cpu().numpy().astype(np.float32)
+        self.scale = float(model.norm_scale.detach().cpu().numpy().reshape(-1)[0])
+
+    @property
+    def horizon(self) -> int:
+        return int(self.cfg.horizon)
+
+    @property
+    def n_obs(self) -> int:
+        return int(self.cfg.n_obs)
+
+    @property
+    def has_contact(self) -> bool:
+        return bool(self.cfg.use_contact)
+
+    @classmethod
+    def from_artifact(cls, art, language: str = "auto", name: str | None = None) -> "PolicyRunner":
+        """From a train artifact (its `policy.safetensors`); the language backend is the training set's."""
+        from dppipe.policy.train import WEIGHTS, load_policy
+
+        if WEIGHTS not in art.manifest.files:
+            raise StageError(
+                f"artifact {art.stage}/{art.key[:12]} holds no '{WEIGHTS}' (files: {', '.join(art.manifest.files) or 'none'}); "
+                "the policy slot needs a train artifact"
+            )
+        model = load_policy(art.file_path(WEIGHTS))
+        lang = language if language != "auto" else language_of(art)
+        return cls(model, embedder(lang), name=name)
+
+    def observation(self, instruction: str, names: Sequence[str], points: np.ndarray, obj_valid: np.ndarray,
+                    hand: np.ndarray, contacts: np.ndarray) -> dict:
+        """The model's input batch (B = 1), built as training builds its samples."""
+        from dppipe.policy.dataset import PolicyDataset
+        from dppipe.policy.tokenize import EpisodeData, tokenize
+
+        n = self.n_obs
+        hand = np.asarray(hand, np.float32).reshape(n, 6, 3)
+        contacts = np.asarray(contacts, np.uint8).reshape(n, 5)
+        K = len(names)
+        pts = np.asarray(points, np.float32).reshape(K, -1, 3)
+        ep = EpisodeData(
+            name="deploy", keypoints=hand, instruction=instruction,
+            points=np.broadcast_to(pts, (n, *pts.shape)).copy() if K else None,
+            obj_valid=np.broadcast_to(np.asarray(obj_valid, bool).reshape(K), (n, K)).copy() if K else None,
+            obj_names=list(names), contacts=contacts,
+        )
+        arrays, _ = tokenize([ep], embed=self.embed, val_fraction=0.0)
+        ds = PolicyDataset(arrays, split="all", n_obs=n, horizon=self.horizon, mean=self.mean, scale=self.scale)
+        batch, _ = ds.batch(np.array([n - 1]))
+        return batch
+
+    def act(self, instruction: str, names: Sequence[str], points: np.ndarray, obj_valid: np.ndarray,
+            hand: np.ndarray, contacts: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        import torch
+
+        batch = self.observation(instruction, names, points, obj_valid, hand, contacts)
+        with torch.inference_mode():
+            out = self.model.generate(batch)
+            kp = self.model.denormalise_hand(out["hand"])[0].cpu().numpy().astype(np.float64)  # (H, 6, 3)
+        logits = out["contact_logits"]
+        return kp, (None if logits is None else logits[0].cpu().numpy().astype(np.float64))  # (H, 5)
+
+
+def embedder(language: str) -> Callable[[Sequence[str]], np.ndarray]:
+    from dppipe.policy import language as L
+
+    if language == "minilm":
+        return L.embed
+    if language == "hashed":
+        return L.hashed_embed
+    raise ConfigError(f"language backend '{language}' is not one of minilm, hashed")
+
+
+def language_of(art) -> str:
+    """The language backend of the dataset a policy was trained on: its own attrs, else its `dataset`
+    input's (the tokenize artifact's attrs['language']), else minilm (the tokenizer's default)."""
+    lang = art.attrs.get("language")
+    if lang:
+        return str(lang)
+    store = getattr(art, "store", None)
+    for key in art.input_keys().get("dataset", []) if hasattr(art, "input_keys") else []:
+        if store is None:
+            break
+        try:
+            ds = store.open(store.find(key), key)
+        except Exception:  # lineage not in this store (copied artifact): fall back to the default
+            continue
+        if ds.attrs.get("language"):
+            return str(ds.attrs["language"])
+    return "minilm"
+
+
+# --- perception ----------------------------------------------------------------------------------------
+
+
+class Perception:
+    """Object points of the current simulation state: (points (K, 128, 3) camera = world frame, NaN where
+    invalid; valid (K,)), in the env's object order (target first)."""
+
+    def __init__(self, env, mode: str = "stereo", z_range_m: tuple[float, float] = (0.2, 1.5), seed: int = 0):
+        from dppipe.vision import depth as D
+
+        if mode not in PERCEPTION:
+            raise ConfigError(f"perception '{mode}' is not one of {', '.join(PERCEPTION)}")
+        self.env, self.mode, self.z_range, self.seed = env, mode, tuple(z_range_m), seed
+        self.K = env.camera.K()
+        self.size = (env.camera.width, env.camera.height)
+        self.cfg = D.LiftConfig()  # the depth_lift stage's defaults
+        self.calls = 0
+        self.geo = None
+        if mode == "stereo":
+            st = env.sidecar().stereo
+            self.geo = D.StereoDepth(self.K, st.T(), self.size, self.z_range)
+
+    def __call__(self) -> tuple[np.ndarray, np.ndarray]:
+        from dppipe.vision import depth as D
+
+        env = self.env
+        K = len(env.object_names)
+        call, self.calls = self.calls, self.calls + 1
+        if self.mode == "privileged":
+            rng = np.random.default_rng([self.seed, call])
+            pts = np.stack([surface_points(env, k, self.cfg.n_points, rng) for k in range(K)])
+            return pts.astype(np.float32), np.ones(K, bool)
+        masks = env.masks()  # (K, H, W)
+        valid = masks.reshape(K, -1).any(axis=1)
+        if self.mode == "stereo":
+            left, right = env.render_stereo()
+            fn = lambda pix: self.geo.points_for_pixels(left, right, pix)  # noqa: E731
+        else:
+            depth = env.depth()
+            fn = lambda pix: [D.points_from_depth(depth, q, self.K, self.z_range) for q in pix]  # noqa: E731
+        pts, ok, _ = D.lift_episode(masks[None], valid[None], [(0, fn)], np.eye(4)[None], self.cfg,
+                                    seed=int(np.random.SeedSequence([self.seed, call]).generate_state(1)[0]))
+        return pts[0], ok[0]
+
+
+_GEOM = {"sphere": 2, "capsule": 3, "ellipsoid": 4, "cylinder": 5, "box": 6}
+
+
+def _geom_area(t: int, s: np.ndarray) -> float:
+    if t == _GEOM["sphere"]:
+        return 4 * math.pi * s[0] ** 2
+    if t == _GEOM["capsule"]:
+        return 4 * math.pi * s[0] * s[1] + 4 * math.pi * s[0] ** 2
+    if t == _GEOM["ellipsoid"]:
+        a, b, c = s[:3]
+        p = 1.6075
+        return 4 * math.pi * (((a * b) ** p + (a * c) ** p + (b * c) ** p) / 3) ** (1 / p)
+    if t == _GEOM["cylinder"]:
+        return 4 * math.pi * s[0] * s[1] + 2 * math.pi * s[0] ** 2
+    if t == _GEOM["box"]:
+        return 8 * (s[0] * s[1] + s[0] * s[2] + s[1] * s[2])
+    return 0.0
+
+
+def _sample_geom(t: int, s: np.ndarray, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """n surface points and outward normals of a primitive, in its own frame."""
+    if t in (_GEOM["sphere"], _GEOM["ellipsoid"]):
+        u = rng.standard_normal((n, 3))
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        ax = np.full(3, s[0]) if t == _GEOM["sphere"] else s[:3]
+        nrm = u / ax
+        return u * ax, nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
+    if t == _GEOM["box"]:
+        h = s[:3]
+        areas = np.array([h[1] * h[2], h[0] * h[2], h[0] * h[1]])
+        axis = rng.choice(3, n, p=areas / areas.sum())
+        sign = rng.choice([-1.0, 1.0], n)
+        p = rng.uniform(-1, 1, (n, 3)) * h
+        nrm = np.zeros((n, 3))
+        p[np.arange(n), axis] = sign * h[axis]
+        nrm[np.arange(n), axis] = sign
+        return p, nrm
+    r, hh = s[0], s[1]
+    side = 4 * math.pi * r * hh
+    ends = 2 * math.pi * r**2 if t == _GEOM["cylinder"] else 4 * math.pi * r**2
+    on_side = rng.random(n) < side / (side + ends)
+    th = rng.uniform(0, 2 * math.pi, n)
+    p = np.stack([r * np.cos(th), r * np.sin(th), rng.uniform(-hh, hh, n)], axis=1)
+    nrm = np.stack([np.cos(th), np.sin(th), np.zeros(n)], axis=1)
+    m = ~on_side
+    if m.any():
+        k = int(m.sum())
+        if t == _GEOM["cylinder"]:
+            rad = r * np.sqrt(rng.random(k))
+            a = rng.uniform(0, 2 * math.pi, k)
+            sg = rng.choice([-1.0, 1.0], k)
+            p[m] = np.stack([rad * np.cos(a), rad * np.sin(a), sg * hh], axis=1)
+            nrm[m] = np.stack([np.zeros(k), np.zeros(k), sg], axis=1)
+        else:  # capsule caps: hemispheres at +-hh
+            u = rng.standard_normal((k, 3))
+            u /= np.linalg.norm(u, axis=1, keepdims=True)
+            p[m] = r * u + np.outer(np.sign(u[:, 2]), [0, 0, hh])
+            nrm[m] = u
+    return p, nrm
+
+
+def surface_points(env, k: int, n: int, rng: np.random.Generator, candidates: int = 2048) -> np.ndarray:
+    """(n, 3) points on the camera-facing side of object k's true geometry, camera frame (privileged)."""
+    from dppipe.sim import world as W
+
+    m, d = env.model, env.data
+    gids = env._geoms[k]
+    types = m.geom_type[gids]
+    areas = np.array([_geom_area(int(t), m.geom_size[g]) for t, g in zip(types, gids)])
+    if not areas.sum() > 0:
+        raise StageError(f"object '{env.object_names[k]}' has no primitive geometry to sample")
+    which = rng.choice(len(gids), candidates, p=areas / areas.sum())
+    P, N = np.zeros((candidates, 3)), np.zeros((candidates, 3))
+    for i, g in enumerate(gids):
+        sel = np.flatnonzero(which == i)
+        if not len(sel):
+            continue
+        p, nrm = _sample_geom(int(types[i]), m.geom_size[g], len(sel), rng)
+        R = d.geom_xmat[g].reshape(3, 3)
+        P[sel] = p @ R.T + d.geom_xpos[g]
+        N[sel] = nrm @ R.T
+    cam = env.camera.left_pos()
+    facing = np.einsum("ij,ij->i", N, cam - P) > 0
+    pool = P[facing] if facing.sum() >= n // 4 else P
+    pick = rng.choice(len(pool), n, replace=len(pool) < n)
+    return W.to_cam(env.T_cam_from_mj, pool[pick])
+
+
+# --- the control loop ----------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class TrialResult:
+    success: bool
+    steps: int  # control steps run
+    time_s: float  # simulated seconds
+    reason: str  # success | timeout | dropped | demo-end
+    policy_calls: int = 0
+    ik_residual_mm: float = float("nan")  # median over control steps of the worst site's IK residual
+    frames: list | None = None  # left-view RGB frames when recording
+
+
+class _Robot:
+    """IK and force injection for one env: camera-frame keypoints -> actuated joint targets."""
+
+    def __init__(self, env, cfg: DeployConfig, kin=None):
+        from dppipe.robot.ik import IKConfig, MujocoIK
+        from dppipe.robot.inject import ForceInjector
+        from dppipe.robot.kinematics import RobotKinematics
+
+        if kin is None:
+            kin = RobotKinematics.from_manifest(env.robot, env.robot.model_path())
+        if list(kin.joint_names) != list(env.actuated_joints):
+            raise ConfigError(f"robot kinematics joints {kin.joint_names} differ from the env's {env.actuated_joints}")
+        self.kin = kin
+        self.T_base_from_cam = kin.T_base_from_camera(env.camera.T_mj_from_cam())
+        self.ik = MujocoIK(kin, IKConfig(iterations=cfg.ik_iterations, polish_iterations=cfg.ik_polish_iterations))
+        self.inject = ForceInjector(kin, dt=1.0 / CONTROL_HZ, threshold=cfg.contact_threshold)
+        self.q = env.qpos()
+        self.residuals: list[float] = []
+
+    def targets(self, keypoints_cam: np.ndarray, logits: np.ndarray | None = None, bits: np.ndarray | None = None) -> np.ndarray:
+        from dppipe.robot.kinematics import transform_points
+
+        x = transform_points(self.T_base_from_cam, keypoints_cam)
+        self.q = self.ik.solve(x, self.q)
+        res = self.ik.last_residual
+        if np.isfinite(res).any():
+            self.residuals.append(float(np.nanmax(res)))
+        if bits is not None:
+            return self.inject.update_bits(bits, self.q)
+        if logits is not None:
+            return self.inject.update(logits, self.q)
+        return self.q.copy()
+
+    def residual_mm(self) -> float:
+        return float(np.median(self.residuals) * 1e3) if self.residuals else float("nan")
+
+
+def _target_fell(env) -> bool:
+    from dppipe.sim import world as W
+
+    return bool(W.object_position(env.model, env.data, env.target)[2] < -0.05)
+
+
+class _Chunk:
+    """A predicted chunk and where it sits in time: frame j at t0 + (j + 1) / fps; frame -1 is the hand
+    at the observation."""
+
+    def __init__(self, t0: float, fps: float, current: np.ndarray, kp: np.ndarray, logits: np.ndarray | None):
+        self.t0, self.fps = t0, fps
+        self.kp = np.concatenate([current[None], kp])  # (H + 1, 6, 3)
+        self.logits = logits  # (H, 5) | None
+        self.H = len(kp)
+
+    def covers(self, t: float) -> bool:
+        return (t - self.t0) * self.fps - 1 <= self.H - 1 + 1e-9
+
+    def at(self, t: float) -> tuple[np.ndarray, np.ndarray | None]:
+        f = float(np.clip((t - self.t0) * self.fps, 0.0, self.H))  # index into kp with the current hand at 0
+        i = min(int(math.floor(f)), self.H - 1)
+        a = f - i
+        kp = (1 - a) * self.kp[i] + a * self.kp[i + 1]
+        lg = None if self.logits is None else self.logits[int(np.clip(round(f) - 1, 0, self.H - 1))]
+        return kp, lg
+
+
+def run_trial(policy: PolicyRunner, env, cfg: DeployConfig = DeployConfig(), *, seed: int = 0, record: bool = False,
+              kin=None, progress: Callable[[float, str], None] | None = None) -> TrialResult:
+    """One closed-loop trial of `policy` in `env` (freshly reset) until success, a drop or the timeout."""
+    dt = 1.0 / CONTROL_HZ
+    robot = _Robot(env, cfg, kin)
+    perceive = Perception(env, cfg.perception, cfg.z_range_m, seed=seed)
+    n_steps = int(round(cfg.timeout_s * CONTROL_HZ))
+    every = cfg.replan_every or (1 if cfg.control == "ensemble" else None)
+    hold = max(1, int(round(cfg.success_hold_s * CONTROL_HZ)))
+    hist_kp, hist_c = [env.keypoints()], [np.zeros(5, np.uint8)]  # per control step, at its start
+    chunks: list[_Chunk] = []
+    frames = [] if record else None
+    last_call, calls, ok_run, reason, step = -10**9, 0, 0, "timeout", 0
+    for step in range(n_steps):
+        t = step * dt
+        current = chunks[-1] if chunks else None
+        due = current is None or not current.covers(t + dt) or (every is not None and step - last_call >= every)
+        if due:
+            pts, valid = perceive()
+            # the hand history at the policy's frame spacing (repeat the first frame before the start)
+            back = [max(0, step - int(round(k * CONTROL_HZ / cfg.policy_fps))) for k in range(policy.n_obs - 1, -1, -1)]
+            hand = np.stack([hist_kp[b] for b in back])
+            con = np.stack([hist_c[b] for b in back])
+            kp, logits = policy.act(env.instruction, env.object_names, pts, valid, hand, con)
+            chunks.append(_Chunk(t, cfg.policy_fps, hist_kp[step], kp, logits if policy.has_contact else None))
+            if cfg.control == "replan":
+                chunks = chunks[-1:]
+            last_call, calls = step, calls + 1
+        live = [c for c in chunks if c.covers(t + dt)] or chunks[-1:]
+        if cfg.control == "ensemble":
+            w = np.exp(-cfg.ensemble_m * np.arange(len(live)))
+            w /= w.sum()
+            parts = [c.at(t + dt) for c in live]
+            target = sum(wi * p[0] for wi, p in zip(w, parts))
+            lg = None if parts[0][1] is None else sum(wi * p[1] for wi, p in zip(w, parts))
+            chunks = live
+        else:
+            target, lg = live[-1].at(t + dt)
+        ctrl = robot.targets(target, logits=lg)
+        env.step(ctrl)
+        hist_kp.append(env.keypoints())
+        hist_c.append(robot.inject.grip.astype(np.uint8))
+        if record:
+            frames.append(env.render_stereo()[0])
+        if progress is not None and step % 20 == 0:
+            progress(step / n_steps, f"t={t:.1f}s")
+        if env.success():
+            ok_run += 1
+            if ok_run >= hold:
+                reason = "success"
+                break
+        else:
+            ok_run = 0
+        if _target_fell(env):
+            reason = "dropped"
+            break
+    success = reason == "success" or (reason == "timeout" and env.success())
+    return TrialResult(bool(success), step + 1, (step + 1) * dt, "success" if success else reason, calls,
+                       robot.residual_mm(), frames)
+
+
+# --- the protocol ----------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Evaluation:
+    """Every trial of a protocol run, in order (object, cell, trial)."""
+
+    objects: list[str]
+    success: np.ndarray  # (N,) bool
+    object_index: np.ndarray  # (N,) int64
+    cell: np.ndarray  # (N,) int64
+    trial: np.ndarray  # (N,) int64
+    seed: np.ndarray  # (N,) int64 env seeds
+    steps: np.ndarray  # (N,) int64 control steps
+    policy_calls: np.ndarray  # (N,) int64
+    ik_residual_mm: np.ndarray  # (N,) float32, NaN when no IK ran
+    reasons: list[str]
+    videos: dict[str, str]  # file name -> local path
+
+    def counts(self) -> dict[str, tuple[int, int]]:
+        return {o: (int(self.success[self.object_index == i].sum()), int((self.object_index == i).sum()))
+                for i, o in enumerate(self.objects)}
+
+
+def video_trials(protocol: Protocol, n: int) -> set[tuple[int, int, int]]:
+    """Which trials are filmed: the first of each object in its first cell, then onward, n in all."""
+    order = sorted(((t, ci, oi) for oi in range(len(protocol.objects)) for ci in range(len(protocol.cells))
+                    for t in range(protocol.trials_per_cell)))
+    return {(oi, protocol.cells[ci], t) for t, ci, oi in order[:n]}
+
+
+def evaluate(policy: PolicyRunner, protocol: Protocol = Protocol(), cfg: DeployConfig = DeployConfig(), *,
+             videos: int = 0, video_dir: str | Path | None = None, robot=None,
+             progress: Callable[[float, str], None] | None = None) -> Evaluation:
+    """Run the protocol: every object x cell x trial, each in a fresh seeded env."""
+    from dppipe.robot.kinematics import RobotKinematics
+    from dppipe.sim.env import RobotEnv, load_manifest
+
+    if videos and video_dir is None:
+        raise ConfigError("evaluate: videos > 0 needs a video_dir")
+    manifest = load_manifest(robot)
+    kin = RobotKinematics.from_manifest(manifest, manifest.model_path())
+    film = video_trials(protocol, videos)
+    rows: dict[str, list] = {k: [] for k in ("success", "object_index", "cell", "trial", "seed", "steps", "calls", "res")}
+    reasons, vids = [], {}
+    total = len(protocol.objects) * len(protocol.cells) * protocol.trials_per_cell
+    done = 0
+    for oi, obj in enumerate(protocol.objects):
+        for cell in protocol.cells:
+            for t in range(protocol.trials_per_cell):
+                s = trial_seed(protocol.seed, oi, cell, t)
+                env = RobotEnv(protocol.task, obj, cell=cell, seed=s, resolution=tuple(cfg.resolution), robot=manifest)
+                try:
+                    rec = (oi, cell, t) in film
+                    res = run_trial(policy, env, cfg, seed=s, record=rec, kin=kin)
+                finally:
+                    env.close()
+                if rec and res.frames:
+                    from dppipe.io.write import write_mp4
+
+                    name = f"rollout_{obj}_cell{cell}_trial{t}_{'ok' if res.success else 'fail'}.mp4"
+                    path = Path(video_dir) / name
+                    write_mp4(path, res.frames, fps=CONTROL_HZ)
+                    vids[name] = str(path)
+                for k, v in (("success", res.success), ("object_index", oi), ("cell", cell), ("trial", t), ("seed", s),
+                             ("steps", res.steps), ("calls", res.policy_calls), ("res", res.ik_residual_mm)):
+                    rows[k].append(v)
+                reasons.append(res.reason)
+                done += 1
+                if progress is not None:
+                    progress(done / total, f"{obj} cell {cell} trial {t}: {res.reason}")
+    return Evaluation(
+        objects=list(protocol.objects), success=np.array(rows["success"], bool),
+        object_index=np.array(rows["object_index"], np.int64), cell=np.array(rows["cell"], np.int64),
+        trial=np.array(rows["trial"], np.int64), seed=np.array(rows["seed"], np.int64),
+        steps=np.array(rows["steps"], np.int64), policy_calls=np.array(rows["calls"], np.int64),
+        ik_residual_mm=np.array(rows["res"], np.float32), reasons=reasons, videos=vids,
+    )
+
+
+# --- open-loop replay ------------------------------------------------------------------------------------
+
+
+def replay(env, keypoints: np.ndarray, contacts: np.ndarray, fps: float, *, cfg: DeployConfig = DeployConfig(),
+           approach_s: float = 1.0, hold_s: float = 2.0, record: bool = False, kin=None) -> TrialResult:
+    """Open loop: a demonstration's six keypoints (T, 6, 3) camera frame and contacts (T, 5), at `fps`,
+    through IK and force injection (the ground-truth contact bits as grip bits) on the robot in `env`.
+
+    The robot first moves from its rest pose to the demonstration's first keypoints over `approach_s`
+    (linearly in keypoint space, hand open), then follows the demonstration at its own speed; after its
+    end the last targets are held for `hold_s` and the env's success check decides. Frames where the
+    demonstration's keypoints are NaN hold the previous target."""
+    kp = np.asarray(keypoints, np.float64)
+    c = np.asarray(contacts)
+    if kp.ndim != 3 or kp.shape[1:] != (6, 3) or c.shape != (len(kp), 5):
+        raise ConfigError(f"replay: keypoints must be (T, 6, 3) and contacts (T, 5); got {kp.shape} and {c.shape}")
+    good = np.isfinite(kp).all(axis=(1, 2))
+    if not good.any():
+        raise ConfigError("replay: the demonstration has no frame with all six keypoints")
+    first = int(np.argmax(good))
+    for t in range(first + 1, len(kp)):  # hold through gaps
+        if not good[t]:
+            kp[t] = kp[t - 1]
+    dt = 1.0 / CONTROL_HZ
+    robot = _Robot(env, cfg, kin)
+    start = env.keypoints()
+    frames = [] if record else None
+    n_app = max(1, int(round(approach_s * CONTROL_HZ)))
+    duration = (len(kp) - 1 - first) / fps
+    n_demo = int(math.floor(duration * CONTROL_HZ)) + 1
+    n_hold = int(round(hold_s * CONTROL_HZ))
+    step = 0
+    reason = "demo-end"
+    for step in range(n_app + n_demo + n_hold):
+        if step < n_app:
+            s = (step + 1) / n_app
+            s = s * s * (3 - 2 * s)
+            target, bits = (1 - s) * start + s * kp[first], np.zeros(5, bool)
+        else:
+            f = min((step - n_app) * dt * fps + first, len(kp) - 1)
+            i = min(int(math.floor(f)), len(kp) - 2) if len(kp) > 1 else 0
+            a = f - i
+            target = kp[i] if len(kp) == 1 else (1 - a) * kp[i] + a * kp[i + 1]
+            bits = c[int(round(f))] > 0
+        env.step(robot.targets(target, bits=bits))
+        if record:
+            frames.append(env.render_stereo()[0])
+        if _target_fell(env):
+            reason = "dropped"
+            break
+    ok = env.success()
+    return TrialResult(bool(ok), step + 1, (step + 1) * dt, "success" if ok else reason, 0, robot.residual_mm(), frames)
