@@ -133,23 +133,16 @@ def test_settings_are_validated():
         train({}, "/nonexistent", arch="vit")
 
 
-_DDP_SCRIPT = """
-import sys, numpy as np
-from dppipe.policy.train import train
-data = dict(np.load(sys.argv[1]))
-train(data, sys.argv[2], stage="pretrain", arch="dpp", sizes=dict(n_layer=1, n_head=2, n_embd=16,
-      pointnet_width=16, horizon=4), steps=3, batch_size=8, log_every=1, val_samples=8)
-"""
-
-
 def test_ddp_with_two_gloo_processes(data, tmp_path):
     np.savez(tmp_path / "data.npz", **data)
-    (tmp_path / "ddp.py").write_text(_DDP_SCRIPT)
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(Path(__file__).resolve().parents[1]))
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
-           str(tmp_path / "ddp.py"), str(tmp_path / "data.npz"), str(tmp_path / "out")]
+           "-m", "dppipe.policy.train", "--data", str(tmp_path / "data.npz"), "--out", str(tmp_path / "out"),
+           "--steps", "3", "--batch-size", "8", "--size", "n_layer=1", "--size", "n_embd=16",
+           "--size", "n_head=2", "--size", "pointnet_width=16", "--size", "horizon=4"]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-3000:]
     doc = json.loads((tmp_path / "out" / "policy.json").read_text())
     assert doc["metrics"]["world_size"] == 2 and doc["metrics"]["steps"] == 3
+    assert json.loads(proc.stdout.strip().splitlines()[-1])["world_size"] == 2  # rank 0 prints the metrics
     load_policy(tmp_path / "out")

@@ -33,7 +33,7 @@ class PolicyDataset:
             raise ConfigError(f"tokenized dataset lacks arrays {missing}; it has {sorted(arrays)}")
         if split not in ("train", "val", "all"):
             raise ConfigError(f"split '{split}' is not one of train, val, all")
-        self.a = arrays
+        self.a = {k: np.asarray(v) for k, v in arrays.items()}  # views, no copies
         self.n_obs, self.horizon = n_obs, horizon
         self.mean = np.asarray(arrays["norm_mean"] if mean is None else mean, np.float32).reshape(3)
         self.scale = float(np.asarray(arrays["norm_scale"] if scale is None else scale).reshape(-1)[0])
@@ -84,26 +84,25 @@ class PolicyDataset:
         hist = np.clip(t[:, None] + np.arange(-n + 1, 1), s[:, None], e[:, None] - 1)  # (B, n)
         fut = np.clip(t[:, None] + np.arange(1, H + 1), s[:, None], e[:, None] - 1)  # (B, H)
         a = self.a
-        obj_text = np.asarray(a["obj_text"])[self.ep[t]]  # (B, K), -1 = empty
-        pts = (np.asarray(a["points"][t], np.float32) - self.mean) / self.scale  # (B, K, 128, 3)
-        valid = np.asarray(a["obj_valid"][t], bool) & (obj_text >= 0)  # (B, K)
+        obj_text = a["obj_text"][self.ep[t]]  # (B, K), -1 = empty
+        pts = (a["points"][t].astype(np.float32) - self.mean) / self.scale  # (B, K, 128, 3)
+        valid = a["obj_valid"][t].astype(bool) & (obj_text >= 0)  # (B, K)
         pts[~valid] = 0.0
-        contacts = np.asarray(a["contacts"], np.float32)
-        cvalid = np.asarray(a["contact_valid"], bool)
+        contacts, cvalid = a["contacts"], a["contact_valid"]
         batch = {
-            "lang": self.emb[np.asarray(a["text"])[t]],  # (B, 384)
+            "lang": self.emb[a["text"][t]],  # (B, 384)
             "obj_sem": self.emb[obj_text],  # (B, K, 384)
             "obj_pts": pts,
             "obj_valid": valid,
             "extr": self.extr[t],  # (B, 12)
             "hand_obs": self.kp[hist],  # (B, n, 18)
-            "contact_obs": contacts[hist],  # (B, n, 5)
+            "contact_obs": contacts[hist].astype(np.float32),  # (B, n, 5)
         }
         targets = {
             "hand_fut": self.kp[fut],  # (B, H, 18)
-            "fut_mask": np.asarray(a["hand_valid"], bool)[fut],  # (B, H)
-            "contact_fut": contacts[fut],  # (B, H, 5)
-            "contact_mask": cvalid[fut],  # (B, H)
+            "fut_mask": a["hand_valid"][fut].astype(bool),  # (B, H)
+            "contact_fut": contacts[fut].astype(np.float32),  # (B, H, 5)
+            "contact_mask": cvalid[fut].astype(bool),  # (B, H)
         }
         conv = lambda d: {k: torch.from_numpy(np.ascontiguousarray(v)).to(device) for k, v in d.items()}
         return conv(batch), conv(targets)

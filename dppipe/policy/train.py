@@ -428,3 +428,50 @@ def _plot(history: dict, path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+# --- entry point for torchrun ------------------------------------------------------------------------
+
+
+def load_arrays(path: str | Path) -> dict[str, np.ndarray]:
+    """A tokenized dataset from an .npz file or a tokenize artifact's zarr folder."""
+    path = Path(path)
+    if path.suffix == ".npz" and path.is_file():
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    if (path / "zarr.json").is_file():
+        import zarr
+
+        g = zarr.open_group(str(path), mode="r", zarr_format=3)
+        return {k: np.asarray(g[k][...]) for k in g.array_keys()}
+    raise ConfigError(f"{path}: not a tokenized dataset (an .npz file or a tokenize artifact folder)")
+
+
+def main(argv: list[str] | None = None) -> None:
+    """`torchrun --nproc_per_node N -m dppipe.policy.train --data D --out DIR [--stage ...]`: data-parallel
+    training (DDP; gloo on CPUs, NCCL on GPUs), each rank taking its share of every global batch."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m dppipe.policy.train", description=main.__doc__)
+    ap.add_argument("--data", required=True, help="tokenized dataset: .npz or a tokenize artifact folder")
+    ap.add_argument("--out", required=True, help="run folder (resumes from its state.pt)")
+    ap.add_argument("--stage", default="pretrain", choices=STAGES)
+    ap.add_argument("--arch", default="dpp")
+    ap.add_argument("--init", default=None, help="a pretrained policy.safetensors (or its folder)")
+    ap.add_argument("--steps", type=int, default=2000)
+    ap.add_argument("--batch-size", type=int, default=64)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--size", action="append", default=[], metavar="NAME=INT", help="a PolicyConfig size, e.g. n_embd=256")
+    args = ap.parse_args(argv)
+    sizes = {}
+    for item in args.size:
+        name, _, value = item.partition("=")
+        sizes[name] = float(value) if name == "dropout" else int(value)
+    res = train(load_arrays(args.data), args.out, stage=args.stage, arch=args.arch, init=args.init, sizes=sizes,
+                steps=args.steps, batch_size=args.batch_size, seed=args.seed)
+    if _dist_env()[0] == 0:
+        print(json.dumps(res.metrics, sort_keys=True))
+
+
+if __name__ == "__main__":
+    main()
