@@ -316,3 +316,71 @@ def test_bad_requests_get_4xx(server):
     assert _req(srv, "POST", "/api/episodes/nope/labels", json.dumps({"intervals": {}}), {"Content-Type": "application/json"})[0] == 404
     assert _req(srv, "PUT", "/api/episodes/ep0/labels", "{}", {"Content-Type": "application/json"})[0] == 405
     assert _req(srv, "BREW", "/")[0] == 405
+
+
+# --- in a pipeline -----------------------------------------------------------------------------------
+
+
+def test_contact_step_in_a_pipeline_plans_runs_and_hits(tmp_path):
+    import yaml
+
+    from dppipe.manifest import Frozen, load_pipeline
+    from dppipe.run import Runner, plan
+    from dppipe.stage import ArraySpec, Outputs, Slot, Stage, register, unregister
+
+    class _P(Frozen):
+        pass
+
+    def arrays(ctx):  # the same hand and ball as write_upstream, for this episode's length
+        T = int(ctx.inputs["source"].attrs["n_frames"])
+        scratch = Store(tmp_path / f"scratch-{ctx.episode}")
+        hand, obj = write_upstream(scratch, ctx.episode, "0" * 64, T)
+        return scratch.open("hand_track", hand), scratch.open("depth_lift", obj)
+
+    class Hand(Stage):
+        name, version, Params, mode = "t_ca_hand", "1", _P, "episode"
+        slots = {"source": Slot(default="ingest")}
+
+        def outputs(self, p):
+            return {"keypoints": ArraySpec("float32", ("T", 6, 3)), "joints_cam": ArraySpec("float32", ("T", 21, 3)),
+                    "valid": ArraySpec("bool", ("T",))}
+
+        def run(self, ctx):
+            h, _ = arrays(ctx)
+            return Outputs(arrays={n: np.asarray(h.array(n)) for n in ("keypoints", "joints_cam", "valid")})
+
+    class Objects(Stage):
+        name, version, Params, mode = "t_ca_objects", "1", _P, "episode"
+        slots = {"source": Slot(default="ingest")}
+
+        def outputs(self, p):
+            return {"points": ArraySpec("float32", ("T", "K", 128, 3)), "valid": ArraySpec("bool", ("T", "K"))}
+
+        def run(self, ctx):
+            _, o = arrays(ctx)
+            return Outputs(arrays={n: np.asarray(o.array(n)) for n in ("points", "valid")}, attrs={"names": ["ball", "bowl"]})
+
+    register(Hand)
+    register(Objects)
+    try:
+        for i in range(2):
+            make_episode(tmp_path / "videos", name=f"ep{i}", n_frames=15, size=(32, 24), seed=i)
+        (tmp_path / "p.yaml").write_text(yaml.safe_dump({"name": "c", "steps": [
+            {"stage": "ingest"}, {"stage": "t_ca_hand"}, {"stage": "t_ca_objects"},
+            {"stage": "contact_annotate", "params": {"mode": "auto"}, "inputs": {"hand": "t_ca_hand", "objects": "t_ca_objects"}},
+        ]}))
+        pipe, _ = load_pipeline(tmp_path / "p.yaml")
+        store = Store(tmp_path / "cache")
+        first = Runner(store).run(plan(pipe, store, tmp_path / "videos"))
+        assert first.ok, [e.line() for e in first.failed]
+        again = Runner(store).run(plan(pipe, store, tmp_path / "videos"))
+        assert {e.kind for e in again.events if e.step == "contact_annotate"} == {"HIT"}
+        props = {ep: k for (step, ep), k in first.keys.items() if step == "contact_annotate"}
+        assert sorted(props) == ["ep0", "ep1"]
+        art = store.open("contact_annotate", props["ep0"])
+        assert set(art.spec.inputs) == {"hand", "objects", "source"}  # the optional video slot found ingest
+        assert art.array("contacts")[5:10, :2].all() and art.array("contacts").sum() == 10
+        assert [e["episode"] for e in Annotator(store, props).episodes()] == ["ep0", "ep1"]
+    finally:
+        unregister("t_ca_hand")
+        unregister("t_ca_objects")
