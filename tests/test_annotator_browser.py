@@ -83,6 +83,15 @@ def test_paint_index_interval_and_save(served, browser):
     assert page.evaluate("window.dppAnnot.S.labels[30 * 5 + 2]") == 1
     page.keyboard.press("Control+z")
     assert page.evaluate("window.dppAnnot.S.labels[30 * 5 + 2]") == 0
+    # play for a moment from frame 0, then pause: the frame moved on and stays put
+    page.keyboard.press("Home")
+    page.keyboard.press(" ")
+    page.wait_for_timeout(400)
+    page.keyboard.press(" ")
+    played = page.evaluate("window.dppAnnot.S.frame")
+    assert played > 0 and not page.evaluate("window.dppAnnot.S.playing")
+    page.wait_for_timeout(150)
+    assert page.evaluate("window.dppAnnot.S.frame") == played
     page.locator("#save").click()
     page.wait_for_selector("body[data-saved-key]", state="attached", timeout=20000)
     key = page.evaluate("document.body.dataset.savedKey")

@@ -7,8 +7,9 @@ No HTTP here (`server.py` serves this). Every label set is a `contact_annotate` 
   `run_stage(store, "contact_annotate", {"mode": "manual", "labels": ..., "proposal": KEY}, inputs=the
   proposal's inputs)`, so the proposal stays and `derived.proposal` links the two.
 
-An episode is *reviewed* when a manual or import artifact derived from its proposal exists, otherwise
-*proposed*. The labels shown are the newest review's, or the proposal's.
+An episode is *reviewed* when a manual or import artifact derived from its proposal (or labelling the
+same inputs) exists, otherwise *proposed*. The labels shown are the newest review's, or the proposal's.
+Each save also points the ref `contacts/<episode>` at the review, so `gc` never drops a person's work.
 """
 
 from __future__ import annotations

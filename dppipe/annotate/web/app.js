@@ -192,8 +192,18 @@ function pt(offset) {
 function drawView() {
   const W = view.width, H = view.height;
   const img = S.images[S.frame];
-  if (img && img.complete && img.naturalWidth) vctx.drawImage(img, 0, 0, W, H);
+  const shown = img && img.complete && img.naturalWidth;
+  if (shown) vctx.drawImage(img, 0, 0, W, H);
   else { vctx.fillStyle = "#000"; vctx.fillRect(0, 0, W, H); }
+  const notes = [];
+  if (S.desc && S.desc.video && img && img.complete && !img.naturalWidth) notes.push("frame not decodable");
+  if (!S.desc || !S.desc.video) notes.push("no video in the store for this episode");
+  if (S.overlay && S.ov && S.ov.joints && S.overlay[(S.frame * S.ov.joints) * 2] === NO_PIXEL) notes.push("hand not tracked");
+  if (notes.length) {
+    vctx.font = Math.max(12, Math.round(H / 24)) + "px sans-serif";
+    vctx.fillStyle = "rgba(255,255,255,0.85)";
+    vctx.fillText(notes.join(" · "), 8, H - 10);
+  }
   if (!S.overlay || !S.ov) return;
   const J = S.ov.joints, K = S.ov.objects, N = S.ov.points, t = S.frame;
   // object points: the target (first) brighter
