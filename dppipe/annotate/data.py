@@ -204,7 +204,7 @@ class Annotator:
                 known = ", ".join(self._entries) or "none"
                 raise ConfigError(f"no episode '{episode}' with a contact proposal in {self.store.url}; episodes: {known}") from None
 
-    def _next_episode(self, episode: str) -> str | None:
+    def next_episode(self, episode: str) -> str | None:
         with self._lock:
             names = list(self._entries)
         if episode not in names:
@@ -257,7 +257,7 @@ class Annotator:
             "names": list(objects.attrs.get("names", [])) if objects is not None else [],
             "labels": C.to_intervals(shown),
             "proposed": C.to_intervals(proposal),
-            "next": self._next_episode(episode),
+            "next": self.next_episode(episode),
             "fps": 30.0,
             "width": None,
             "height": None,

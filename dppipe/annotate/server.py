@@ -32,6 +32,7 @@ from dppipe.errors import DppipeError
 
 ASSETS = {"index.html": "text/html; charset=utf-8", "app.js": "text/javascript; charset=utf-8", "style.css": "text/css; charset=utf-8"}
 MAX_BODY = 1 << 20
+EPISODES_CACHED = 8  # descriptions and overlays kept in memory (a 10 s episode's overlay is ~0.3 MB)
 
 _EP = r"/api/episodes/(?P<ep>[^/]+)"
 ROUTES_GET = [
@@ -87,10 +88,11 @@ class AnnotatorServer(ThreadingHTTPServer):
             if hit is None:
                 hit = self.annotator.load(ep)
                 with self._cache_lock:
-                    self._episode_cache = {k: v for k, v in self._episode_cache.items() if not k.startswith(ep + "\0")}
+                    kept = [(k, v) for k, v in self._episode_cache.items() if not k.startswith(ep + "\0")]
+                    self._episode_cache = dict(kept[-(EPISODES_CACHED - 1) :])  # the most recent few
                     self._episode_cache[token] = hit
         desc = dict(hit[0])
-        desc["next"] = self.annotator._next_episode(ep)
+        desc["next"] = self.annotator.next_episode(ep)
         if prefetch_next and desc["next"] and desc["next"] != ep:
             self._prefetch(desc["next"])
         return desc, hit[1]
@@ -235,7 +237,7 @@ class Handler(BaseHTTPRequestHandler):
         except DppipeError as exc:
             return self._error(HTTPStatus.UNPROCESSABLE_ENTITY, str(exc))
         entry = self.server.annotator.entry(ep)
-        return self._json({"key": key, "state": entry.state, "next": self.server.annotator._next_episode(ep)})
+        return self._json({"key": key, "state": entry.state, "next": self.server.annotator.next_episode(ep)})
 
 
 def make_server(
