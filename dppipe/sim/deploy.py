@@ -88,7 +88,7 @@ class DeployConfig(Frozen):
     ik_polish_iterations: int = Field(25, ge=0, description="Online IK: second-phase iterations.")
 
     @model_validator(mode="after")
-    def _check(self):
+    def _check_control(self):
         w, h = self.resolution
         if w < 32 or h < 32 or w % 2 or h % 2:
             raise ValueError(f"resolution must be even and at least 32x32, got {w}x{h}")
@@ -109,7 +109,7 @@ class Protocol(Frozen):
     seed: int = Field(0, description="Seed of the trials (start poses, looks, point sampling).")
 
     @model_validator(mode="after")
-    def _check(self):
+    def _check_protocol(self):
         from dppipe.sim import tasks as TK
         from dppipe.sim import world as W
 
@@ -146,7 +146,9 @@ def wilson_interval(successes: int, trials: int, z: float = 1.959963984540054) -
     denom = 1.0 + z2 / n
     centre = (p + z2 / (2 * n)) / denom
     half = z * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
+    lo = 0.0 if k == 0 else max(0.0, centre - half)  # exact ends (no round-off at 0 and n)
+    hi = 1.0 if k == n else min(1.0, centre + half)
+    return lo, hi
 
 
 def _cell(k: int, n: int) -> dict:

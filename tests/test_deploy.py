@@ -1,0 +1,221 @@
+"""Deploy on the simulated robot: the closed loop with a tiny random policy, determinism, perception,
+open-loop replay, the Wilson interval and the results table, and the deploy stage in a store."""
+
+import math
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np
+import pytest
+import torch
+
+from dppipe.errors import ConfigError
+from dppipe.policy.language import hashed_embed
+from dppipe.policy.model import PointPolicy, PolicyConfig
+from dppipe.sim.deploy import (
+    DeployConfig, Perception, PolicyRunner, Protocol, evaluate, replay, results_table, run_trial, trial_seed,
+    wilson_interval,
+)
+from dppipe.sim.env import RobotEnv
+
+RES = (128, 72)
+TINY = dict(n_layer=1, n_head=2, n_embd=16, pointnet_width=16, horizon=4)
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def tiny_model(arch="dpp", contact=True, seed=0):
+    torch.manual_seed(seed)
+    m = PointPolicy(PolicyConfig(arch=arch, use_contact=contact, **TINY))
+    m.set_normalisation([0.0, 0.05, 0.55], [0.15])
+    return m.eval()
+
+
+def tiny_policy(arch="dpp", contact=True):
+    return PolicyRunner(tiny_model(arch, contact), hashed_embed)
+
+
+# --- statistics and the table ------------------------------------------------------------------------
+
+
+def test_wilson_interval_known_values():
+    z2 = 1.959963984540054**2
+    lo, hi = wilson_interval(0, 24)
+    assert lo == 0.0 and hi == pytest.approx(z2 / (24 + z2), abs=1e-12)  # closed form at k = 0
+    lo, hi = wilson_interval(24, 24)
+    assert hi == 1.0 and lo == pytest.approx(24 / (24 + z2), abs=1e-12)
+    lo, hi = wilson_interval(5, 10)
+    assert (round(lo, 4), round(hi, 4)) == (0.2366, 0.7634)  # the textbook value
+    lo, hi = wilson_interval(12, 24)
+    assert lo + hi == pytest.approx(1.0)  # symmetric about 1/2
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+    with pytest.raises(ConfigError, match="successes must be in 0..3"):
+        wilson_interval(4, 3)
+
+
+def test_results_table_paper_layout():
+    md, table = results_table({"dpp": {"bottle": (23, 24), "box": (18, 24)}, "point-policy": {"bottle": (0, 24), "box": (1, 24)}},
+                              ["bottle", "box"])
+    lines = md.splitlines()
+    assert lines[0] == "| Method | Bottle | Box | Avg. |"
+    assert lines[2].startswith("| dpp | 95.8 [")
+    assert table["columns"] == ["bottle", "box", "avg"]
+    row = table["rows"][0]
+    assert row["method"] == "dpp"
+    assert row["cells"]["box"]["rate"] == pytest.approx(0.75)
+    assert row["avg"]["rate"] == pytest.approx((23 / 24 + 18 / 24) / 2)
+    assert row["avg"]["trials"] == 48
+    lo, hi = row["cells"]["bottle"]["ci95"]
+    assert lo < 23 / 24 < hi
+
+
+def test_protocol_validates():
+    with pytest.raises(ValueError, match="cells must be in 0..3"):
+        Protocol(cells=(4,))
+    with pytest.raises(ValueError, match="unknown task 'pick-place/mug'"):
+        Protocol(objects=("mug",))
+    assert trial_seed(0, 1, 2, 3) == trial_seed(0, 1, 2, 3) != trial_seed(0, 1, 2, 4)
+
+
+# --- the closed loop ---------------------------------------------------------------------------------
+
+
+def test_short_episode_runs_with_a_tiny_policy():
+    env = RobotEnv("pick-place", "ball", cell=1, seed=3, resolution=RES)
+    q0 = env.qpos()
+    cfg = DeployConfig(timeout_s=1.0, resolution=RES, policy_fps=20.0)
+    res = run_trial(tiny_policy(), env, cfg, seed=3, record=True)
+    assert res.steps == 20 and res.reason == "timeout" and not res.success
+    assert res.policy_calls == 5  # a 4-step chunk at 20 fps: re-plan every 4 control steps
+    assert np.isfinite(res.ik_residual_mm)
+    assert len(res.frames) == 20 and res.frames[0].shape == (RES[1], RES[0], 3)
+    assert not np.allclose(env.qpos(), q0)  # the IK targets moved the robot
+
+
+def test_same_seed_same_result_and_ensemble():
+    cfg = DeployConfig(timeout_s=0.6, resolution=RES, control="ensemble", replan_every=3, policy_fps=20.0)
+    out = []
+    for _ in range(2):
+        env = RobotEnv("pick-place", "box", cell=0, seed=11, resolution=RES)
+        r = run_trial(tiny_policy(), env, cfg, seed=11)
+        out.append((r.steps, r.policy_calls, env.qpos(), env.keypoints()))
+    assert out[0][0] == out[1][0] == 12 and out[0][1] == 4
+    np.testing.assert_array_equal(out[0][2], out[1][2])
+    np.testing.assert_array_equal(out[0][3], out[1][3])
+
+
+def test_evaluate_protocol_is_deterministic(tmp_path):
+    pol = tiny_policy("point-policy", contact=False)  # no contact head: IK without closing offsets
+    proto = Protocol(objects=("ball", "towel"), cells=(0, 3), trials_per_cell=1, seed=5)
+    cfg = DeployConfig(timeout_s=0.3, resolution=RES, perception="depth")
+    a = evaluate(pol, proto, cfg, videos=1, video_dir=tmp_path)
+    b = evaluate(pol, proto, cfg)
+    assert a.objects == ["ball", "towel"] and list(a.cell) == [0, 3, 0, 3] and list(a.object_index) == [0, 0, 1, 1]
+    for k in ("success", "seed", "steps", "policy_calls", "ik_residual_mm"):
+        np.testing.assert_array_equal(getattr(a, k), getattr(b, k))
+    assert a.counts() == {"ball": (0, 2), "towel": (0, 2)}
+    (name, path), = a.videos.items()
+    assert name.startswith("rollout_ball_cell0_trial0") and os.path.getsize(path) > 0
+
+
+def test_perception_modes_agree():
+    env = RobotEnv("multi-object", "ball", cell=2, seed=1, resolution=(320, 180))
+    clouds = {}
+    for mode in ("stereo", "depth", "privileged"):
+        pts, ok = Perception(env, mode, seed=0)()
+        assert pts.shape == (4, 128, 3) and pts.dtype == np.float32
+        clouds[mode] = (pts, ok)
+    true = env.object_positions()
+    for mode, (pts, ok) in clouds.items():
+        assert ok[0], mode  # the target is seen in every mode
+        err = np.linalg.norm(pts[0].mean(0) - true[0])
+        assert err < 0.03, (mode, err)  # a visible-side cloud sits within a radius of the centre
+    from dppipe.vision.depth import chamfer_mm
+
+    # SGBM at 320 px: one pixel of disparity is ~2.5 cm of depth at 0.6 m
+    assert chamfer_mm(clouds["stereo"][0][0], clouds["depth"][0][0]) < 20.0
+
+
+def test_observation_matches_training_samples():
+    """The deploy observation is a tokenized sample: identity extrinsics, normalised hand, empty slots zero."""
+    pol = tiny_policy()
+    hand = np.tile(np.array([0.0, 0.0, 0.5], np.float32), (1, 6, 1))
+    pts = np.full((2, 128, 3), [0.1, 0.0, 0.6], np.float32)
+    b = pol.observation("pick the ball and place it in the bowl", ["ball", "box"], pts, np.array([True, False]),
+                        hand, np.array([[1, 0, 0, 0, 0]], np.uint8))
+    assert b["obj_valid"].tolist() == [[True, False, False, False]]
+    np.testing.assert_allclose(b["hand_obs"][0, 0, :3].numpy(), (np.array([0, 0, 0.5]) - pol.mean) / pol.scale, rtol=1e-6)
+    extr = b["extr"][0].numpy().reshape(3, 4)
+    np.testing.assert_allclose(extr[:, :3], np.eye(3))
+    np.testing.assert_allclose(extr[:, 3], -pol.mean / pol.scale, rtol=1e-6)
+    assert b["contact_obs"][0, 0].tolist() == [1, 0, 0, 0, 0]
+    np.testing.assert_allclose(b["lang"][0].numpy(), hashed_embed(["pick the ball and place it in the bowl"])[0])
+
+
+# --- open-loop replay ----------------------------------------------------------------------------------
+
+
+def test_replay_follows_reachable_keypoints():
+    env = RobotEnv("pick-place", "bottle", cell=0, seed=2, resolution=RES)
+    start = env.keypoints()
+    T = 20
+    drift = np.linspace(0, 1, T)[:, None, None] * np.array([0.03, 0.02, 0.0])
+    kp = start[None] + drift  # the rest hand slid 3.6 cm, 30 fps
+    res = replay(env, kp, np.zeros((T, 5), np.uint8), fps=30.0, approach_s=0.2, hold_s=0.5)
+    assert res.reason in ("demo-end", "success") and res.ik_residual_mm < 2.0
+    assert np.linalg.norm(env.keypoints()[0] - kp[-1, 0]) < 0.01  # the wrist got there
+    with pytest.raises(ConfigError, match="replay: keypoints must be"):
+        replay(env, kp[:, :5], np.zeros((T, 5)), fps=30.0)
+
+
+# --- the stage ---------------------------------------------------------------------------------------
+
+
+def test_deploy_stage_in_a_store(tmp_path):
+    from dppipe.manifest import Frozen
+    from dppipe.policy.train import WEIGHTS, save_policy
+    from dppipe.run import run_stage
+    from dppipe.stage import ArraySpec, Outputs, Stage, register, unregister
+    from dppipe.store import Store
+
+    weights = tmp_path / WEIGHTS
+    save_policy(tiny_model(), weights, {})
+
+    class _P(Frozen):
+        pass
+
+    class FakeTrain(Stage):  # shaped like the train stage's artifact
+        name, version, Params, mode = "t_policy", "1", _P, "set"
+        slots = {}
+
+        def outputs(self, p):
+            return {"history": ArraySpec("float32", ("S", 3))}
+
+        def run(self, ctx):
+            return Outputs(arrays={"history": np.zeros((1, 3), np.float32)}, attrs={"language": "hashed"},
+                           files={WEIGHTS: str(weights)})
+
+    register(FakeTrain)
+    try:
+        store = Store(tmp_path / "cache")
+        pk = run_stage(store, "t_policy", {})
+        params = {"objects": ["ball"], "cells": [1], "trials_per_cell": 1, "timeout_s": 0.4, "resolution": list(RES),
+                  "videos": 1, "policy_fps": 20.0}
+        key = run_stage(store, "deploy", params, inputs={"policy": pk})
+        art = store.open("deploy", key)
+        assert art.array("success").tolist() == [False]
+        assert art.array("steps").tolist() == [8] and art.array("cell").tolist() == [1]
+        assert art.attrs["table_markdown"].splitlines()[0] == "| Method | Ball | Avg. |"
+        assert art.attrs["table"]["rows"][0]["method"] == "dpp"
+        (video,) = art.attrs["videos"]
+        assert art.file_path(video).stat().st_size > 0
+        assert run_stage(store, "deploy", params, inputs={"policy": pk}) == key  # a cache hit
+    finally:
+        unregister("t_policy")
