@@ -240,21 +240,34 @@ def parse_name_list(text: str, limit: int = MAX_OBJECTS) -> list[str]:
 
 
 class QwenVLNamer:
-    """Qwen3-VL from a local folder (weights + processor). `names(image, instruction)` -> list of names."""
+    """Qwen3-VL from a local folder: `names(image, instruction)` -> list of names.
+
+    The inputs are built from the folder's tokenizer, image processor and chat template (the tokenizer's,
+    or `chat_template.jinja` / `chat_template.json` beside it), the way Qwen3VLProcessor builds them for
+    one image: the image placeholder is repeated once per merged patch (grid t*h*w / merge_size^2). This
+    avoids the processor class, which also constructs a video processor that needs torchvision."""
 
     def __init__(self, weights: str | Path, device: str | None = None, max_new_tokens: int = 48):
         from dppipe.vision.backends import load_pretrained
 
         self.weights = Path(weights)
-        self.model, self.processor, self.device = load_pretrained(
-            "qwen-vl", self.weights, model_class="Qwen3VLForConditionalGeneration", processor_class="AutoProcessor",
-            device=device,
+        self.model, self.image_processor, self.device = load_pretrained(
+            "qwen-vl", self.weights, model_class="Qwen3VLForConditionalGeneration",
+            processor_class="AutoImageProcessor", device=device,
         )
+        from transformers import AutoTokenizer
+
+        self.folder = self.model.name_or_path and Path(self.model.name_or_path) or self.weights
+        self.tokenizer = AutoTokenizer.from_pretrained(self.folder, local_files_only=True)
+        self.template = self.tokenizer.chat_template or _read_chat_template(Path(self.folder))
+        if not self.template:
+            raise StageError(f"qwen-vl: {self.folder} has no chat template (tokenizer, chat_template.jinja or .json)")
+        cfg = self.model.config
+        self.image_token = self.tokenizer.convert_ids_to_tokens(cfg.image_token_id)
         self.max_new_tokens = max_new_tokens
 
-    def answer(self, image: np.ndarray, instruction: str) -> str:
+    def inputs(self, image: np.ndarray, instruction: str) -> dict:
         import torch
-        from PIL import Image
 
         messages = [
             {
@@ -265,12 +278,32 @@ class QwenVLNamer:
                 ],
             }
         ]
-        prompt = self.processor.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
-        inputs = self.processor(text=[prompt], images=[Image.fromarray(image)], return_tensors="pt").to(self.device)
+        text = self.tokenizer.apply_chat_template(
+            messages, chat_template=self.template, tokenize=False, add_generation_prompt=True
+        )
+        vis = self.image_processor(images=[image], return_tensors="pt")
+        merge = int(getattr(self.image_processor, "merge_size", 2))
+        n_tokens = int(vis["image_grid_thw"][0].prod()) // (merge * merge)
+        if text.count(self.image_token) != 1:
+            raise StageError(f"qwen-vl: the chat template gave {text.count(self.image_token)} image placeholders, not 1")
+        text = text.replace(self.image_token, self.image_token * n_tokens)
+        enc = self.tokenizer([text], return_tensors="pt")
+        out = {
+            "input_ids": enc["input_ids"],
+            "attention_mask": enc["attention_mask"],
+            "pixel_values": vis["pixel_values"].to(self.model.dtype),
+            "image_grid_thw": vis["image_grid_thw"],
+        }
+        return {k: v.to(self.device) if isinstance(v, torch.Tensor) else v for k, v in out.items()}
+
+    def answer(self, image: np.ndarray, instruction: str) -> str:
+        import torch
+
+        inputs = self.inputs(image, instruction)
         with torch.no_grad():
             out = self.model.generate(**inputs, max_new_tokens=self.max_new_tokens, do_sample=False)
         new_tokens = out[:, inputs["input_ids"].shape[1] :]
-        return self.processor.batch_decode(new_tokens, skip_special_tokens=True)[0]
+        return self.tokenizer.batch_decode(new_tokens, skip_special_tokens=True)[0]
 
     def names(self, image: np.ndarray, instruction: str, limit: int = MAX_OBJECTS) -> list[str]:
         text = self.answer(image, instruction)
@@ -280,3 +313,13 @@ class QwenVLNamer:
                 f"qwen-vl ({self.weights}) gave no object names for instruction {instruction!r}; it answered {text!r}"
             )
         return names
+
+
+def _read_chat_template(folder: Path) -> str | None:
+    jinja = folder / "chat_template.jinja"
+    if jinja.is_file():
+        return jinja.read_text()
+    js = folder / "chat_template.json"
+    if js.is_file():
+        return json.loads(js.read_text()).get("chat_template")
+    return None

@@ -473,15 +473,48 @@ def fill_lost(masks: np.ndarray, valid: np.ndarray, interpolated: np.ndarray, ma
 
 
 class Sam3VideoSegmenter:
-    """transformers' Sam3VideoModel + Sam3VideoProcessor from a local folder; one text query per name."""
+    """transformers' Sam3VideoModel from a local folder; one text query per object name.
+
+    The frames are prepared as Sam3VideoProcessor prepares them (resized to the model's square input,
+    scaled to [0, 1], normalised with the folder's preprocessor mean/std, default 0.5/0.5) and the names
+    tokenised with the folder's tokenizer (padded to 32), straight into a Sam3VideoInferenceSession: the
+    processor class itself needs torchvision, which this environment's CPU torch cannot have beside it."""
 
     def __init__(self, weights: str | Path, device: str | None = None):
+        from transformers import AutoTokenizer
+
         from dppipe.vision.backends import load_pretrained
 
         self.weights = Path(weights)
-        self.model, self.processor, self.device = load_pretrained(
-            "sam3", weights, model_class="Sam3VideoModel", processor_class="Sam3VideoProcessor", device=device
-        )
+        self.model, _, self.device = load_pretrained("sam3", weights, model_class="Sam3VideoModel",
+                                                     processor_class=None, device=device)
+        self.folder = Path(self.model.name_or_path or self.weights)
+        self.tokenizer = AutoTokenizer.from_pretrained(self.folder, local_files_only=True)
+        size = int(self.model.config.detector_config.vision_config.backbone_config.image_size)
+        mean, std = [0.5] * 3, [0.5] * 3
+        for name in ("video_preprocessor_config.json", "preprocessor_config.json"):
+            f = self.folder / name
+            if f.is_file():
+                import json
+
+                pc = json.loads(f.read_text())
+                sz = pc.get("size") or {}
+                size = int(sz.get("height", size)) if isinstance(sz, dict) else int(sz)
+                mean, std = pc.get("image_mean", mean), pc.get("image_std", std)
+                break
+        self.size = size
+        self.mean = np.asarray(mean, np.float32)
+        self.std = np.asarray(std, np.float32)
+
+    def _pixels(self, frames: Sequence[np.ndarray]):
+        import cv2
+        import torch
+
+        out = np.empty((len(frames), 3, self.size, self.size), np.float32)
+        for i, f in enumerate(frames):
+            x = cv2.resize(f, (self.size, self.size), interpolation=cv2.INTER_LINEAR).astype(np.float32) / 255.0
+            out[i] = ((x - self.mean) / self.std).transpose(2, 0, 1)
+        return torch.from_numpy(out)
 
     def segment(
         self,
@@ -492,6 +525,7 @@ class Sam3VideoSegmenter:
         """`frames`: every frame in order, None for a corrupt one (the previous good frame stands in as the
         model's input there, and its output is discarded: those frames are invalid)."""
         import torch
+        from transformers.models.sam3_video.modeling_sam3_video import Sam3VideoInferenceSession
 
         T = len(frames)
         first = next((f for f in frames if f is not None), None)
@@ -502,11 +536,18 @@ class Sam3VideoSegmenter:
         for f in frames:
             last = f if f is not None else last
             filled.append(last)
-        dtype = torch.bfloat16 if self.device.startswith("cuda") else torch.float32
-        session = self.processor.init_video_session(
-            video=filled, inference_device=self.device, processing_device=self.device, dtype=dtype
+        dtype = self.model.dtype
+        session = Sam3VideoInferenceSession(
+            video=self._pixels(filled).to(self.device, dtype), video_height=h, video_width=w,
+            inference_device=self.device, video_storage_device=self.device, inference_state_device=self.device,
+            dtype=dtype,
         )
-        self.processor.add_text_prompt(session, list(names))
+        for name in names:
+            pid = session.add_prompt(name)
+            if pid not in session.prompt_input_ids:
+                enc = self.tokenizer(name, return_tensors="pt", padding="max_length", max_length=32, truncation=True)
+                session.prompt_input_ids[pid] = enc["input_ids"].to(self.device)
+                session.prompt_attention_masks[pid] = enc["attention_mask"].to(self.device)
         K = len(names)
         masks = np.zeros((T, K, h, w), np.uint8)
         valid = np.zeros((T, K), bool)
@@ -515,25 +556,41 @@ class Sam3VideoSegmenter:
         with torch.inference_mode():
             for n, out in enumerate(self.model.propagate_in_video_iterator(inference_session=session)):
                 t = int(out.frame_idx)
-                post = self.processor.postprocess_outputs(session, out)
-                ids = post["object_ids"].tolist()
-                scores = post["scores"].float().cpu().numpy()
-                mk = post["masks"].cpu().numpy()
+                per_name = self._objects(session, out, h, w)
                 for k, name in enumerate(names):
-                    owned = post["prompt_to_obj_ids"].get(name, [])
-                    if name not in chosen and owned:
-                        chosen[name] = max(owned, key=lambda i: scores[ids.index(i)])
+                    objs = per_name.get(name, {})
+                    if name not in chosen and objs:
+                        chosen[name] = max(objs, key=lambda i: objs[i][1])
                     oid = chosen.get(name)
-                    if oid is None or oid not in ids or frames[t] is None:
+                    if oid is None or oid not in objs or frames[t] is None:
                         continue
-                    j = ids.index(oid)
-                    if mk[j].any():
-                        masks[t, k] = mk[j]
-                        valid[t, k] = True
-                        score[t, k] = scores[j]
+                    m, sc = objs[oid]
+                    masks[t, k] = m
+                    valid[t, k] = True
+                    score[t, k] = sc
                 if progress is not None:
                     progress((n + 1) / T, f"sam3 frame {n + 1}/{T}")
         return SegmentResult(masks, valid, np.zeros_like(valid), score, list(names))
+
+    @staticmethod
+    def _objects(session, out, h: int, w: int) -> dict[str, dict[int, tuple[np.ndarray, float]]]:
+        """prompt text -> {object id: (mask at video size, score)} for one frame's output, without objects
+        the model suppressed or removed during its hot start, and without empty masks."""
+        import torch
+
+        hide = set(out.suppressed_obj_ids or []) | set(getattr(session, "hotstart_removed_obj_ids", set()))
+        result: dict[str, dict[int, tuple[np.ndarray, float]]] = {}
+        for oid, low in out.obj_id_to_mask.items():
+            if oid in hide:
+                continue
+            up = torch.nn.functional.interpolate(low.unsqueeze(1).float(), size=(h, w), mode="bilinear",
+                                                 align_corners=False)[0, 0]
+            m = (up > 0).cpu().numpy()
+            if not m.any():
+                continue
+            text = session.prompts[session.obj_id_to_prompt_id[int(oid)]]
+            result.setdefault(text, {})[int(oid)] = (m.astype(np.uint8), float(out.obj_id_to_score[oid]))
+        return result
 
 
 def mask_iou(pred: np.ndarray, gt: np.ndarray) -> float:
