@@ -18,7 +18,7 @@ keypoints, object points and contacts; said in `settings.data`). The machine is 
 at the start is in `settings`, and torch runs `--threads` threads (default 1: two threads on two busy
 cores spin against each other).
 
-    python bench/policy.py [--quick] [--threads N]
+    python bench/policy.py [--quick] [--threads N] [--only latency]
 """
 
 from __future__ import annotations
@@ -36,20 +36,25 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench.common import figure, note, parser  # noqa: E402
 
 
-def _latency(model, batch, use_cache: bool, reps: int) -> tuple[float, float]:
+def _latency(model, batch, use_cache: bool, reps: int) -> dict:
+    """Median wall time (the figure), the best run, and the median CPU time of this thread (what the
+    chunk costs without the preemption a shared machine adds), all in ms."""
     for _ in range(3):
         model.generate(batch, use_cache=use_cache)
-    ts = []
+    wall, cpu = [], []
     for _ in range(reps):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         model.generate(batch, use_cache=use_cache)
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts)) * 1000, float(np.min(ts)) * 1000
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.thread_time() - c0)
+    return {"median": float(np.median(wall)) * 1000, "best_ms": round(float(np.min(wall)) * 1000, 2),
+            "cpu_ms_median": round(float(np.median(cpu)) * 1000, 2)}
 
 
 def main() -> None:
     ap = parser(__doc__.split("\n")[0])
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--only", choices=["latency"], default=None, help="print only the latency figures")
     args = ap.parse_args()
     import torch
 
@@ -71,12 +76,14 @@ def main() -> None:
     torch.manual_seed(0)
     m = PointPolicy(PolicyConfig(use_contact=True)).eval()
     reps = 10 if args.quick else 40
-    kv, kv_best = _latency(m, batch, True, reps)
-    nokv, nokv_best = _latency(m, batch, False, reps)
     lat = dict(common, n_layer=default.n_layer, n_embd=default.n_embd, n_head=default.n_head,
                horizon=default.horizon, n_params=m.n_params(), batch=1, reps=reps)
-    figure("chunk_latency_ms_kv", round(kv, 2), "ms", "<= 20 ms on this CPU", best_ms=round(kv_best, 2), **lat)
-    figure("chunk_latency_ms_nokv", round(nokv, 2), "ms", "(reference for the KV cache)", best_ms=round(nokv_best, 2), **lat)
+    kv = _latency(m, batch, True, reps)
+    nokv = _latency(m, batch, False, reps)
+    figure("chunk_latency_ms_kv", round(kv.pop("median"), 2), "ms", "<= 20 ms on this CPU", **kv, **lat)
+    figure("chunk_latency_ms_nokv", round(nokv.pop("median"), 2), "ms", "(reference for the KV cache)", **nokv, **lat)
+    if args.only == "latency":
+        return
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
