@@ -29,7 +29,13 @@ $(STAMP): pyproject.toml | $(DEB_STAMP)
 	$(VENV)/bin/python -m pip install -q -e '.[test]'
 	@touch $@
 
-venv: $(DEB_STAMP) $(STAMP)
+# The embedded hand tracker's model is built from a wheel on PyPI (see `dppipe models fetch`).
+MODELS_DIR ?= models
+$(MODELS_DIR)/models.json: | $(STAMP)
+	@$(VENV)/bin/dppipe models fetch --dest $(MODELS_DIR) >/dev/null \
+	  || echo "warning: could not build the hand tracker model; tests that need it skip" >&2
+
+venv: $(DEB_STAMP) $(STAMP) $(MODELS_DIR)/models.json
 
 demo: venv
 	$(VENV)/bin/dppipe demo
