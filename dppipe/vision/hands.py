@@ -1,0 +1,383 @@
+"""Hand landmarks from video (MediaPipe Tasks HandLandmarker, VIDEO mode) and the hand-track pipeline:
+detect in every view, pick one hand per frame, triangulate (stereo) or lift (depth), decide handedness
+from geometry, estimate the sequence's shape, and fit the fixed-shape hand model (`handmodel`).
+
+Handedness. MediaPipe's Left/Right label comes from a classifier that is unreliable on rendered and
+dorsal views. We decide it from the 3D geometry instead (`handmodel.chirality_score`): fingers flex
+only towards the palm, and (index knuckle - pinky knuckle) × (middle knuckle - wrist) points out of the
+palm of a right hand but out of the back of a left one, so the sign of the fingers' curl along that
+normal tells the two apart. It is evaluated on the best metric 3D joints available (triangulated with
+stereo, depth-lifted with a sensor, else the detector's own 3D landmarks) and decided once per
+sequence by the median over frames. Only when the hand never curls enough to tell (|median| below a
+margin) does the majority MediaPipe label decide, and `handedness_source` says so.
+
+Scale on mono video without depth. Nothing in one image fixes metric size: a small near hand and a
+large far one look the same. There the shape's scale is MediaPipe's metric world landmarks, i.e. the
+network's learned prior of an adult hand, and the output is flagged `scale_source: "prior"`: depths
+(and so the 3D keypoints) are right only as far as the person's hand matches that prior. The fixed
+shape still removes the frame-to-frame scale jitter. With stereo the scale is triangulated, with RGB-D
+it comes from the depth sensor.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Callable, Iterable, Iterator
+
+import numpy as np
+
+from dppipe.vision import handmodel as hm
+
+Progress = Callable[[float, str], None]
+
+
+@dataclasses.dataclass
+class Candidate:
+    uv: np.ndarray  # (21, 2) pixels
+    world: np.ndarray  # (21, 3) metres, detector's camera-aligned frame around the hand centre
+    score: float
+    label: str  # MediaPipe's 'Left' / 'Right'
+
+
+class HandLandmarker:
+    """A thin wrapper over mediapipe's HandLandmarker in VIDEO mode (one per view)."""
+
+    def __init__(self, model_path: str | Path, num_hands: int = 2, min_detection: float = 0.5,
+                 min_presence: float = 0.5, min_tracking: float = 0.5):  # fmt: skip
+        from dppipe.errors import require_package
+
+        require_package("mediapipe", "the mediapipe hand backend")
+        from mediapipe.tasks.python import BaseOptions, vision
+
+        opts = vision.HandLandmarkerOptions(
+            base_options=BaseOptions(model_asset_path=str(model_path)),
+            running_mode=vision.RunningMode.VIDEO,
+            num_hands=num_hands,
+            min_hand_detection_confidence=min_detection,
+            min_hand_presence_confidence=min_presence,
+            min_tracking_confidence=min_tracking,
+        )
+        self._lm = vision.HandLandmarker.create_from_options(opts)
+        self._last_ms = -1
+
+    def detect(self, rgb: np.ndarray, t_ms: int) -> list[Candidate]:
+        import mediapipe as mp
+
+        t_ms = max(int(t_ms), self._last_ms + 1)  # VIDEO mode needs strictly increasing timestamps
+        self._last_ms = t_ms
+        h, w = rgb.shape[:2]
+        img = mp.Image(image_format=mp.ImageFormat.SRGB, data=np.ascontiguousarray(rgb))
+        res = self._lm.detect_for_video(img, t_ms)
+        out = []
+        for lms, wlms, cats in zip(res.hand_landmarks, res.hand_world_landmarks, res.handedness):
+            uv = np.array([[p.x * w, p.y * h] for p in lms], dtype=np.float64)
+            world = np.array([[p.x, p.y, p.z] for p in wlms], dtype=np.float64)
+            out.append(Candidate(uv, world, float(cats[0].score), cats[0].category_name))
+        return out
+
+    def close(self) -> None:
+        if self._lm is not None:
+            self._lm.close()
+            self._lm = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def detect_video(
+    frames: Iterable[tuple[int, np.ndarray]],
+    n_frames: int,
+    fps: float,
+    model_path: str | Path,
+    num_hands: int = 2,
+    progress: Progress | None = None,
+    what: str = "left",
+) -> list[list[Candidate]]:
+    """Candidates per frame index (frames missing from the iterator, e.g. undecodable, get none)."""
+    out: list[list[Candidate]] = [[] for _ in range(n_frames)]
+    with HandLandmarker(model_path, num_hands=num_hands) as lm:
+        for i, rgb in frames:
+            if i >= n_frames:
+                break
+            out[i] = lm.detect(rgb, round(i * 1000.0 / fps))
+            if progress and i % 10 == 0:
+                progress(i / max(n_frames, 1), f"hand landmarks ({what} view)")
+    return out
+
+
+# --- choosing one hand per frame ---------------------------------------------------------------------
+
+
+def select_track(cands: list[list[Candidate]], side: str = "auto") -> list[Candidate | None]:
+    """One candidate per frame: the one nearest the previous choice (wrist and centroid in pixels,
+    relative to the hand's size); the track starts at the most confident, largest detection.
+
+    `side` 'right' / 'left' admits only detections whose own 3D landmarks do not contradict that
+    handedness (per-detection chirality; a flat hand that decides nothing is admitted).
+    """
+    def admitted(c: Candidate) -> bool:
+        if side == "auto":
+            return True
+        s = float(hm.chirality_score(c.world))
+        return abs(s) < 0.05 or (s > 0) == (side == "right")
+
+    def size(c: Candidate) -> float:
+        return float(np.linalg.norm(c.uv.max(0) - c.uv.min(0)))
+
+    pool = [[c for c in cs if admitted(c)] for cs in cands]
+    chosen: list[Candidate | None] = [None] * len(pool)
+    start = None
+    best = -1.0
+    for i, cs in enumerate(pool):
+        for c in cs:
+            if c.score * size(c) > best:
+                best, start = c.score * size(c), i
+        if start is not None and i > start + 5:
+            break
+    if start is None:
+        return chosen
+    chosen[start] = max(pool[start], key=lambda c: c.score * size(c))
+
+    def nearest(cs: list[Candidate], ref: Candidate) -> Candidate | None:
+        if not cs:
+            return None
+        scale = max(size(ref), 1.0)
+        d = [(np.linalg.norm(c.uv[0] - ref.uv[0]) + np.linalg.norm(c.uv.mean(0) - ref.uv.mean(0))) / scale for c in cs]
+        k = int(np.argmin(d))
+        return cs[k] if d[k] < 1.5 or len(cs) == 1 else None
+
+    for direction in (1, -1):
+        ref = chosen[start]
+        i = start + direction
+        while 0 <= i < len(pool):
+            c = nearest(pool[i], ref)
+            chosen[i] = c
+            if c is not None:
+                ref = c
+            i += direction
+    return chosen
+
+
+def stack_track(track: list[Candidate | None]) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str | None]]:
+    """uv (T, 21, 2), world (T, 21, 3), score (T,) with NaN / 0 where no hand, labels."""
+    T = len(track)
+    uv = np.full((T, 21, 2), np.nan)
+    world = np.full((T, 21, 3), np.nan)
+    score = np.zeros(T)
+    labels: list[str | None] = [None] * T
+    for i, c in enumerate(track):
+        if c is not None:
+            uv[i], world[i], score[i], labels[i] = c.uv, c.world, c.score, c.label
+    return uv, world, score, labels
+
+
+# --- stereo -------------------------------------------------------------------------------------------
+
+
+def undistort_px(uv: np.ndarray, K: np.ndarray, dist: list[float] | None) -> np.ndarray:
+    """Undistorted pixel coordinates (same K); identity without distortion coefficients."""
+    if not dist or not np.any(dist):
+        return uv
+    import cv2
+
+    flat = uv.reshape(-1, 1, 2)
+    ok = np.isfinite(flat).all(-1).ravel()
+    out = np.full_like(flat, np.nan)
+    if ok.any():
+        out[ok] = cv2.undistortPoints(flat[ok].astype(np.float64), K, np.asarray(dist, np.float64), P=K)
+    return out.reshape(uv.shape)
+
+
+def fundamental(K_l: np.ndarray, K_r: np.ndarray, T_r_from_l: np.ndarray) -> np.ndarray:
+    R, t = T_r_from_l[:3, :3], T_r_from_l[:3, 3]
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    return np.linalg.inv(K_r).T @ tx @ R @ np.linalg.inv(K_l)
+
+
+def epipolar_px(F: np.ndarray, uv_l: np.ndarray, uv_r: np.ndarray) -> np.ndarray:
+    """Symmetric epipolar distance per point (..., N) in pixels."""
+    hl = np.concatenate([uv_l, np.ones_like(uv_l[..., :1])], -1)
+    hr = np.concatenate([uv_r, np.ones_like(uv_r[..., :1])], -1)
+    lr = hl @ F.T  # lines in the right image
+    ll = hr @ F  # lines in the left image
+    num = np.abs(np.sum(hr * lr, -1))
+    return 0.5 * (num / np.hypot(lr[..., 0], lr[..., 1]) + num / np.hypot(ll[..., 0], ll[..., 1]))
+
+
+def triangulate(uv_l: np.ndarray, uv_r: np.ndarray, K_l: np.ndarray, K_r: np.ndarray, T_r_from_l: np.ndarray) -> np.ndarray:
+    """Linear (DLT) triangulation of matched pixels (..., 2) -> points (..., 3) in the left camera frame."""
+    P1 = K_l @ np.hstack([np.eye(3), np.zeros((3, 1))])
+    P2 = K_r @ T_r_from_l[:3, :]
+    shp = uv_l.shape[:-1]
+    a = uv_l.reshape(-1, 2)
+    b = uv_r.reshape(-1, 2)
+    A = np.stack([
+        a[:, 0:1] * P1[2] - P1[0], a[:, 1:2] * P1[2] - P1[1],
+        b[:, 0:1] * P2[2] - P2[0], b[:, 1:2] * P2[2] - P2[1],
+    ], axis=1)  # (N, 4, 4)  # fmt: skip
+    out = np.full((a.shape[0], 3), np.nan)
+    ok = np.isfinite(A).all(axis=(1, 2))
+    if ok.any():
+        _, _, Vt = np.linalg.svd(A[ok])
+        X = Vt[:, -1]
+        out[ok] = X[:, :3] / X[:, 3:4]
+    return out.reshape(*shp, 3)
+
+
+def match_right(left: list[Candidate | None], right: list[list[Candidate]], F: np.ndarray,
+                max_epi_frac: float = 0.08) -> list[Candidate | None]:  # fmt: skip
+    """For each chosen left-view hand, the right-view detection on its epipolar lines (mean symmetric
+    epipolar distance under `max_epi_frac` of the hand's size in pixels), or None."""
+    out: list[Candidate | None] = []
+    for lc, rcs in zip(left, right):
+        if lc is None or not rcs:
+            out.append(None)
+            continue
+        size = max(float(np.linalg.norm(lc.uv.max(0) - lc.uv.min(0))), 1.0)
+        d = [float(np.mean(epipolar_px(F, lc.uv, rc.uv))) for rc in rcs]
+        k = int(np.argmin(d))
+        out.append(rcs[k] if d[k] < max_epi_frac * size else None)
+    return out
+
+
+def lift_depth(uv: np.ndarray, depth: np.ndarray, K: np.ndarray, win: int = 2) -> np.ndarray:
+    """(21, 2) pixels + (H, W) depth in metres -> (21, 3) points; NaN where depth is missing (0/NaN)."""
+    H, W = depth.shape
+    out = np.full((uv.shape[0], 3), np.nan)
+    for j, (u, v) in enumerate(uv):
+        if not (np.isfinite(u) and np.isfinite(v)):
+            continue
+        x, y = int(round(u)), int(round(v))
+        patch = depth[max(0, y - win): y + win + 1, max(0, x - win): x + win + 1]
+        vals = patch[np.isfinite(patch) & (patch > 0)]
+        if vals.size == 0:
+            continue
+        z = float(np.median(vals))
+        out[j] = [(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z]
+    return out
+
+
+# --- the whole hand track --------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class TrackResult:
+    fit: hm.HandFit
+    shape: hm.SkeletonShape
+    handedness_source: str  # geometry | mediapipe-label | given
+    handedness_info: dict
+    raw_world: np.ndarray  # (T, 21, 3) detector 3D landmarks, left view (NaN where none)
+    raw_placed: np.ndarray  # (T, 21, 3) those landmarks placed in the camera frame (per-frame scale)
+    xyz: np.ndarray | None  # (T, 21, 3) triangulated / depth-lifted joints, or None
+    detected: np.ndarray  # (T,) hand found in the left view
+    detected_right: np.ndarray | None
+    labels: list[str | None]
+
+
+def track_from_candidates(
+    left: list[list[Candidate]],
+    K: np.ndarray,
+    right: list[list[Candidate]] | None = None,
+    K_right: np.ndarray | None = None,
+    T_right_from_left: np.ndarray | None = None,
+    depth_xyz: np.ndarray | None = None,
+    side: str = "auto",
+    model: str = "skeleton",
+    mano_path: str | Path | None = None,
+    weights: hm.FitWeights = hm.FitWeights(),
+    progress: Progress | None = None,
+) -> TrackResult:
+    """From per-frame detector candidates to the fitted fixed-shape hand (left camera frame).
+
+    `depth_xyz` (T, 21, 3): optional depth-lifted joints (see `lift_depth`) for RGB-D sources; it is
+    used only where it is finite.
+    """
+    track = select_track(left, side if side != "auto" else "auto")
+    uv_l, world, score, labels = stack_track(track)
+    T = len(track)
+    views = [hm.View(K)]
+    uv_views = [uv_l]
+    xyz = None
+    scale_source = "prior"
+    det_r = None
+    if right is not None:
+        if K_right is None or T_right_from_left is None:
+            raise ValueError("stereo needs the right intrinsics and T_right_from_left")
+        F = fundamental(K, K_right, T_right_from_left)
+        rtrack = match_right(track, right, F)
+        uv_r, _, score_r, _ = stack_track(rtrack)
+        det_r = np.isfinite(uv_r).all(axis=(1, 2))
+        views.append(hm.View(K_right, T_right_from_left))
+        uv_views.append(uv_r)
+        xyz = triangulate(uv_l, uv_r, K, K_right, T_right_from_left)
+        bad = ~(xyz[..., 2] > 0.05).all(-1) | ~(xyz[..., 2] < 5.0).all(-1)
+        xyz[bad] = np.nan
+        scale_source = "triangulated"
+    elif depth_xyz is not None:
+        xyz = np.asarray(depth_xyz, dtype=np.float64)
+        scale_source = "depth"
+    detected = np.isfinite(uv_l).all(axis=(1, 2))
+
+    # the shape: bone lengths (and palm layout) from the best metric 3D per frame, medians
+    if scale_source == "depth":
+        # sensor depth sees the skin, not the joint centres, and fingers occlude each other: take only
+        # the palm's size from it and the proportions from the detector
+        pal = [5, 9, 13, 17]
+        d_lift = np.linalg.norm(xyz[:, pal] - xyz[:, :1], axis=-1)
+        d_rel = np.linalg.norm(world[:, pal] - world[:, :1], axis=-1)
+        ratio = np.nanmedian(d_lift / d_rel, axis=1)
+        s = float(np.nanmedian(ratio)) if np.isfinite(ratio).any() else 1.0
+        if not np.isfinite(ratio).any():
+            scale_source = "prior"
+        metric = world * s
+    elif scale_source == "triangulated" and np.isfinite(xyz).all(axis=(1, 2)).sum() >= 3:
+        metric = xyz
+    else:
+        scale_source = "prior"  # mono, or stereo that never triangulated: the detector's hand-size prior
+        metric = world
+
+    # handedness from geometry on the best 3D available
+    geo = xyz if (xyz is not None and np.isfinite(xyz).all(axis=(1, 2)).sum() >= 3 and scale_source == "triangulated") else world
+    if side in ("left", "right"):
+        handedness, source, info = side, "given", {}
+    else:
+        handedness, info = hm.decide_handedness(geo)
+        source = "geometry"
+        if handedness is None:
+            votes = [lab for lab in labels if lab]
+            handedness = "left" if votes and votes.count("Left") > votes.count("Right") else "right"
+            source = "mediapipe-label"
+
+    if not detected.any():
+        shape = hm.SkeletonShape(hm.DEFAULT_BONE_LENGTHS.copy(), scale_source="default")
+        fit = hm.fit_sequence(hm.HandObservations(uv_views, None, None, score), views,
+                              hm.SkeletonModel(shape), handedness, weights)  # fmt: skip
+        return TrackResult(fit, shape, source, info, world, world.copy(), xyz, detected, det_r, labels)
+
+    shape = hm.estimate_shape(metric, handedness, scale_source)
+    if model == "mano":
+        from dppipe.vision.mano import ManoHand, load_mano
+
+        hand_model = ManoHand(load_mano(mano_path), target_lengths=shape.bone_lengths)
+    else:
+        hand_model = hm.SkeletonModel(shape)
+
+    # per-frame starting points: triangulated where possible, else the detector's 3D landmarks
+    # rescaled to the sequence's shape and placed along the viewing rays
+    raw_placed = np.full((T, 21, 3), np.nan)
+    ratio = np.nanmedian(hm.bone_lengths(world), axis=0)
+    s_fit = float(np.median(hand_model.bone_lengths() / ratio)) if np.isfinite(ratio).all() else 1.0
+    init = np.full((T, 21, 3), np.nan)
+    for t in np.flatnonzero(detected):
+        raw_placed[t] = hm.place_relative(world[t], uv_l[t], K, 1.0)
+        init[t] = hm.place_relative(world[t], uv_l[t], K, s_fit)
+    if xyz is not None and scale_source == "triangulated":
+        tri_ok = np.isfinite(xyz).all(axis=(1, 2))
+        init[tri_ok] = xyz[tri_ok]
+    obs = hm.HandObservations(uv_views, xyz, world, score)
+    fit = hm.fit_sequence(obs, views, hand_model, handedness, weights, init_xyz=init, progress=progress)
+    return TrackResult(fit, shape, source, info, world, raw_placed, xyz, detected, det_r, labels)
