@@ -12,13 +12,14 @@ Figures (one JSON line each on stdout):
 - val_l1_mm_dpp_without_contact_input: dpp with the same pretraining, fine-tuned without the contact
   channel (the paper reports lower trajectory loss with it); and contact_l1_ratio = with / without.
 
-Demonstrations: the simulated world's synthesizer (`dppipe.sim.synth.synthesize`) is not on main yet, so
-the val-L1 figures train on `dppipe.policy.synthetic` reach-grasp-lift trajectories (ground-truth
-keypoints, object points and contacts; said in `settings.data`). The machine is shared: the load average
+Demonstrations: with `--synth-pre DIR --synth-ft DIR` (folders written by `dppipe.sim.synth.synthesize`,
+the first with diverse=True), the ground-truth arrays of those demonstrations: keypoints and contacts as
+recorded, object points lifted from the ground-truth masks and depth (no extraction models in the loop).
+Without them, `dppipe.policy.synthetic` reach-grasp-lift trajectories. `settings.data` says which. The machine is shared: the load average
 at the start is in `settings`, and torch runs `--threads` threads (default 1: two threads on two busy
 cores spin against each other).
 
-    python bench/policy.py [--quick] [--threads N] [--only latency]
+    python bench/policy.py [--quick] [--threads N] [--only latency] [--synth-pre DIR --synth-ft DIR]
 """
 
 from __future__ import annotations
@@ -51,10 +52,57 @@ def _latency(model, batch, use_cache: bool, reps: int) -> dict:
             "cpu_ms_median": round(float(np.median(cpu)) * 1000, 2)}
 
 
+def synth_episode(folder: Path, rng: np.random.Generator):
+    """One synthesized demonstration's ground truth as an EpisodeData: keypoints and contacts as
+    recorded, object points lifted from the ground-truth masks and depth (128 pixels sampled uniformly
+    per visible object and frame, back-projected with the left intrinsics; world = left camera)."""
+    import json
+
+    import zarr
+
+    from dppipe.policy.tokenize import EpisodeData
+
+    side = json.loads((folder / "episode.json").read_text())
+    g = zarr.open_group(str(folder / "ground_truth.zarr"), mode="r")
+    kp = np.asarray(g["keypoints"][...], np.float32)  # (T, 6, 3)
+    masks = np.asarray(g["masks"][...])  # (T, K, H, W)
+    depth = np.asarray(g["depth_mm"][...]).astype(np.float32) * float(g.attrs.get("depth_scale_m", 0.001))
+    K = side["intrinsics"]
+    T, k = masks.shape[:2]
+    pts = np.full((T, k, 128, 3), np.nan, np.float32)
+    valid = np.zeros((T, k), bool)
+    for t in range(T):
+        for j in range(k):
+            v, u = np.nonzero(masks[t, j] & (depth[t] > 0))
+            if len(u) < 8:
+                continue
+            pick = rng.integers(0, len(u), 128)
+            z = depth[t, v[pick], u[pick]]
+            pts[t, j] = np.stack([(u[pick] - K["cx"]) * z / K["fx"], (v[pick] - K["cy"]) * z / K["fy"], z], -1)
+            valid[t, j] = True
+    names = list(g.attrs["names"])
+    return EpisodeData(name=folder.name, keypoints=kp, instruction=str(g.attrs["instruction"]), points=pts,
+                       obj_valid=valid, obj_names=names, contacts=np.asarray(g["contacts"][...]))
+
+
+def synth_arrays(folder: Path, contacts: bool, val_fraction: float, seed: int):
+    from dppipe.policy.language import embed
+    from dppipe.policy.tokenize import tokenize
+
+    rng = np.random.default_rng(seed)
+    eps = [synth_episode(d, rng) for d in sorted(folder.iterdir()) if (d / "ground_truth.zarr").is_dir()]
+    if not contacts:
+        for e in eps:
+            e.contacts = None
+    return tokenize(eps, embed=embed, val_fraction=val_fraction, seed=seed)[0], len(eps)
+
+
 def main() -> None:
     ap = parser(__doc__.split("\n")[0])
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--only", choices=["latency"], default=None, help="print only the latency figures")
+    ap.add_argument("--synth-pre", help="folder of dppipe.sim.synth episodes (diverse=True) for pretraining")
+    ap.add_argument("--synth-ft", help="folder of dppipe.sim.synth task episodes for fine-tuning / validation")
     args = ap.parse_args()
     import torch
 
@@ -95,14 +143,21 @@ def main() -> None:
                precision=res.metrics["precision"], n_params=res.metrics["n_params"], **common)
 
         # --- held-out L1 per arch ---
-        n_pre, n_ft = (16, 8) if args.quick else (96, 32)
         s_pre, s_ft = (40, 40) if args.quick else (400, 400)
-        pre_arrays, _ = make_arrays(n=n_pre, T=40, contacts=False, val_fraction=0.0, seed=1)
-        ft_arrays, _ = make_arrays(n=n_ft, T=40, contacts=True, val_fraction=0.25, seed=2)
+        if args.synth_pre and args.synth_ft:
+            pre_arrays, n_pre = synth_arrays(Path(args.synth_pre), False, 0.0, 1)
+            ft_arrays, n_ft = synth_arrays(Path(args.synth_ft), True, 0.25, 2)
+            data = ("dppipe.sim.synth demonstrations, ground-truth arrays (keypoints, contacts; object points "
+                    "lifted from ground-truth masks and depth), MiniLM embeddings")
+        else:
+            n_pre, n_ft = (16, 8) if args.quick else (96, 32)
+            pre_arrays, _ = make_arrays(n=n_pre, T=40, contacts=False, val_fraction=0.0, seed=1)
+            ft_arrays, _ = make_arrays(n=n_ft, T=40, contacts=True, val_fraction=0.25, seed=2)
+            data = "dppipe.policy.synthetic reach-grasp-lift trajectories (no --synth-pre/--synth-ft given)"
         # fine-tuning keeps the pretrained normalisation; use one for all runs so the numbers compare
         ft_arrays["norm_mean"], ft_arrays["norm_scale"] = pre_arrays["norm_mean"], pre_arrays["norm_scale"]
         opt = dict(lr=1e-3, warmup_steps=50, batch_size=32, log_every=50, val_samples=256)
-        settings = dict(common, data="dppipe.policy.synthetic (no synthesizer on main yet)",
+        settings = dict(common, data=data,
                         pretrain_episodes=n_pre, finetune_episodes=n_ft, pretrain_steps=s_pre,
                         finetune_steps=s_ft, **{k: v for k, v in opt.items() if k != "log_every"}, **sizes)
         pre = {}
