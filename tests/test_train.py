@@ -93,7 +93,8 @@ def test_finetune_at_step_0_predicts_exactly_what_the_pretrained_model_does(pret
 
 def test_finetune_trains_the_contact_head(pretrained, data, tmp_path):
     res = train(data, tmp_path, stage="finetune", arch="dpp", init=pretrained, steps=10, **FAST)
-    assert "val_contact_acc" in res.metrics and "bce" in json.dumps(res.metrics) or res.metrics["final_loss"] > res.metrics["final_l1"]
+    assert 0.0 <= res.metrics["val_contact_acc"] <= 1.0
+    assert res.metrics["final_loss"] > res.metrics["final_l1"]  # total = L1 + BCE
     assert len(res.metrics["contact_pos_weight"]) == 5
 
 
