@@ -72,6 +72,10 @@ class TrackerConfig:
     area_ratio: tuple[float, float] = (0.3, 3.0)  # refined area / reference area
     band_px: int = 12  # width of the probable-background band around the warped mask
     search_growth: float = 1.6  # search window growth per lost frame (re-acquisition)
+    bg_ring_px: tuple[int, int] = (4, 16)  # background colours are learnt in this ring around the mask
+    bg_rate: float = 0.3  # how fast the background model follows the surroundings
+    exclude_skin: bool = True  # skin-coloured pixels are never the object, unless the object is skin-coloured
+    min_similarity: float = 0.6  # re-acquisition: colour-histogram similarity a candidate needs
 
 
 # --- colour model ------------------------------------------------------------------------------------
@@ -89,27 +93,56 @@ def _hsv_index(rgb: np.ndarray) -> np.ndarray:
     return (h * _SB + s) * _VB + v
 
 
+def skin_mask(rgb: np.ndarray) -> np.ndarray:
+    """Skin-coloured pixels (a fixed YCrCb box: 135 < Cr < 180, 85 < Cb < 135, Y > 60)."""
+    import cv2
+
+    ycc = cv2.cvtColor(rgb, cv2.COLOR_RGB2YCrCb)
+    y, cr, cb = ycc[..., 0], ycc[..., 1], ycc[..., 2]
+    return (cr > 135) & (cr < 180) & (cb > 85) & (cb < 135) & (y > 60)
+
+
 class ColourModel:
     """P(object | colour) from HSV histograms of object and surrounding pixels.
 
     Both histograms are blurred over neighbouring bins (small lighting changes), and the background one
-    gets a floor of one count per bin, so a colour seen in neither (a hand moving in front) counts as
-    background, not object."""
+    gets a floor of one count per bin, so a colour seen in neither counts as background, not object. The
+    object's histogram stays the prompt frame's (no drift); the background's follows what surrounds the
+    object (`update_background`), so a hand that comes close is learnt as background before it covers
+    the object."""
+
+    _MODE = ("wrap", "nearest", "nearest")  # hue is circular
 
     def __init__(self, idx: np.ndarray, fg: np.ndarray, bg: np.ndarray):
+        self.hf = self._density(idx[fg], floor=0.0)
+        self.hb = self._density(idx[bg], floor=1.0)
+        self._update()
+
+    @classmethod
+    def _density(cls, values: np.ndarray, floor: float) -> np.ndarray:
         from scipy.ndimage import gaussian_filter
 
         n = _HB * _SB * _VB
-        shape = (_HB, _SB, _VB)
-        cf = np.bincount(idx[fg].ravel(), minlength=n).astype(np.float64).reshape(shape)
-        cb = np.bincount(idx[bg].ravel(), minlength=n).astype(np.float64).reshape(shape)
-        mode = ("wrap", "nearest", "nearest")  # hue is circular
-        hf = gaussian_filter(cf, 0.7, mode=mode) / max(cf.sum(), 1.0)
-        hb = (gaussian_filter(cb, 0.7, mode=mode) + 1.0) / max(cb.sum() + n, 1.0)
-        self.post = (hf / (hf + hb)).astype(np.float32).ravel()
+        c = np.bincount(values.ravel(), minlength=n).astype(np.float64).reshape(_HB, _SB, _VB)
+        return ((gaussian_filter(c, 0.7, mode=cls._MODE) + floor) / max(c.sum() + floor * n, 1.0)).ravel()
+
+    def _update(self) -> None:
+        self.post = (self.hf / (self.hf + self.hb)).astype(np.float32)
+
+    def update_background(self, values: np.ndarray, rate: float) -> None:
+        if values.size < 50:
+            return
+        self.hb = (1 - rate) * self.hb + rate * self._density(values, floor=1.0)
+        self._update()
 
     def posterior(self, idx: np.ndarray) -> np.ndarray:
         return self.post[idx]
+
+    def similarity(self, values: np.ndarray) -> float:
+        """Bhattacharyya coefficient between the object's colour histogram and that of `values`."""
+        if values.size == 0:
+            return 0.0
+        return float(np.sqrt(self.hf * self._density(values, floor=0.0)).sum())
 
 
 # --- helpers -----------------------------------------------------------------------------------------
@@ -190,6 +223,7 @@ class _Track:
         self.gray: np.ndarray | None = None  # gray frame of the last accepted mask
         self.colour: ColourModel | None = None
         self.ref_area = 0.0
+        self.skip_skin = False
         self.lost_for = 0
         self.skipped = 0  # corrupt frames since the last accepted mask
         self.last_box = None
@@ -236,6 +270,7 @@ class _Track:
         ring[ry0:ry1, rx0:rx1] = True
         ring &= ~_dilate(full, 3)
         self.colour = ColourModel(idx, full, ring)
+        self.skip_skin = self.cfg.exclude_skin and float(skin_mask(rgb)[full].mean()) < 0.05
         score = float(self.colour.posterior(idx[full]).mean())
         self._accept(full, gray)
         return full, score
@@ -260,7 +295,18 @@ class _Track:
             return None
         mask, score = cand
         self._accept(mask, gray)
+        self._learn_surroundings(idx, mask)
         return mask, score
+
+    def _learn_surroundings(self, idx: np.ndarray, mask: np.ndarray) -> None:
+        """Feed the colours of a ring around the accepted mask (a gap left, in case the mask is short of
+        the object's edge) into the background model."""
+        box = _bbox(mask)
+        h, w = mask.shape
+        x0, y0, x1, y1 = _grow(box, 0.0, self.cfg.bg_ring_px[1] + 2, w, h)
+        m = mask[y0:y1, x0:x1]
+        ring = _dilate(m, self.cfg.bg_ring_px[1]) & ~_dilate(m, self.cfg.bg_ring_px[0])
+        self.colour.update_background(idx[y0:y1, x0:x1][ring], self.cfg.bg_rate)
 
     def _warp(self, gray: np.ndarray) -> np.ndarray | None:
         import cv2
@@ -304,8 +350,13 @@ class _Track:
         gc[g] = cv2.GC_PR_FGD
         gc[band & ~g & (post > 0.85)] = cv2.GC_PR_FGD
         gc[g & (post < 0.15)] = cv2.GC_PR_BGD
+        skin = skin_mask(rgb[y0:y1, x0:x1]) if self.skip_skin else None
+        if skin is not None:
+            gc[skin] = cv2.GC_BGD
         fg = _grabcut(rgb[y0:y1, x0:x1], gc, self.cfg.grabcut_iters_track)
         fg &= post > 0.2  # GrabCut's own model can keep background the colour model rules out
+        if skin is not None:
+            fg &= ~skin
         fg = _keep_components(fg, _erode(g, 2))
         fg = _close(fg)
         full = np.zeros((h, w), bool)
@@ -335,7 +386,10 @@ class _Track:
         grow = min(self.cfg.search_growth ** (self.lost_for + self.skipped + 1), max(w, h))
         x0, y0, x1, y1 = _grow(bx, 0.5 * grow, 8, w, h)
         post = self.colour.posterior(idx[y0:y1, x0:x1])
-        cand = (post > 0.6).astype(np.uint8)
+        cand = post > 0.6
+        if self.skip_skin:
+            cand &= ~skin_mask(rgb[y0:y1, x0:x1])
+        cand = cand.astype(np.uint8)
         cand = cv2.morphologyEx(cand, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
         n, lab, stats, cents = cv2.connectedComponentsWithStats(cand, connectivity=8)
         lo, hi = self.cfg.area_ratio
@@ -352,7 +406,10 @@ class _Track:
             return None
         guess = np.zeros((h, w), bool)
         guess[y0:y1, x0:x1] = lab == best
-        return self._refine(rgb, idx, guess)
+        out = self._refine(rgb, idx, guess)
+        if out is None or self.colour.similarity(idx[out[0]]) < self.cfg.min_similarity:
+            return None  # something of the object's colours, but not the object's mix of them
+        return out
 
 
 def _dilate(mask: np.ndarray, r: int) -> np.ndarray:
