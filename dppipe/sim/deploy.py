@@ -79,6 +79,10 @@ class DeployConfig(Frozen):
         "stereo", description="stereo: SGBM on the rendered pair (paper); depth: the rendered depth map; "
         "privileged: points on the objects' true geometry (camera-facing side, no occlusion)."
     )
+    observe: Literal["target+container", "scene"] = Field(
+        "target+container", description="Objects in the observation, target first: the instruction's (target, "
+        "container), as extraction lists them for the synthesized demonstrations; or the whole scene + container (<= 4)."
+    )
     resolution: tuple[int, int] = Field((640, 360), description="Rendered (width, height) of each view.")
     z_range_m: tuple[float, float] = Field((0.2, 1.5), description="Working depth range for lifting (m).")
 
@@ -307,16 +311,40 @@ def language_of(art) -> str:
 # --- perception ----------------------------------------------------------------------------------------
 
 
-class Perception:
-    """Object points of the current simulation state: (points (K, 128, 3) camera = world frame, NaN where
-    invalid; valid (K,)), in the env's object order (target first)."""
+OBSERVE = ("target+container", "scene")
 
-    def __init__(self, env, mode: str = "stereo", z_range_m: tuple[float, float] = (0.2, 1.5), seed: int = 0):
+
+def observed_objects(env, observe: str = "target+container") -> list[str]:
+    """The objects the policy is told about, target first: the ones the instruction names (the target and
+    the container, as the synthesizer's sidecars and the object-name lexicon list them), or every object
+    of the scene plus the container (at most four)."""
+    from dppipe.sim import world as W
+
+    if observe == "target+container":
+        return [env.target, W.CONTAINER_NAME]
+    if observe == "scene":
+        return [*env.object_names, W.CONTAINER_NAME][:4]
+    raise ConfigError(f"observe '{observe}' is not one of {', '.join(OBSERVE)}")
+
+
+class Perception:
+    """Points of the named objects in the current simulation state: (points (K, 128, 3) camera = world
+    frame, NaN where invalid; valid (K,)), in the order of `names` (default: the target and the container)."""
+
+    def __init__(self, env, mode: str = "stereo", z_range_m: tuple[float, float] = (0.2, 1.5), seed: int = 0,
+                 names: Sequence[str] | None = None):
+        from dppipe.sim import world as W
         from dppipe.vision import depth as D
 
         if mode not in PERCEPTION:
             raise ConfigError(f"perception '{mode}' is not one of {', '.join(PERCEPTION)}")
         self.env, self.mode, self.z_range, self.seed = env, mode, tuple(z_range_m), seed
+        self.names = list(names) if names is not None else observed_objects(env)
+        missing = [n for n in self.names if n not in env.object_names and n != W.CONTAINER_NAME]
+        if missing:
+            raise ConfigError(f"perception: objects {missing} are not in the scene; it has "
+                              f"{[*env.object_names, W.CONTAINER_NAME]}")
+        self.geoms = W.object_geoms(env.model, self.names)
         self.K = env.camera.K()
         self.size = (env.camera.width, env.camera.height)
         self.cfg = D.LiftConfig()  # the depth_lift stage's defaults
@@ -326,17 +354,23 @@ class Perception:
             st = env.sidecar().stereo
             self.geo = D.StereoDepth(self.K, st.T(), self.size, self.z_range)
 
+    def masks(self) -> np.ndarray:
+        """(K, H, W) uint8 visible masks of the named objects, left view (MuJoCo segmentation)."""
+        from dppipe.sim.env import segment_objects
+
+        return segment_objects(self.env._r(), self.env.data, self.geoms)
+
     def __call__(self) -> tuple[np.ndarray, np.ndarray]:
         from dppipe.vision import depth as D
 
         env = self.env
-        K = len(env.object_names)
+        K = len(self.names)
         call, self.calls = self.calls, self.calls + 1
         if self.mode == "privileged":
             rng = np.random.default_rng([self.seed, call])
-            pts = np.stack([surface_points(env, k, self.cfg.n_points, rng) for k in range(K)])
+            pts = np.stack([surface_points(env, g, self.cfg.n_points, rng) for g in self.geoms])
             return pts.astype(np.float32), np.ones(K, bool)
-        masks = env.masks()  # (K, H, W)
+        masks = self.masks()
         valid = masks.reshape(K, -1).any(axis=1)
         if self.mode == "stereo":
             left, right = env.render_stereo()
@@ -410,16 +444,16 @@ def _sample_geom(t: int, s: np.ndarray, n: int, rng: np.random.Generator) -> tup
     return p, nrm
 
 
-def surface_points(env, k: int, n: int, rng: np.random.Generator, candidates: int = 2048) -> np.ndarray:
-    """(n, 3) points on the camera-facing side of object k's true geometry, camera frame (privileged)."""
+def surface_points(env, gids: np.ndarray, n: int, rng: np.random.Generator, candidates: int = 2048) -> np.ndarray:
+    """(n, 3) points on the camera-facing side of the true geometry of geoms `gids` (one object), camera
+    frame (privileged: no occlusion, no depth noise)."""
     from dppipe.sim import world as W
 
     m, d = env.model, env.data
-    gids = env._geoms[k]
     types = m.geom_type[gids]
     areas = np.array([_geom_area(int(t), m.geom_size[g]) for t, g in zip(types, gids)])
     if not areas.sum() > 0:
-        raise StageError(f"object '{env.object_names[k]}' has no primitive geometry to sample")
+        raise StageError(f"geoms {list(gids)} have no primitive geometry to sample (meshes are not sampled)")
     which = rng.choice(len(gids), candidates, p=areas / areas.sum())
     P, N = np.zeros((candidates, 3)), np.zeros((candidates, 3))
     for i, g in enumerate(gids):
@@ -448,6 +482,7 @@ class TrialResult:
     reason: str  # success | timeout | dropped | demo-end
     policy_calls: int = 0
     ik_residual_mm: float = float("nan")  # median over control steps of the worst site's IK residual
+    tracking_mm: float = float("nan")  # median over control steps of the worst site's distance to its target
     frames: list | None = None  # left-view RGB frames when recording
 
 
@@ -469,10 +504,14 @@ class _Robot:
         self.inject = ForceInjector(kin, dt=1.0 / CONTROL_HZ, threshold=cfg.contact_threshold)
         self.q = env.qpos()
         self.residuals: list[float] = []
+        self.errors: list[float] = []
+        self.env = env
+        self._last_target = None
 
     def targets(self, keypoints_cam: np.ndarray, logits: np.ndarray | None = None, bits: np.ndarray | None = None) -> np.ndarray:
         from dppipe.robot.kinematics import transform_points
 
+        self._last_target = np.asarray(keypoints_cam, np.float64)
         x = transform_points(self.T_base_from_cam, keypoints_cam)
         self.q = self.ik.solve(x, self.q)
         res = self.ik.last_residual
@@ -484,8 +523,18 @@ class _Robot:
             return self.inject.update(logits, self.q)
         return self.q.copy()
 
+    def after_step(self) -> np.ndarray:
+        """The robot's keypoints after a control step; records how far they are from the step's target."""
+        kp = self.env.keypoints()
+        if self._last_target is not None:
+            self.errors.append(float(np.nanmax(np.linalg.norm(kp - self._last_target, axis=1))))
+        return kp
+
     def residual_mm(self) -> float:
         return float(np.median(self.residuals) * 1e3) if self.residuals else float("nan")
+
+    def tracking_mm(self) -> float:
+        return float(np.median(self.errors) * 1e3) if self.errors else float("nan")
 
 
 def _target_fell(env) -> bool:
@@ -521,7 +570,8 @@ def run_trial(policy: PolicyRunner, env, cfg: DeployConfig = DeployConfig(), *, 
     """One closed-loop trial of `policy` in `env` (freshly reset) until success, a drop or the timeout."""
     dt = 1.0 / CONTROL_HZ
     robot = _Robot(env, cfg, kin)
-    perceive = Perception(env, cfg.perception, cfg.z_range_m, seed=seed)
+    names = observed_objects(env, cfg.observe)
+    perceive = Perception(env, cfg.perception, cfg.z_range_m, seed=seed, names=names)
     n_steps = int(round(cfg.timeout_s * CONTROL_HZ))
     every = cfg.replan_every or (1 if cfg.control == "ensemble" else None)
     hold = max(1, int(round(cfg.success_hold_s * CONTROL_HZ)))
@@ -539,7 +589,7 @@ def run_trial(policy: PolicyRunner, env, cfg: DeployConfig = DeployConfig(), *, 
             back = [max(0, step - int(round(k * CONTROL_HZ / cfg.policy_fps))) for k in range(policy.n_obs - 1, -1, -1)]
             hand = np.stack([hist_kp[b] for b in back])
             con = np.stack([hist_c[b] for b in back])
-            kp, logits = policy.act(env.instruction, env.object_names, pts, valid, hand, con)
+            kp, logits = policy.act(env.instruction, names, pts, valid, hand, con)
             chunks.append(_Chunk(t, cfg.policy_fps, hist_kp[step], kp, logits if policy.has_contact else None))
             if cfg.control == "replan":
                 chunks = chunks[-1:]
@@ -556,7 +606,7 @@ def run_trial(policy: PolicyRunner, env, cfg: DeployConfig = DeployConfig(), *, 
             target, lg = live[-1].at(t + dt)
         ctrl = robot.targets(target, logits=lg)
         env.step(ctrl)
-        hist_kp.append(env.keypoints())
+        hist_kp.append(robot.after_step())
         hist_c.append(robot.inject.grip.astype(np.uint8))
         if record:
             frames.append(env.render_stereo()[0])
@@ -574,7 +624,7 @@ def run_trial(policy: PolicyRunner, env, cfg: DeployConfig = DeployConfig(), *, 
             break
     success = reason == "success" or (reason == "timeout" and env.success())
     return TrialResult(bool(success), step + 1, (step + 1) * dt, "success" if success else reason, calls,
-                       robot.residual_mm(), frames)
+                       robot.residual_mm(), robot.tracking_mm(), frames)
 
 
 # --- the protocol ----------------------------------------------------------------------------------------
@@ -661,14 +711,17 @@ def evaluate(policy: PolicyRunner, protocol: Protocol = Protocol(), cfg: DeployC
 
 
 def replay(env, keypoints: np.ndarray, contacts: np.ndarray, fps: float, *, cfg: DeployConfig = DeployConfig(),
-           approach_s: float = 1.0, hold_s: float = 2.0, record: bool = False, kin=None) -> TrialResult:
+           approach_s: float = 1.0, hold_s: float = 2.0, speed: float = 1.0, record: bool = False,
+           kin=None) -> TrialResult:
     """Open loop: a demonstration's six keypoints (T, 6, 3) camera frame and contacts (T, 5), at `fps`,
     through IK and force injection (the ground-truth contact bits as grip bits) on the robot in `env`.
 
     The robot first moves from its rest pose to the demonstration's first keypoints over `approach_s`
     (linearly in keypoint space, hand open), then follows the demonstration at its own speed; after its
     end the last targets are held for `hold_s` and the env's success check decides. Frames where the
-    demonstration's keypoints are NaN hold the previous target."""
+    demonstration's keypoints are NaN hold the previous target. `speed` < 1 plays it slower."""
+    if not speed > 0:
+        raise ConfigError(f"replay: speed must be > 0, got {speed}")
     kp = np.asarray(keypoints, np.float64)
     c = np.asarray(contacts)
     if kp.ndim != 3 or kp.shape[1:] != (6, 3) or c.shape != (len(kp), 5):
@@ -685,7 +738,7 @@ def replay(env, keypoints: np.ndarray, contacts: np.ndarray, fps: float, *, cfg:
     start = env.keypoints()
     frames = [] if record else None
     n_app = max(1, int(round(approach_s * CONTROL_HZ)))
-    duration = (len(kp) - 1 - first) / fps
+    duration = (len(kp) - 1 - first) / fps / speed
     n_demo = int(math.floor(duration * CONTROL_HZ)) + 1
     n_hold = int(round(hold_s * CONTROL_HZ))
     step = 0
@@ -696,16 +749,91 @@ def replay(env, keypoints: np.ndarray, contacts: np.ndarray, fps: float, *, cfg:
             s = s * s * (3 - 2 * s)
             target, bits = (1 - s) * start + s * kp[first], np.zeros(5, bool)
         else:
-            f = min((step - n_app) * dt * fps + first, len(kp) - 1)
+            f = min((step - n_app) * dt * fps * speed + first, len(kp) - 1)
             i = min(int(math.floor(f)), len(kp) - 2) if len(kp) > 1 else 0
             a = f - i
             target = kp[i] if len(kp) == 1 else (1 - a) * kp[i] + a * kp[i + 1]
             bits = c[int(round(f))] > 0
         env.step(robot.targets(target, bits=bits))
+        robot.after_step()
         if record:
             frames.append(env.render_stereo()[0])
         if _target_fell(env):
             reason = "dropped"
             break
     ok = env.success()
-    return TrialResult(bool(ok), step + 1, (step + 1) * dt, "success" if ok else reason, 0, robot.residual_mm(), frames)
+    return TrialResult(bool(ok), step + 1, (step + 1) * dt, "success" if ok else reason, 0, robot.residual_mm(),
+                       robot.tracking_mm(), frames)
+
+
+# --- replaying a synthesized demonstration ----------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class DemoTruth:
+    """What replay needs from a synthesized episode's `ground_truth.zarr`."""
+
+    keypoints: np.ndarray  # (T, 6, 3) camera frame
+    contacts: np.ndarray  # (T, 5) uint8
+    object_poses: np.ndarray  # (T, K, 4, 4) camera frame, body origins
+    names: list[str]
+    target: str
+    task: str
+    cell: int | None
+    fps: float
+    success: bool  # did the human demonstration itself succeed
+
+
+def load_demo(folder: str | Path) -> DemoTruth:
+    """Read `<folder>/ground_truth.zarr` (written by `dppipe.sim.synth`)."""
+    import zarr
+
+    path = Path(folder) / "ground_truth.zarr"
+    try:
+        g = zarr.open_group(str(path), mode="r")
+        a = dict(g.attrs)
+        arr = {k: np.asarray(g[k][...]) for k in ("keypoints", "contacts", "object_poses")}
+    except Exception as exc:
+        raise ConfigError(f"{path}: not a synthesized ground truth ({exc})") from exc
+    missing = [k for k in ("names", "target", "fps") if k not in a]
+    if missing:
+        raise ConfigError(f"{path}: attrs lack {missing}; attrs: {sorted(a)}")
+    return DemoTruth(arr["keypoints"], arr["contacts"], arr["object_poses"], list(a["names"]), str(a["target"]),
+                     str(a.get("task", "pick-place")), a.get("cell"), float(a["fps"]), bool(a.get("success", True)))
+
+
+def env_for_demo(demo: DemoTruth, resolution: tuple[int, int] = (320, 180), seed: int = 0, robot=None):
+    """A RobotEnv with the demonstration's objects at their first-frame poses (the robot at rest)."""
+    from dppipe.sim.env import RobotEnv
+
+    if demo.task != "pick-place":
+        raise ConfigError(f"replay: only pick-place demonstrations are replayed, this one is '{demo.task}'")
+    cell = 0 if demo.cell is None else int(demo.cell)
+    env = RobotEnv("pick-place", demo.target, cell=cell, seed=seed, resolution=tuple(resolution), robot=robot)
+    m, d, mj = env.model, env.data, env.mj
+    T_mj_from_cam = env.camera.T_mj_from_cam()
+    for k, name in enumerate(demo.names):
+        if name not in env.object_names:
+            raise ConfigError(f"replay: object '{name}' of the demonstration is not in the robot scene {env.object_names}")
+        P = T_mj_from_cam @ demo.object_poses[0, k].astype(np.float64)
+        q = np.zeros(4)
+        mj.mju_mat2Quat(q, P[:3, :3].reshape(-1).copy())
+        adr = m.jnt_qposadr[m.joint(f"{name}/free").id]
+        d.qpos[adr:adr + 3] = P[:3, 3] + np.array([0, 0, 0.001])
+        d.qpos[adr + 3:adr + 7] = q
+    d.qvel[:] = 0
+    mj.mj_forward(m, d)
+    for _ in range(100):  # settle
+        mj.mj_step(m, d)
+    return env
+
+
+def replay_demo(folder: str | Path, cfg: DeployConfig = DeployConfig(), *, record: bool = False, kin=None,
+                **kw) -> TrialResult:
+    """Open-loop replay of one synthesized demonstration on the robot, in a scene set to its start."""
+    demo = load_demo(folder)
+    env = env_for_demo(demo, tuple(cfg.resolution))
+    try:
+        return replay(env, demo.keypoints, demo.contacts, demo.fps, cfg=cfg, record=record, kin=kin, **kw)
+    finally:
+        env.close()

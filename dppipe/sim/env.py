@@ -123,23 +123,26 @@ class RobotEnv:
     def _r(self):
         if self._renderer is None:
             self._renderer = self.mj.Renderer(self.model, self.camera.height, self.camera.width)
+            self._opt = self.mj.MjvOption()
+            self._opt.sitegroup[:] = 0
         return self._renderer
 
     def render_stereo(self) -> tuple[np.ndarray, np.ndarray]:
         r = self._r()
         out = []
         for cam in ("ego_left", "ego_right"):
-            r.update_scene(self.data, camera=cam)
+            r.update_scene(self.data, camera=cam, scene_option=self._opt)
             out.append(r.render().copy())
         return out[0], out[1]
 
     def masks(self) -> np.ndarray:
-        return segment_objects(self._r(), self.data, self._geoms)
+        r = self._r()
+        return segment_objects(r, self.data, self._geoms, scene_option=self._opt)
 
     def depth(self) -> np.ndarray:
         r = self._r()
         r.enable_depth_rendering()
-        r.update_scene(self.data, camera="ego_left")
+        r.update_scene(self.data, camera="ego_left", scene_option=self._opt)
         z = r.render().astype(np.float32)
         r.disable_depth_rendering()
         return z
@@ -157,12 +160,15 @@ class RobotEnv:
             self._renderer = None
 
 
-def segment_objects(renderer, data, geoms: list[np.ndarray], camera: str = "ego_left") -> np.ndarray:
+def segment_objects(renderer, data, geoms: list[np.ndarray], camera: str = "ego_left", scene_option=None) -> np.ndarray:
     """(K, H, W) uint8 masks, one per object's geom set, from MuJoCo's segmentation rendering."""
     import mujoco
 
     renderer.enable_segmentation_rendering()
-    renderer.update_scene(data, camera=camera)
+    if scene_option is None:
+        renderer.update_scene(data, camera=camera)
+    else:
+        renderer.update_scene(data, camera=camera, scene_option=scene_option)
     seg = renderer.render()
     renderer.disable_segmentation_rendering()
     ids, types = seg[..., 0], seg[..., 1]

@@ -1,0 +1,98 @@
+"""Synthetic human demonstrations: what is written, that it ingests, determinism, ground-truth contacts."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mujoco")
+zarr = pytest.importorskip("zarr")
+
+from dppipe.io.sidecar import Sidecar  # noqa: E402
+from dppipe.sim.synth import synthesize  # noqa: E402
+
+RES = (64, 36)
+
+
+@pytest.fixture(scope="module")
+def ball_episode(tmp_path_factory):
+    out = tmp_path_factory.mktemp("synth")
+    calls = []
+    eps = synthesize(out, objects=["ball"], episodes=1, seed=1, resolution=RES, progress=lambda *a: calls.append(a))
+    assert calls == [(1, 1, eps[0].name)]
+    return out, eps[0]
+
+
+def _digest(folder: Path) -> dict[str, str]:
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_episode_files_and_sidecar(ball_episode):
+    _, ep = ball_episode
+    assert {"episode.json", "left.mp4", "right.mp4", "ground_truth.zarr"} <= {p.name for p in ep.iterdir()}
+    sc = Sidecar.model_validate_json((ep / "episode.json").read_text())
+    assert sc.layout == "stereo_pair" and sc.image_size == RES and sc.stereo.baseline() == pytest.approx(0.12)
+    assert sc.instruction == "pick the ball and place it in the bowl"
+    assert sc.objects[0] == "ball" and sc.prompts and sc.prompts[0].name == "ball"
+    g = zarr.open_group(str(ep / "ground_truth.zarr"), mode="r")
+    T = g["joints"].shape[0]
+    assert g["joints"].shape == (T, 21, 3) and g["keypoints"].shape == (T, 6, 3) and g["contacts"].shape == (T, 5)
+    assert g["masks"].shape == (T, 1, RES[1], RES[0]) and g["depth_mm"].shape == (T, RES[1], RES[0])
+    assert np.array_equal(g["keypoints"][:], g["joints"][:][:, [0, 4, 8, 12, 16, 20]])
+    # the prompt box contains the first-frame mask
+    x0, y0, x1, y1 = sc.prompts[0].box
+    ys, xs = np.nonzero(g["masks"][0, 0])
+    assert x0 <= xs.min() and xs.max() <= x1 and y0 <= ys.min() and ys.max() <= y1
+    # camera frame: everything is in front of the camera
+    assert (g["object_positions"][:][:, 0, 2] > 0.2).all() and (g["joints"][:][:, :, 2] > 0.1).all()
+    assert g.attrs["success"] is True
+
+
+def test_episode_ingests(ball_episode, tmp_path):
+    from dppipe.io.video import open_source
+    from dppipe.store import Store
+    from dppipe.testing import ingest_folder
+
+    out, ep = ball_episode
+    store = Store(tmp_path / "cache")
+    keys = ingest_folder(store, out)
+    src = open_source(store.open("ingest", keys[ep.name]))
+    g = zarr.open_group(str(ep / "ground_truth.zarr"), mode="r")
+    assert src.n_frames == g["joints"].shape[0] and src.size == RES and src.stereo is not None
+
+
+def test_contacts_agree_with_fingertip_distances(ball_episode):
+    """A finger in contact has its tip near the ball's surface; a tip far from it is never in contact."""
+    _, ep = ball_episode
+    g = zarr.open_group(str(ep / "ground_truth.zarr"), mode="r")
+    joints, contacts, centre = g["joints"][:], g["contacts"][:], g["object_positions"][:][:, 0]
+    tips = joints[:, [4, 8, 12, 16, 20]]
+    gap = np.linalg.norm(tips - centre[:, None], axis=-1) - 0.0335  # (T, 5) tip to ball surface
+    assert contacts.sum() > 20  # the ball is held for a while
+    assert (gap[contacts == 1] < 0.03).all()
+    assert (contacts[gap > 0.05] == 0).all()
+
+
+def test_same_seed_same_bytes_other_seed_differs(ball_episode, tmp_path):
+    from dppipe.sim.synth import plan_episode
+
+    _, ep = ball_episode
+    again = synthesize(tmp_path / "a", objects=["ball"], episodes=1, seed=1, resolution=RES)[0]
+    assert _digest(again) == _digest(ep)
+    a, b = plan_episode(0, "pick-place", ["ball"], 1, False), plan_episode(0, "pick-place", ["ball"], 2, False)
+    assert a.placements != b.placements and a.appearance != b.appearance
+
+
+def test_diverse_mode_writes_captioned_episodes(tmp_path):
+    from dppipe.sim.synth import plan_episode
+
+    plans = [plan_episode(i, "pick-place", ["box", "ball"], 0, True) for i in range(12)]
+    assert len({p.kind for p in plans}) >= 4 and all(p.name.startswith("diverse_") for p in plans)
+    eps = synthesize(tmp_path, objects=["box", "ball"], episodes=1, seed=0, diverse=True, resolution=(32, 18))
+    text = Sidecar.model_validate_json((eps[0] / "episode.json").read_text()).instruction
+    assert text == plans[0].instruction
+    assert any(w in text for w in ("reach", "pick up", "push", "move", "put"))
