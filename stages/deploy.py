@@ -67,6 +67,8 @@ class Deploy(Stage):
             "policy_calls": ArraySpec("int64", (n,), compress=False),
             "ik_residual_mm": ArraySpec("float32", (n,), compress=False,
                                         doc="median worst-site IK residual over the trial's steps; NaN without IK"),
+            "tracking_mm": ArraySpec("float32", (n,), compress=False,
+                                     doc="median worst-site distance of the robot's keypoints to their targets; NaN without steps"),
         }
 
     def run(self, ctx: Context) -> Outputs:
@@ -108,6 +110,6 @@ class Deploy(Stage):
         return Outputs(
             arrays={"success": ev.success, "object_index": ev.object_index, "cell": ev.cell, "trial": ev.trial,
                     "seed": ev.seed, "steps": ev.steps, "policy_calls": ev.policy_calls,
-                    "ik_residual_mm": ev.ik_residual_mm},
+                    "ik_residual_mm": ev.ik_residual_mm, "tracking_mm": ev.tracking_mm},
             attrs=attrs, files=dict(ev.videos), metrics=metrics,
         )

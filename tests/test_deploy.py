@@ -128,8 +128,9 @@ def test_evaluate_protocol_is_deterministic(tmp_path):
 def test_perception_modes_agree():
     env = RobotEnv("multi-object", "ball", cell=2, seed=1, resolution=(320, 180))
     clouds = {}
+    assert Perception(env, "depth").names == ["ball", "bowl"]  # what the instruction names, target first
     for mode in ("stereo", "depth", "privileged"):
-        pts, ok = Perception(env, mode, seed=0)()
+        pts, ok = Perception(env, mode, seed=0, names=env.object_names)()
         assert pts.shape == (4, 128, 3) and pts.dtype == np.float32
         clouds[mode] = (pts, ok)
     true = env.object_positions()
@@ -219,3 +220,31 @@ def test_deploy_stage_in_a_store(tmp_path):
         assert run_stage(store, "deploy", params, inputs={"policy": pk}) == key  # a cache hit
     finally:
         unregister("t_policy")
+
+
+def test_replay_demo_sets_the_scene_from_ground_truth(tmp_path):
+    """A ground_truth.zarr shaped like the synthesizer's: the robot scene starts from its object poses."""
+    import zarr
+
+    from dppipe.sim.deploy import env_for_demo, load_demo, replay_demo
+
+    env = RobotEnv("pick-place", "ball", cell=2, seed=0, resolution=RES)
+    T_cam_from_mj = env.T_cam_from_mj
+    pose = np.eye(4)
+    pose[:3, 3] = [0.0, 0.05, 0.035]  # MuJoCo world: between the cells, resting on the table
+    T = 10
+    g = zarr.open_group(str(tmp_path / "ep" / "ground_truth.zarr"), mode="w")
+    g.create_array("keypoints", data=np.repeat(env.keypoints()[None], T, 0).astype(np.float32))
+    g.create_array("contacts", data=np.zeros((T, 5), np.uint8))
+    g.create_array("object_poses", data=np.repeat((T_cam_from_mj @ pose)[None, None], T, 0).astype(np.float32))
+    g.attrs.update({"names": ["ball"], "target": "ball", "task": "pick-place", "cell": 2, "fps": 30.0, "success": True})
+    env.close()
+    demo = load_demo(tmp_path / "ep")
+    env2 = env_for_demo(demo, RES)
+    from dppipe.sim import world as W
+
+    np.testing.assert_allclose(W.object_position(env2.model, env2.data, "ball")[:2], [0.0, 0.05], atol=2e-3)
+    res = replay_demo(tmp_path / "ep", DeployConfig(resolution=RES), approach_s=0.1, hold_s=0.2)
+    assert res.reason == "demo-end" and not res.success and res.tracking_mm < 5.0
+    with pytest.raises(ConfigError, match="not a synthesized ground truth"):
+        load_demo(tmp_path / "nothing")

@@ -643,6 +643,7 @@ class Evaluation:
     steps: np.ndarray  # (N,) int64 control steps
     policy_calls: np.ndarray  # (N,) int64
     ik_residual_mm: np.ndarray  # (N,) float32, NaN when no IK ran
+    tracking_mm: np.ndarray  # (N,) float32: median distance of the robot's keypoints to their targets
     reasons: list[str]
     videos: dict[str, str]  # file name -> local path
 
@@ -670,7 +671,7 @@ def evaluate(policy: PolicyRunner, protocol: Protocol = Protocol(), cfg: DeployC
     manifest = load_manifest(robot)
     kin = RobotKinematics.from_manifest(manifest, manifest.model_path())
     film = video_trials(protocol, videos)
-    rows: dict[str, list] = {k: [] for k in ("success", "object_index", "cell", "trial", "seed", "steps", "calls", "res")}
+    rows: dict[str, list] = {k: [] for k in ("success", "object_index", "cell", "trial", "seed", "steps", "calls", "res", "track")}
     reasons, vids = [], {}
     total = len(protocol.objects) * len(protocol.cells) * protocol.trials_per_cell
     done = 0
@@ -692,7 +693,8 @@ def evaluate(policy: PolicyRunner, protocol: Protocol = Protocol(), cfg: DeployC
                     write_mp4(path, res.frames, fps=CONTROL_HZ)
                     vids[name] = str(path)
                 for k, v in (("success", res.success), ("object_index", oi), ("cell", cell), ("trial", t), ("seed", s),
-                             ("steps", res.steps), ("calls", res.policy_calls), ("res", res.ik_residual_mm)):
+                             ("steps", res.steps), ("calls", res.policy_calls), ("res", res.ik_residual_mm),
+                             ("track", res.tracking_mm)):
                     rows[k].append(v)
                 reasons.append(res.reason)
                 done += 1
@@ -703,7 +705,8 @@ def evaluate(policy: PolicyRunner, protocol: Protocol = Protocol(), cfg: DeployC
         object_index=np.array(rows["object_index"], np.int64), cell=np.array(rows["cell"], np.int64),
         trial=np.array(rows["trial"], np.int64), seed=np.array(rows["seed"], np.int64),
         steps=np.array(rows["steps"], np.int64), policy_calls=np.array(rows["calls"], np.int64),
-        ik_residual_mm=np.array(rows["res"], np.float32), reasons=reasons, videos=vids,
+        ik_residual_mm=np.array(rows["res"], np.float32), tracking_mm=np.array(rows["track"], np.float32),
+        reasons=reasons, videos=vids,
     )
 
 
