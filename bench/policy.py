@@ -101,6 +101,8 @@ def main() -> None:
     ap = parser(__doc__.split("\n")[0])
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--only", choices=["latency"], default=None, help="print only the latency figures")
+    ap.add_argument("--pretrain-steps", type=int, default=400)
+    ap.add_argument("--finetune-steps", type=int, default=400)
     ap.add_argument("--synth-pre", help="folder of dppipe.sim.synth episodes (diverse=True) for pretraining")
     ap.add_argument("--synth-ft", help="folder of dppipe.sim.synth task episodes for fine-tuning / validation")
     args = ap.parse_args()
@@ -143,7 +145,7 @@ def main() -> None:
                precision=res.metrics["precision"], n_params=res.metrics["n_params"], **common)
 
         # --- held-out L1 per arch ---
-        s_pre, s_ft = (40, 40) if args.quick else (400, 400)
+        s_pre, s_ft = (40, 40) if args.quick else (args.pretrain_steps, args.finetune_steps)
         if args.synth_pre and args.synth_ft:
             pre_arrays, n_pre = synth_arrays(Path(args.synth_pre), False, 0.0, 1)
             ft_arrays, n_ft = synth_arrays(Path(args.synth_ft), True, 0.25, 2)
