@@ -12,7 +12,9 @@ Figures (one JSON line each):
   lifted inside the ground-truth mask).
 - `object_valid_fraction`: share of visible (frame, object) pairs that came out valid.
 - `fps_prompted_<res>`, `fps_stereo_<res>` for 640x360 and 1280x720: frames per second of the
-  segmentation tracker and of ROI stereo + lifting (decoding excluded). 1280x720 frames are the
+  segmentation tracker and of ROI stereo + lifting (decoding excluded), from the process's CPU time
+  (this machine's 2 cores are shared, so wall time mostly measures the neighbours; wall-clock fps is in
+  the settings). 1280x720 frames are the
   640x360 renders upscaled 2x (the cost depends on pixels, not content).
 - `fps_stereo_fullframe_<res>`: full-frame SGBM over the same disparity range, for comparison.
 
@@ -141,19 +143,25 @@ def speed(demo: Path, n_frames: int) -> list[tuple[str, float, dict]]:
     left = [f for _, f in iter_video(demo / "left.mp4", 0, n_frames)]
     right = [f for _, f in iter_video(demo / "right.mp4", 0, n_frames)]
     out = []
+    # warm up: imports (scipy, open3d) and OpenCV's first calls are not per-frame costs
+    warm = [S.PromptSpec(p.name, tuple(p.box), frame=0) for p in sc.prompts if p.box]
+    ws = S.segment_prompted(enumerate(left[:3]), 3, tuple(sc.image_size), warm)
+    D.sample_points(np.random.default_rng(0).normal(size=(200, 3)), D.LiftConfig(), np.random.default_rng(0))
+    del ws
     for scale, res in ((1, "640x360"), (2, "1280x720")):
         L = [cv2.resize(f, None, fx=scale, fy=scale, interpolation=cv2.INTER_LINEAR) if scale > 1 else f for f in left]
         R = [cv2.resize(f, None, fx=scale, fy=scale, interpolation=cv2.INTER_LINEAR) if scale > 1 else f for f in right]
         h, w = L[0].shape[:2]
         prompts = [S.PromptSpec(p.name, tuple(v * scale for v in p.box), frame=0) for p in sc.prompts if p.box]
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         res_seg = S.segment_prompted(enumerate(L), len(L), (w, h), prompts)
-        dt = time.perf_counter() - t0
-        out.append((f"fps_prompted_{res}", len(L) / dt, {"frames": len(L), "objects": len(prompts)}))
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
+        out.append((f"fps_prompted_{res}", len(L) / dc,
+                    {"frames": len(L), "objects": len(prompts), "wall_fps": round(len(L) / dt, 2)}))
         K = sc.intrinsics.matrix() * np.array([[scale], [scale], [1]])
         geo = D.StereoDepth(K, sc.stereo.T(), (w, h), (0.25, 1.2))
         cfg = D.LiftConfig()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for t in range(len(L)):
             ks = [k for k in range(len(prompts)) if res_seg.valid[t, k]]
             rngs = [np.random.default_rng([0, t, k]) for k in ks]
@@ -161,18 +169,20 @@ def speed(demo: Path, n_frames: int) -> list[tuple[str, float, dict]]:
             cam = geo.points_for_pixels(L[t], R[t], pix)
             for c, r in zip(cam, rngs):
                 D.sample_points(c, cfg, r)
-        dt = time.perf_counter() - t0
-        out.append((f"fps_stereo_{res}", len(L) / dt,
-                    {"frames": len(L), "disparities": [geo.min_disp, geo.num_disp], "roi": "mask boxes"}))
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
+        out.append((f"fps_stereo_{res}", len(L) / dc,
+                    {"frames": len(L), "disparities": [geo.min_disp, geo.num_disp], "roi": "mask boxes",
+                     "wall_fps": round(len(L) / dt, 2)}))
         sg = cv2.StereoSGBM_create(minDisparity=geo.min_disp, numDisparities=geo.num_disp, blockSize=5, P1=200,
                                    P2=800, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
         gl = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in L[:10]]
         gr = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in R[:10]]
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for a, b in zip(gl, gr):
             sg.compute(a, b)
-        dt = time.perf_counter() - t0
-        out.append((f"fps_stereo_fullframe_{res}", len(gl) / dt, {"frames": len(gl), "disparities": [geo.min_disp, geo.num_disp]}))
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
+        out.append((f"fps_stereo_fullframe_{res}", len(gl) / dc,
+                    {"frames": len(gl), "disparities": [geo.min_disp, geo.num_disp], "wall_fps": round(len(gl) / dt, 2)}))
     return out
 
 

@@ -25,6 +25,7 @@ frame where that id has no mask is invalid.
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
@@ -66,6 +67,7 @@ class SegmentResult:
 class TrackerConfig:
     grabcut_iters_init: int = 5
     grabcut_iters_track: int = 2
+    grabcut_max_px: int = 9000  # tracking GrabCut runs on at most this many pixels (larger crops are scaled)
     min_area_px: int = 30
     min_colour_score: float = 0.55  # mean P(object | colour) over the mask
     min_overlap: float = 0.3  # IoU of the refined mask with the flow-warped one
@@ -160,10 +162,12 @@ def _grow(box, frac: float, px: int, w: int, h: int):
 
 
 def _bbox(mask: np.ndarray) -> tuple[int, int, int, int] | None:
-    ys, xs = np.nonzero(mask)
-    if len(xs) == 0:
+    import cv2
+
+    x, y, w, h = cv2.boundingRect(mask.astype(np.uint8))
+    if w == 0 or h == 0:
         return None
-    return int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1
+    return x, y, x + w, y + h
 
 
 def _keep_components(mask: np.ndarray, seed: np.ndarray) -> np.ndarray:
@@ -187,9 +191,22 @@ def _iou(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.count_nonzero(a & b)) / u if u else 0.0
 
 
-def _grabcut(rgb: np.ndarray, gc_mask: np.ndarray, iters: int) -> np.ndarray:
-    """GrabCut (mask init) on an RGB crop; returns the foreground as bool."""
+def _grabcut(rgb: np.ndarray, gc_mask: np.ndarray, iters: int, max_px: int = 0) -> np.ndarray:
+    """GrabCut (mask init) on an RGB crop; returns the foreground as bool. A crop of more than `max_px`
+    pixels (when > 0) is cut at a lower resolution and the result scaled back (GrabCut's cost is linear
+    in pixels; the mask's edge moves by under a pixel of the original)."""
     import cv2
+
+    h, w = gc_mask.shape
+    if max_px and h * w > max_px:
+        f = math.sqrt(max_px / (h * w))
+        sw, sh = max(2, int(round(w * f))), max(2, int(round(h * f)))
+        small = _grabcut(cv2.resize(rgb, (sw, sh), interpolation=cv2.INTER_AREA),
+                         cv2.resize(gc_mask, (sw, sh), interpolation=cv2.INTER_NEAREST), iters)
+        up = cv2.resize(small.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
+        out = up > 0.5
+        out[gc_mask == cv2.GC_BGD] = False
+        return out
 
     if not ((gc_mask == cv2.GC_FGD) | (gc_mask == cv2.GC_PR_FGD)).any():
         return np.zeros(gc_mask.shape, bool)
@@ -229,7 +246,7 @@ class _Track:
         self.last_box = None
 
     # first frame ----------------------------------------------------------------------------------
-    def init(self, rgb: np.ndarray, idx: np.ndarray, gray: np.ndarray, prompt: PromptSpec) -> tuple[np.ndarray, float] | None:
+    def init(self, rgb: np.ndarray, gray: np.ndarray, prompt: PromptSpec) -> tuple[np.ndarray, float] | None:
         import cv2
 
         h, w = gray.shape
@@ -265,13 +282,14 @@ class _Track:
         full = _close(full)
         if np.count_nonzero(full) < self.cfg.min_area_px:
             return None
-        ring = np.zeros((h, w), bool)
-        rx0, ry0, rx1, ry1 = _grow(box, 0.6, 20, w, h)
-        ring[ry0:ry1, rx0:rx1] = True
-        ring &= ~_dilate(full, 3)
-        self.colour = ColourModel(idx, full, ring)
-        self.skip_skin = self.cfg.exclude_skin and float(skin_mask(rgb)[full].mean()) < 0.05
-        score = float(self.colour.posterior(idx[full]).mean())
+        rx0, ry0, rx1, ry1 = _grow(_bbox(full), 0.6, 20, w, h)
+        crop = rgb[ry0:ry1, rx0:rx1]
+        idx = _hsv_index(crop)
+        fg = full[ry0:ry1, rx0:rx1]
+        ring = ~_dilate(fg, 3)
+        self.colour = ColourModel(idx, fg, ring)
+        self.skip_skin = self.cfg.exclude_skin and float(skin_mask(crop)[fg].mean()) < 0.05
+        score = float(self.colour.posterior(idx[fg]).mean())
         self._accept(full, gray)
         return full, score
 
@@ -284,21 +302,21 @@ class _Track:
         self.skipped = 0
 
     # following frames -------------------------------------------------------------------------------
-    def step(self, rgb: np.ndarray, idx: np.ndarray, gray: np.ndarray) -> tuple[np.ndarray, float] | None:
+    def step(self, rgb: np.ndarray, gray: np.ndarray) -> tuple[np.ndarray, float] | None:
         if self.mask is None or self.colour is None:
             return None
-        cand = self._follow(rgb, idx, gray) if self.lost_for == 0 else None
+        cand = self._follow(rgb, gray) if self.lost_for == 0 else None
         if cand is None:  # flow failed, or the object was lost: look for it by colour near its last place
-            cand = self._search(rgb, idx, gray)
+            cand = self._search(rgb, gray)
         if cand is None:
             self.lost_for += 1
             return None
         mask, score = cand
         self._accept(mask, gray)
-        self._learn_surroundings(idx, mask)
+        self._learn_surroundings(rgb, mask)
         return mask, score
 
-    def _learn_surroundings(self, idx: np.ndarray, mask: np.ndarray) -> None:
+    def _learn_surroundings(self, rgb: np.ndarray, mask: np.ndarray) -> None:
         """Feed the colours of a ring around the accepted mask (a gap left, in case the mask is short of
         the object's edge) into the background model."""
         box = _bbox(mask)
@@ -306,20 +324,29 @@ class _Track:
         x0, y0, x1, y1 = _grow(box, 0.0, self.cfg.bg_ring_px[1] + 2, w, h)
         m = mask[y0:y1, x0:x1]
         ring = _dilate(m, self.cfg.bg_ring_px[1]) & ~_dilate(m, self.cfg.bg_ring_px[0])
-        self.colour.update_background(idx[y0:y1, x0:x1][ring], self.cfg.bg_rate)
+        self.colour.update_background(_hsv_index(rgb[y0:y1, x0:x1])[ring], self.cfg.bg_rate)
 
     def _warp(self, gray: np.ndarray) -> np.ndarray | None:
         import cv2
 
         prev, mask = self.gray, self.mask
         h, w = gray.shape
-        feats = cv2.goodFeaturesToTrack(prev, maxCorners=120, qualityLevel=0.01, minDistance=3,
-                                        mask=_dilate(mask, 2).astype(np.uint8) * 255, blockSize=5)
+        bx0, by0, bx1, by1 = _grow(_bbox(mask), 0.0, 8, w, h)
+        feats = cv2.goodFeaturesToTrack(prev[by0:by1, bx0:bx1], maxCorners=120, qualityLevel=0.01, minDistance=3,
+                                        mask=_dilate(mask[by0:by1, bx0:bx1], 2).astype(np.uint8) * 255, blockSize=5)
+        if feats is not None:
+            feats = (feats + np.array([bx0, by0], np.float32)).astype(np.float32)
         M = None
         if feats is not None and len(feats) >= 4:
             lk = dict(winSize=(21, 21), maxLevel=3, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
-            nxt, st, _ = cv2.calcOpticalFlowPyrLK(prev, gray, feats, None, **lk)
-            back, st2, _ = cv2.calcOpticalFlowPyrLK(gray, prev, nxt, None, **lk)
+            # flow inside a window around the object (its size again, and at least 48 px, each way)
+            mx, my = max(48, bx1 - bx0), max(48, by1 - by0)
+            wx0, wy0, wx1, wy1 = _clip_box(bx0 - mx, by0 - my, bx1 + mx, by1 + my, w, h)
+            off = np.array([wx0, wy0], np.float32)
+            pw, cw = prev[wy0:wy1, wx0:wx1], gray[wy0:wy1, wx0:wx1]
+            nxt, st, _ = cv2.calcOpticalFlowPyrLK(pw, cw, feats - off, None, **lk)
+            back, st2, _ = cv2.calcOpticalFlowPyrLK(cw, pw, nxt, None, **lk)
+            nxt, back = nxt + off, back + off
             fb = np.linalg.norm((back - feats).reshape(-1, 2), axis=1)
             ok = (st.ravel() == 1) & (st2.ravel() == 1) & (fb < 1.0)
             if ok.sum() >= 4:
@@ -334,7 +361,7 @@ class _Track:
         warped = cv2.warpAffine(mask.astype(np.uint8), M, (w, h), flags=cv2.INTER_NEAREST)
         return warped.astype(bool)
 
-    def _refine(self, rgb: np.ndarray, idx: np.ndarray, guess: np.ndarray) -> tuple[np.ndarray, float] | None:
+    def _refine(self, rgb: np.ndarray, guess: np.ndarray) -> tuple[np.ndarray, float] | None:
         import cv2
 
         h, w = guess.shape
@@ -343,7 +370,8 @@ class _Track:
             return None
         x0, y0, x1, y1 = _grow(box, 0.25, self.cfg.band_px + 4, w, h)
         g = guess[y0:y1, x0:x1]
-        post = self.colour.posterior(idx[y0:y1, x0:x1])
+        idx = _hsv_index(rgb[y0:y1, x0:x1])
+        post = self.colour.posterior(idx)
         band = _dilate(g, self.cfg.band_px)
         gc = np.full(g.shape, cv2.GC_BGD, np.uint8)
         gc[band] = cv2.GC_PR_BGD
@@ -353,7 +381,7 @@ class _Track:
         skin = skin_mask(rgb[y0:y1, x0:x1]) if self.skip_skin else None
         if skin is not None:
             gc[skin] = cv2.GC_BGD
-        fg = _grabcut(rgb[y0:y1, x0:x1], gc, self.cfg.grabcut_iters_track)
+        fg = _grabcut(rgb[y0:y1, x0:x1], gc, self.cfg.grabcut_iters_track, self.cfg.grabcut_max_px)
         fg &= post > 0.2  # GrabCut's own model can keep background the colour model rules out
         if skin is not None:
             fg &= ~skin
@@ -364,7 +392,8 @@ class _Track:
         area = np.count_nonzero(full)
         if area < self.cfg.min_area_px:
             return None
-        score = float(self.colour.posterior(idx[full]).mean())
+        score = float(post[fg].mean())
+        self._last_idx = idx[fg]
         lo, hi = self.cfg.area_ratio
         if score < self.cfg.min_colour_score or not (lo <= area / max(self.ref_area, 1.0) <= hi):
             return None
@@ -372,20 +401,20 @@ class _Track:
             return None
         return full, score
 
-    def _follow(self, rgb, idx, gray):
+    def _follow(self, rgb, gray):
         warped = self._warp(gray)
         if warped is None or not warped.any():
             return None
-        return self._refine(rgb, idx, warped)
+        return self._refine(rgb, warped)
 
-    def _search(self, rgb, idx, gray):
+    def _search(self, rgb, gray):
         import cv2
 
         h, w = gray.shape
         bx = self.last_box
         grow = min(self.cfg.search_growth ** (self.lost_for + self.skipped + 1), max(w, h))
         x0, y0, x1, y1 = _grow(bx, 0.5 * grow, 8, w, h)
-        post = self.colour.posterior(idx[y0:y1, x0:x1])
+        post = self.colour.posterior(_hsv_index(rgb[y0:y1, x0:x1]))
         cand = post > 0.6
         if self.skip_skin:
             cand &= ~skin_mask(rgb[y0:y1, x0:x1])
@@ -406,8 +435,8 @@ class _Track:
             return None
         guess = np.zeros((h, w), bool)
         guess[y0:y1, x0:x1] = lab == best
-        out = self._refine(rgb, idx, guess)
-        if out is None or self.colour.similarity(idx[out[0]]) < self.cfg.min_similarity:
+        out = self._refine(rgb, guess)
+        if out is None or self.colour.similarity(self._last_idx) < self.cfg.min_similarity:
             return None  # something of the object's colours, but not the object's mix of them
         return out
 
@@ -472,15 +501,14 @@ def segment_prompted(
         if rgb.shape[:2] != (h, w):
             raise StageError(f"frame {t} is {rgb.shape[1]}x{rgb.shape[0]}, expected {w}x{h}")
         gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-        idx = _hsv_index(rgb)
         for k, (tr, pr) in enumerate(zip(tracks, prompts)):
             if not started[k]:
                 if t < pr.frame:
                     continue
                 started[k] = True  # the prompt frame, or the first good frame after it if that was corrupt
-                out = tr.init(rgb, idx, gray, pr) if t == pr.frame else None
+                out = tr.init(rgb, gray, pr) if t == pr.frame else None
             else:
-                out = tr.step(rgb, idx, gray)
+                out = tr.step(rgb, gray)
             if out is not None:
                 masks[t, k] = out[0]
                 valid[t, k] = True
