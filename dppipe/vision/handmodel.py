@@ -300,10 +300,13 @@ class SkeletonModel:
             d1 = _unit(local[:, base + 1] - local[:, base]) @ F0  # in the finger's rest frame
             pose[:, a] = np.arctan2(d1[:, 1], d1[:, 0])  # abduction
             pose[:, a + 1] = np.arctan2(-d1[:, 2], np.hypot(d1[:, 0], d1[:, 1]))  # flexion
+            # the hinge axis: the rest lateral axis turned by the abduction
+            ab = pose[:, a]
+            axis = np.stack([-np.sin(ab), np.cos(ab), np.zeros_like(ab)], -1) @ F0.T
             for k in (2, 3):
                 u = _unit(local[:, base + k - 1] - local[:, base + k - 2])
                 w = _unit(local[:, base + k] - local[:, base + k - 1])
-                pose[:, a + k] = np.arccos(np.clip(np.sum(u * w, -1), -1, 1))
+                pose[:, a + k] = np.arctan2(np.sum(np.cross(u, w) * axis, -1), np.sum(u * w, -1))
         d1 = _unit(local[:, 2] - local[:, 1]) @ self.thumb_frame
         pose[:, 0] = np.arctan2(d1[:, 1], d1[:, 0])
         pose[:, 1] = np.arctan2(-d1[:, 2], np.hypot(d1[:, 0], d1[:, 1]))

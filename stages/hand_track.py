@@ -1,0 +1,332 @@
+"""Hand-track: the six hand keypoints (T, 6, 3) in the world frame, from a fixed-shape hand model.
+
+Paper, "Hand tracking with a fixed shape": a tracker's per-frame shape makes the hand's scale, and so
+its depth, jitter (over 10% scale change within one video). Fix one shape per sequence and estimate
+only pose and wrist transform per frame.
+
+Backends:
+- `mediapipe` (default): MediaPipe's HandLandmarker in VIDEO mode on every view (the model file that
+  `dppipe models fetch` builds). One hand is followed through the video; with stereo the matching
+  detection in the right view is found on the epipolar lines and the 21 joints are triangulated, with
+  RGB-D they are lifted with the sensor's depth. Handedness is decided from the 3D geometry (the
+  fingers curl towards the palm; see `dppipe.vision.hands`), not from MediaPipe's label. Then the hand
+  model is fitted (`dppipe.vision.handmodel`): one shape per sequence — bone lengths as the median of
+  the per-frame metric estimates — and per frame the wrist transform and joint angles, minimising the
+  reprojection error in every view plus depth, bone-direction, smoothness and joint-limit terms.
+  Mono video without depth takes its metric scale from MediaPipe's world landmarks, a learned prior of
+  hand size (attrs `scale_source: "prior"`): the 3D is then right only as far as the hand matches it.
+- `vitra-import`: a VITRA-1M episode annotation's joints as given (camera frame, mapped into this
+  episode's world with the source's T_world_from_cam); a left hand is mirrored into a right-hand frame
+  (camera x -> -x) as VITRA does.
+
+Hand models: `skeleton` (the default kinematic skeleton: 20 bone lengths, 22 joint angles) or `mano`
+(the MANO_RIGHT.pkl you downloaded from mano.is.tue.mpg.de, betas fitted to the measured bone lengths).
+
+A frame with no hand, or whose fit disagrees with the landmarks, is invalid: NaN joints, valid False,
+confidence 0. Interpolation across short gaps happens only with `fill_gaps > 0`, and every filled frame
+is flagged in `interpolated` (and has confidence 0).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import Field, model_validator
+
+from dppipe.errors import ConfigError, StageError
+from dppipe.manifest import Backend, Frozen
+from dppipe.stage import ArraySpec, Context, Outputs, Slot, Stage, register
+
+_DIGESTS: dict[tuple, str] = {}
+
+
+def _resolve(name: str) -> Path:
+    """A model name is a file under the models folder ($DPPIPE_MODELS, default ./models); an absolute
+    path, or a relative one that exists, is used as it is."""
+    from dppipe.vision.models import default_models_dir
+
+    p = Path(name).expanduser()
+    if p.is_absolute() or p.exists():
+        return p
+    return default_models_dir() / p
+
+
+def _file_digest(path: Path) -> str:
+    from dppipe.manifest import sha256_file
+
+    st = path.stat()
+    stamp = (str(path.resolve()), st.st_size, st.st_mtime_ns)
+    if stamp not in _DIGESTS:
+        _DIGESTS[stamp] = sha256_file(path)
+    return _DIGESTS[stamp]
+
+
+class Params(Frozen):
+    backend: Literal["mediapipe", "vitra-import"] = Field(
+        "mediapipe", description="mediapipe: detect and fit; vitra-import: a VITRA-1M annotation's joints as given."
+    )
+    hand_model: Literal["skeleton", "mano"] = Field(
+        "skeleton", description="The fixed-shape hand model: the kinematic skeleton, or MANO (needs 'mano')."
+    )
+    model: str = Field(
+        "hand_landmarker.task",
+        description="mediapipe: the HandLandmarker .task, a name under $DPPIPE_MODELS (or a path); `dppipe models fetch` builds it.",
+    )
+    mano: str | None = Field(None, description="hand_model mano: MANO_RIGHT.pkl, a name under $DPPIPE_MODELS (or a path).")
+    vitra: str | None = Field(
+        None,
+        description=(
+            "vitra-import: a VITRA-1M episode .npy, or a folder of them (the file is `<episode>.npy`, or the "
+            "one the sidecar's meta 'vitra_annotation' names, or the folder's only .npy)."
+        ),
+    )
+    hand: Literal["auto", "right", "left"] = Field(
+        "auto", description="Which hand to follow: auto (the most prominent; handedness from geometry), or only detections of that hand."
+    )
+    num_hands: int = Field(2, ge=1, le=4, description="mediapipe: hands detected per frame (one of them is followed).")
+    mirror_left: bool = Field(True, description="vitra-import: mirror a left hand into a right-hand frame (camera x -> -x).")
+
+    # --- the fit (residual / sigma for each term; see dppipe.vision.handmodel.FitWeights) ---
+    w_reproj: float = Field(1.0, ge=0, description="Weight of the 2D reprojection term (all views).")
+    sigma_px: float = Field(3.0, gt=0, description="Reprojection scale in pixels (Cauchy loss).")
+    w_depth: float = Field(1.0, ge=0, description="Weight of the joint-depth term (triangulated or sensor depth).")
+    sigma_depth_m: float = Field(0.015, gt=0, description="Depth scale in metres.")
+    w_bone_dir: float = Field(1.0, ge=0, description="Weight of the bone-direction term (detector's 3D landmarks).")
+    sigma_dir: float = Field(0.15, gt=0, description="Bone-direction scale (unit-vector difference).")
+    w_smooth: float = Field(1.0, ge=0, description="Weight of the temporal-smoothness term (joint accelerations).")
+    sigma_accel_m: float = Field(0.004, gt=0, description="Acceleration scale in metres per frame squared.")
+    w_prior: float = Field(1.0, ge=0, description="Weight of the soft joint limits.")
+    iterations: int = Field(25, ge=1, le=200, description="Levenberg-Marquardt iterations at most.")
+    max_norm_error: float = Field(
+        0.35, gt=0, description="A frame whose RMS reprojection error exceeds this fraction of its palm length is invalid."
+    )
+    fill_gaps: int = Field(
+        0, ge=0, description="Interpolate runs of at most this many invalid frames (0 = never); filled frames are flagged."
+    )
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.backend == "vitra-import" and not self.vitra:
+            raise ValueError("backend 'vitra-import' needs 'vitra': a VITRA-1M episode .npy or a folder of them")
+        if self.hand_model == "mano" and not self.mano:
+            raise ValueError("hand_model 'mano' needs 'mano': the MANO_RIGHT.pkl (a name under $DPPIPE_MODELS or a path)")
+        return self
+
+    def weights(self):
+        from dppipe.vision.handmodel import FitWeights
+
+        return FitWeights(
+            reproj=self.w_reproj, sigma_px=self.sigma_px, depth=self.w_depth, sigma_depth_m=self.sigma_depth_m,
+            bone_dir=self.w_bone_dir, sigma_dir=self.sigma_dir, smooth=self.w_smooth,
+            sigma_accel_m=self.sigma_accel_m, prior=self.w_prior, iterations=self.iterations,
+            max_norm_error=self.max_norm_error,
+        )  # fmt: skip
+
+
+def _vitra_files(p: Params) -> list[Path]:
+    root = _resolve(p.vitra)
+    if root.is_file():
+        return [root]
+    if not root.is_dir():
+        raise ConfigError(f"vitra: {root} is neither a VITRA .npy nor a folder")
+    files = sorted(root.glob("*.npy"))
+    if not files:
+        raise ConfigError(f"vitra: {root} holds no .npy annotation")
+    return files
+
+
+@register
+class HandTrack(Stage):
+    name = "hand_track"
+    version = "1"
+    Params = Params
+    mode = "episode"
+    doc = "Six hand keypoints (T, 6, 3) and 21 joints in the world frame from a fixed-shape hand model."
+    slots = {"source": Slot(default="ingest", doc="the episode's frames and calibration")}
+
+    def outputs(self, p: Params) -> dict[str, ArraySpec]:
+        out = {
+            "joints": ArraySpec("float32", ("T", 21, 3), doc="world frame, metres, OpenPose order; NaN where invalid"),
+            "keypoints": ArraySpec("float32", ("T", 6, 3), doc="wrist + 5 fingertips, world frame; NaN where invalid"),
+            "valid": ArraySpec("bool", ("T",), doc="a hand was found and the model fits it"),
+            "confidence": ArraySpec("float32", ("T",), doc="0..1: detector score times fit agreement; 0 where invalid"),
+            "joints_cam": ArraySpec("float32", ("T", 21, 3), doc="camera (left) frame; NaN where invalid"),
+            "shape": ArraySpec("float32", (20,), doc="the sequence's bone lengths (m); NaN if no hand was ever seen"),
+        }
+        if p.fill_gaps > 0:
+            out["interpolated"] = ArraySpec("bool", ("T",), doc="frames filled by interpolation (fill_gaps)")
+        return out
+
+    def backend(self, p: Params) -> Backend:
+        if p.backend == "vitra-import":
+            from dppipe.manifest import sha256_hex
+
+            files = "".join(f"{f.name}:{_file_digest(f)};" for f in _vitra_files(p))
+            return Backend(name="vitra-import", digest=sha256_hex(files))
+        from dppipe.vision.models import hand_landmarker_model
+
+        path = _resolve(p.model)
+        if not path.is_file():
+            path, _ = hand_landmarker_model(path)  # a models folder, or an error naming what to do
+        digest = _file_digest(path)
+        if p.hand_model == "mano":
+            from dppipe.manifest import sha256_hex
+
+            mp = _resolve(p.mano)
+            if not mp.is_file():
+                raise ConfigError(f"mano: {mp} does not exist (download MANO_RIGHT.pkl from mano.is.tue.mpg.de)")
+            digest = sha256_hex(f"{digest}|mano:{_file_digest(mp)}")
+        return Backend(name="mediapipe", digest=digest)
+
+    def run(self, ctx: Context) -> Outputs:
+        p: Params = ctx.params
+        from dppipe.io.video import open_source
+
+        src = open_source(ctx.inputs["source"])
+        if p.backend == "vitra-import":
+            return self._vitra(p, src, ctx)
+        return self._mediapipe(p, src, ctx)
+
+    # --- mediapipe + the fixed-shape fit ----------------------------------------------------------------
+    def _mediapipe(self, p: Params, src, ctx: Context) -> Outputs:
+        from dppipe.vision import handmodel as hm
+        from dppipe.vision import hands as H
+
+        T = src.n_frames
+        model_path = _resolve(p.model)
+        if not model_path.is_file():
+            raise StageError(f"episode {ctx.episode}: no HandLandmarker model at {model_path}; run `dppipe models fetch`")
+        bad = set(src.bad_frames)
+        dist = src.sidecar.intrinsics.distortion
+        stereo = src.layout in ("stereo_sbs", "stereo_pair")
+        n_views = 2 if stereo else 1
+
+        def prog(view_i):
+            return lambda f, msg: ctx.progress(0.6 * (view_i + f) / n_views, msg)
+
+        def frames(view):
+            return ((i, fr) for i, fr in src.frames(view) if i not in bad)
+
+        left = H.detect_video(frames("left"), T, src.fps, model_path, p.num_hands, prog(0), "left")
+        for cs in left:
+            for c in cs:
+                c.uv = H.undistort_px(c.uv, src.K, dist)
+        right = K_r = T_rl = None
+        depth_xyz = None
+        if stereo:
+            st = src.stereo
+            if st is None:
+                raise StageError(f"episode {ctx.episode}: layout '{src.layout}' but the sidecar has no stereo calibration")
+            try:
+                T_rl = st.T()
+            except (TypeError, ValueError) as exc:
+                raise StageError(f"episode {ctx.episode}: stereo calibration unusable (baseline?): {exc}") from exc
+            K_r = src.K_right
+            right = H.detect_video(frames("right"), T, src.fps, model_path, p.num_hands, prog(1), "right")
+            rdist = st.right_intrinsics.distortion if st.right_intrinsics is not None else dist
+            for cs in right:
+                for c in cs:
+                    c.uv = H.undistort_px(c.uv, K_r, rdist)
+        elif src.layout == "rgbd":
+            track = H.select_track(left, p.hand)
+            depth_xyz = np.full((T, 21, 3), np.nan)
+            for i, d in src.depth_frames():
+                if i < T and track[i] is not None and i not in bad:
+                    depth_xyz[i] = H.lift_depth(track[i].uv, d, src.K)
+
+        res = H.track_from_candidates(
+            left, src.K, right, K_r, T_rl, depth_xyz=depth_xyz, side=p.hand, model=p.hand_model,
+            mano_path=_resolve(p.mano) if p.mano else None, weights=p.weights(),
+            progress=lambda f, m: ctx.progress(0.6 + 0.4 * f, m),
+        )  # fmt: skip
+        fit = res.fit
+        if p.fill_gaps > 0:
+            fit = hm.interpolate_gaps(fit, p.fill_gaps)
+        joints_cam = fit.joints
+        Tw = src.T_world_from_cam  # (T, 4, 4)
+        joints = np.einsum("tij,tkj->tki", Tw[:, :3, :3], joints_cam) + Tw[:, None, :3, 3]
+        arrays = {
+            "joints": joints.astype(np.float32),
+            "keypoints": joints[:, list(hm.KP6)].astype(np.float32),
+            "valid": fit.valid.copy(),
+            "confidence": np.where(fit.valid, fit.confidence, 0).astype(np.float32),
+            "joints_cam": joints_cam.astype(np.float32),
+            "shape": (fit.shape if res.detected.any() else np.full(20, np.nan)).astype(np.float32),
+        }
+        if p.fill_gaps > 0:
+            arrays["interpolated"] = fit.interpolated.copy()
+        raw_bones = hm.bone_lengths(res.raw_world)
+        with np.errstate(invalid="ignore"):
+            raw_cv = float(np.nanmean(np.nanstd(raw_bones, 0) / np.nanmean(raw_bones, 0))) if res.detected.any() else None
+        metrics = {
+            "detection_rate": float(res.detected.mean()) if T else 0.0,
+            "detection_rate_right": float(res.detected_right.mean()) if res.detected_right is not None else None,
+            "valid_fraction": float(fit.valid.mean()) if T else 0.0,
+            "reproj_px_median": float(np.nanmedian(fit.reproj_px)) if np.isfinite(fit.reproj_px).any() else None,
+            "bone_cv_raw": raw_cv,
+            "interpolated_frames": int(fit.interpolated.sum()),
+        }
+        attrs = {
+            "hand_model": p.hand_model,
+            "handedness": fit.handedness,
+            "handedness_source": res.handedness_source,
+            "handedness_info": res.handedness_info,
+            "scale_source": res.shape.scale_source,
+            "backend": "mediapipe",
+            "palm_dirs": np.asarray(res.shape.palm_dirs).round(6).tolist(),
+            "interpolated": bool(fit.interpolated.any()),
+        }
+        return Outputs(arrays=arrays, attrs=attrs, metrics=metrics)
+
+    # --- VITRA-1M annotations -----------------------------------------------------------------------------
+    def _vitra(self, p: Params, src, ctx: Context) -> Outputs:
+        from dppipe.vision import vitra as V
+        from dppipe.vision.handmodel import KP6
+
+        files = _vitra_files(p)
+        want = src.sidecar.meta.get("vitra_annotation")
+        if len(files) == 1:
+            path = files[0]
+        else:
+            names = {f.name: f for f in files}
+            pick = str(want) if want else f"{ctx.episode}.npy"
+            if pick not in names:
+                raise StageError(f"episode {ctx.episode}: no VITRA annotation '{pick}' in {files[0].parent}; it has {sorted(names)[:8]}")
+            path = names[pick]
+        vh = V.import_hand(path, p.hand, p.mirror_left)
+        T = src.n_frames
+        cam = np.full((T, 21, 3), np.nan, np.float32)
+        valid = np.zeros(T, bool)
+        for t, f in enumerate(vh.frames):
+            if 0 <= f < T and vh.valid[t]:
+                cam[f] = vh.joints_cam[t]
+                valid[f] = True
+        if not valid.any():
+            raise StageError(f"episode {ctx.episode}: {path.name} has no kept frame of the {vh.hand} hand inside the video's {T} frames")
+        Tw = src.T_world_from_cam.copy()
+        if vh.mirrored:
+            Tw = V.MIRROR4 @ Tw @ V.MIRROR4
+        joints = np.einsum("tij,tkj->tki", Tw[:, :3, :3], cam) + Tw[:, None, :3, 3]
+        arrays = {
+            "joints": joints.astype(np.float32),
+            "keypoints": joints[:, list(KP6)].astype(np.float32),
+            "valid": valid,
+            "confidence": valid.astype(np.float32),
+            "joints_cam": cam,
+            "shape": vh.shape.astype(np.float32),
+        }
+        if p.fill_gaps > 0:
+            arrays["interpolated"] = np.zeros(T, bool)  # imported labels are never filled in
+        attrs = {
+            "hand_model": "vitra",
+            "handedness": "right" if vh.mirrored else vh.hand,
+            "handedness_source": "vitra",
+            "vitra_hand": vh.hand,
+            "mirrored": vh.mirrored,
+            "backend": "vitra-import",
+            "annotation": path.name,
+            "interpolated": False,
+        }
+        return Outputs(arrays=arrays, attrs=attrs, metrics={"valid_fraction": float(valid.mean())})
