@@ -78,6 +78,9 @@ class DepthLift(Stage):
         return {
             "points": ArraySpec("float32", ("T", "K", 128, 3), doc="world frame, metres; NaN where invalid"),
             "valid": ArraySpec("bool", ("T", "K"), doc="enough valid depth for the object in that frame"),
+            "interpolated": ArraySpec(
+                "bool", ("T", "K"), doc="the mask behind these points was filled across lost frames (segment fill_gaps)"
+            ),
         }
 
     def backend(self, p: Params) -> Backend:
@@ -113,9 +116,12 @@ class DepthLift(Stage):
             masks, valid, frames, src.T_world_from_cam, cfg, seed=p.seed, progress=ctx.progress
         )
         stats["valid_fraction_per_object"] = {n: float(ok[:, k].mean()) for k, n in enumerate(names)}
+        interp = seg.array("interpolated") if seg.has("interpolated") else np.zeros_like(valid)
+        interp = interp & ok
+        stats["interpolated_object_frames"] = int(interp.sum())
         return Outputs(
-            arrays={"points": points, "valid": ok},
-            attrs={"names": names, "backend": p.backend, "interpolated": bool(seg.attrs.get("interpolated", False))},
+            arrays={"points": points, "valid": ok, "interpolated": interp},
+            attrs={"names": names, "backend": p.backend, "interpolated": bool(interp.any())},
             metrics=stats,
         )
 

@@ -251,3 +251,25 @@ def test_params_are_checked():
         stage.parse_params({"z_min_m": 1.0, "z_max_m": 0.5})
     with pytest.raises(ConfigError, match="needs 'weights'"):
         stage.parse_params({"backend": "depth-anything"})
+
+
+def test_filled_masks_stay_flagged_through_depth_lift(store, tmp_path):
+    import cv2
+
+    from dppipe.run import run_stage
+    from dppipe.testing import ingest_folder, make_episode
+
+    path = make_episode(tmp_path / "eps", layout="rgbd", n_frames=5, size=(96, 64))
+    f2 = path.parent / "rgb" / "000002.png"  # paint the ball over in frame 2: lost there
+    img = cv2.imread(str(f2))
+    img[(img[..., 2] > 180) & (img[..., 1] < 80)] = (128, 128, 128)
+    cv2.imwrite(str(f2), img)
+    src = ingest_folder(store, tmp_path / "eps")["ep0"]
+    plain = run_stage(store, "segment", {}, inputs={"source": src}, episode="ep0")
+    assert store.open("segment", plain).array("valid")[:, 0].tolist() == [True, True, False, True, True]
+    seg = run_stage(store, "segment", {"fill_gaps": 1}, inputs={"source": src}, episode="ep0")
+    key = run_stage(store, "depth_lift", {"backend": "sensor"}, inputs={"source": src, "masks": seg}, episode="ep0")
+    art = store.open("depth_lift", key)
+    assert art.array("valid")[:, 0].all()
+    assert art.array("interpolated")[:, 0].tolist() == [False, False, True, False, False]
+    assert art.attrs["interpolated"] is True

@@ -171,3 +171,13 @@ def test_params_are_checked_before_running():
         stage.parse_params({"backend": "sam3"})
     with pytest.raises(ConfigError, match="unknown key 'prompt'"):
         stage.parse_params({"prompt": []})
+
+
+def test_same_input_same_masks_within_one_process():
+    import cv2
+
+    frames, _ = scene(T=8)
+    a = segment_prompted(enumerate(frames), 8, (W, H), [BOX])
+    cv2.randu(np.zeros((4, 4), np.uint8), 0, 255)  # advance OpenCV's global RNG, which GrabCut draws from
+    b = segment_prompted(enumerate(frames), 8, (W, H), [BOX])
+    assert np.array_equal(a.masks, b.masks) and np.array_equal(a.valid, b.valid)

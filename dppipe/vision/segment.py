@@ -215,6 +215,7 @@ def _grabcut(rgb: np.ndarray, gc_mask: np.ndarray, iters: int, max_px: int = 0) 
     bgd = np.zeros((1, 65), np.float64)
     fgd = np.zeros((1, 65), np.float64)
     m = gc_mask.copy()
+    cv2.setRNGSeed(0)  # GrabCut seeds its colour models with k-means on OpenCV's global RNG: same input, same cut
     bgr = np.ascontiguousarray(rgb[..., ::-1])
     try:
         cv2.grabCut(bgr, m, None, bgd, fgd, iters, cv2.GC_INIT_WITH_MASK)
