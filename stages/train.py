@@ -105,8 +105,9 @@ class Train(Stage):
         init = None if init_art is None else init_art.file_path(WEIGHTS)
         work = _resume_dir(ds, ctx)
         kw = p.model_dump(exclude={"stage", "arch", *SIZE_FIELDS})
+        language = ds.attrs.get("language", "minilm")
         res = train(arrays, work, stage=p.stage, arch=p.arch, init=init, sizes=p.sizes(), progress=ctx.progress,
-                    log_every=max(1, min(50, p.steps // 100)), **kw)
+                    log_every=max(1, min(50, p.steps // 100)), language=language, **kw)
         # move the results out of the resume folder (into the run's scratch) and drop it
         keep = Path(ctx.scratch or tempfile.mkdtemp(prefix="dppipe-train-"))
         files = {}
@@ -122,7 +123,7 @@ class Train(Stage):
         history = np.stack([np.asarray(h["step"], np.float32), np.asarray(h["l1"], np.float32),
                             np.asarray(h["bce"], np.float32)], axis=1).reshape(-1, 3)
         attrs = {"model": doc["model"], "normalisation": doc["normalisation"], "train": doc["train"],
-                 "init": None if init_art is None else init_art.key, "weights": WEIGHTS}
+                 "init": None if init_art is None else init_art.key, "weights": WEIGHTS, "language": language}
         return Outputs(arrays={"history": history}, attrs=attrs, files=files, metrics=res.metrics)
 
 

@@ -147,3 +147,22 @@ def test_ddp_with_two_gloo_processes(data, tmp_path):
     assert doc["metrics"]["world_size"] == 2 and doc["metrics"]["steps"] == 3
     assert json.loads(proc.stdout.strip().splitlines()[-1])["world_size"] == 2  # rank 0 prints the metrics
     load_policy(tmp_path / "out")
+
+
+def test_runner_on_raw_observations_matches_the_dataset_batch(pretrained, data):
+    from dppipe.policy.inference import PolicyRunner
+    from dppipe.policy.language import hashed_embed
+
+    texts = make_arrays(n=4, T=24, val_fraction=0.25)[1]["texts"]  # the `data` fixture's text table
+    runner = PolicyRunner(load_policy(pretrained), hashed_embed)  # embedded as the data was
+    ds = PolicyDataset(data, split="all", horizon=8)
+    i = 3
+    t = ds.index[i]
+    names = [texts[j] for j in data["obj_text"][ds.ep[t]] if j >= 0]
+    chunk = runner.predict(instruction=texts[data["text"][t]], obj_names=names,
+                           obj_points=data["points"][t, : len(names)], hand=data["keypoints"][t],
+                           contacts=data["contacts"][t], T_world_from_cam=data["T_world_from_cam"][t])
+    b, _ = ds.batch(np.array([i]))
+    ref = runner.model.denormalise_hand(runner.model.generate(b)["hand"])[0].numpy()
+    np.testing.assert_allclose(chunk.keypoints, ref, atol=1e-5)
+    assert chunk.keypoints.shape == (8, 6, 3) and chunk.contact_prob is None

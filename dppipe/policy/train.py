@@ -247,6 +247,7 @@ def train(
     sizes: Mapping[str, Any] | None = None,
     progress: Callable[[float, str], None] | None = None,
     stop_after: int | None = None,
+    language: str = "minilm",
     **train_kw,
 ) -> TrainResult:
     """Train a policy on a tokenized dataset (`arrays`, see dppipe.policy.tokenize) into `out_dir`.
@@ -255,7 +256,8 @@ def train(
     `init` is a pretrained checkpoint (file or folder) to start from, None for from scratch. `sizes` are
     PolicyConfig fields (n_layer, n_head, n_embd, n_obs, horizon, ...). Other keywords are TrainConfig
     fields. A run resumes from `out_dir/state.pt` when one is there. `stop_after` ends the run after that
-    many steps without the final save (what a kill leaves behind; for tests).
+    many steps without the final save (what a kill leaves behind; for tests). `language` names the
+    embedding backend of the dataset's texts; it is stored with the weights so inference embeds alike.
     """
     import torch
     import torch.distributed as dist
@@ -397,7 +399,9 @@ def train(
                "init": None if init is None else str(init),
                "normalisation": {"mean": [float(x) for x in np.ravel(mean)], "scale": float(np.ravel(scale)[0])},
                "metrics": metrics}
-        save_policy(model, out / WEIGHTS, {"train": doc["train"], "normalisation": doc["normalisation"]})
+        doc["language"] = language
+        save_policy(model, out / WEIGHTS, {"train": doc["train"], "normalisation": doc["normalisation"],
+                                           "language": language})
         (out / CONFIG).write_text(json.dumps(doc, indent=2, sort_keys=True, default=str))
     if world > 1:
         dist.barrier()
