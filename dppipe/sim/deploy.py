@@ -79,9 +79,10 @@ class DeployConfig(Frozen):
         "stereo", description="stereo: SGBM on the rendered pair (paper); depth: the rendered depth map; "
         "privileged: points on the objects' true geometry (camera-facing side, no occlusion)."
     )
-    observe: Literal["target+container", "scene"] = Field(
+    observe: Literal["target+container", "target", "scene"] = Field(
         "target+container", description="Objects in the observation, target first: the instruction's (target, "
-        "container), as extraction lists them for the synthesized demonstrations; or the whole scene + container (<= 4)."
+        "container), as extraction lists them for the synthesized demonstrations; the target alone; or the whole "
+        "scene + container (<= 4). Must match what the policy was trained on."
     )
     resolution: tuple[int, int] = Field((640, 360), description="Rendered (width, height) of each view.")
     z_range_m: tuple[float, float] = Field((0.2, 1.5), description="Working depth range for lifting (m).")
@@ -311,17 +312,19 @@ def language_of(art) -> str:
 # --- perception ----------------------------------------------------------------------------------------
 
 
-OBSERVE = ("target+container", "scene")
+OBSERVE = ("target+container", "target", "scene")
 
 
 def observed_objects(env, observe: str = "target+container") -> list[str]:
     """The objects the policy is told about, target first: the ones the instruction names (the target and
-    the container, as the synthesizer's sidecars and the object-name lexicon list them), or every object
-    of the scene plus the container (at most four)."""
+    the container, as the synthesizer's sidecars and the object-name lexicon list them), the target
+    alone, or every object of the scene plus the container (at most four)."""
     from dppipe.sim import world as W
 
     if observe == "target+container":
         return [env.target, W.CONTAINER_NAME]
+    if observe == "target":
+        return [env.target]
     if observe == "scene":
         return [*env.object_names, W.CONTAINER_NAME][:4]
     raise ConfigError(f"observe '{observe}' is not one of {', '.join(OBSERVE)}")
