@@ -203,81 +203,19 @@ def results_table(rows: dict[str, dict[str, tuple[int, int]]], objects: Sequence
 # --- the policy ----------------------------------------------------------------------------------------
 
 
-class PolicyRunner:
-    """A trained policy behind the deployment interface.
+def load_runner(art, language: str = "auto"):
+    """A `dppipe.policy.inference.PolicyRunner` from a train artifact (its `policy.safetensors`), embedding
+    texts with the backend its training set was tokenized with (`language_of`) unless one is named."""
+    from dppipe.policy.inference import PolicyRunner
+    from dppipe.policy.train import WEIGHTS
 
-    `act(instruction, names, points (K, 128, 3), obj_valid (K,), hand (n_obs, 6, 3), contacts (n_obs, 5))
-    -> (keypoints (H, 6, 3) metres, contact logits (H, 5) or None)`. The observation is built with the
-    tokenizer and `PolicyDataset` (see the module doc); `embed` is the text embedder the training set
-    was tokenized with.
-    """
-
-    def __init__(self, model, embed: Callable[[Sequence[str]], np.ndarray], name: str | None = None):
-        self.model = model.eval()
-        self.embed = embed
-        self.cfg = model.cfg
-        self.name = name or model.cfg.arch
-        self.mean = model.norm_mean.detach().cpu().numpy().astype(np.float32)
-        self.scale = float(model.norm_scale.detach().cpu().numpy().reshape(-1)[0])
-
-    @property
-    def horizon(self) -> int:
-        return int(self.cfg.horizon)
-
-    @property
-    def n_obs(self) -> int:
-        return int(self.cfg.n_obs)
-
-    @property
-    def has_contact(self) -> bool:
-        return bool(self.cfg.use_contact)
-
-    @classmethod
-    def from_artifact(cls, art, language: str = "auto", name: str | None = None) -> "PolicyRunner":
-        """From a train artifact (its `policy.safetensors`); the language backend is the training set's."""
-        from dppipe.policy.train import WEIGHTS, load_policy
-
-        if WEIGHTS not in art.manifest.files:
-            raise StageError(
-                f"artifact {art.stage}/{art.key[:12]} holds no '{WEIGHTS}' (files: {', '.join(art.manifest.files) or 'none'}); "
-                "the policy slot needs a train artifact"
-            )
-        model = load_policy(art.file_path(WEIGHTS))
-        lang = language if language != "auto" else language_of(art)
-        return cls(model, embedder(lang), name=name)
-
-    def observation(self, instruction: str, names: Sequence[str], points: np.ndarray, obj_valid: np.ndarray,
-                    hand: np.ndarray, contacts: np.ndarray) -> dict:
-        """The model's input batch (B = 1), built as training builds its samples."""
-        from dppipe.policy.dataset import PolicyDataset
-        from dppipe.policy.tokenize import EpisodeData, tokenize
-
-        n = self.n_obs
-        hand = np.asarray(hand, np.float32).reshape(n, 6, 3)
-        contacts = np.asarray(contacts, np.uint8).reshape(n, 5)
-        K = len(names)
-        pts = np.asarray(points, np.float32).reshape(K, -1, 3)
-        ep = EpisodeData(
-            name="deploy", keypoints=hand, instruction=instruction,
-            points=np.broadcast_to(pts, (n, *pts.shape)).copy() if K else None,
-            obj_valid=np.broadcast_to(np.asarray(obj_valid, bool).reshape(K), (n, K)).copy() if K else None,
-            obj_names=list(names), contacts=contacts,
+    if WEIGHTS not in art.manifest.files:
+        raise StageError(
+            f"artifact {art.stage}/{art.key[:12]} holds no '{WEIGHTS}' (files: {', '.join(art.manifest.files) or 'none'}); "
+            "the policy slot needs a train artifact"
         )
-        arrays, _ = tokenize([ep], embed=self.embed, val_fraction=0.0)
-        ds = PolicyDataset(arrays, split="all", n_obs=n, horizon=self.horizon, mean=self.mean, scale=self.scale)
-        batch, _ = ds.batch(np.array([n - 1]))
-        return batch
-
-    def act(self, instruction: str, names: Sequence[str], points: np.ndarray, obj_valid: np.ndarray,
-            hand: np.ndarray, contacts: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        import torch
-
-        batch = self.observation(instruction, names, points, obj_valid, hand, contacts)
-        with torch.inference_mode():
-            out = self.model.generate(batch)
-            kp = self.model.denormalise_hand(out["hand"])[0].cpu().numpy().astype(np.float64)  # (H, 6, 3)
-        logits = out["contact_logits"]
-        return kp, (None if logits is None else logits[0].cpu().numpy().astype(np.float64))  # (H, 5)
+    lang = language if language != "auto" else language_of(art)
+    return PolicyRunner.load(art.file_path(WEIGHTS), embed=embedder(lang))
 
 
 def embedder(language: str) -> Callable[[Sequence[str]], np.ndarray]:
@@ -511,7 +449,9 @@ class _Robot:
         self.env = env
         self._last_target = None
 
-    def targets(self, keypoints_cam: np.ndarray, logits: np.ndarray | None = None, bits: np.ndarray | None = None) -> np.ndarray:
+    def targets(self, keypoints_cam: np.ndarray, bits: np.ndarray | None = None) -> np.ndarray:
+        """IK of camera-frame keypoints (6, 3), warm-started; plus the closing offsets of `bits` (5,) when
+        given (None: no contact channel, no offsets)."""
         from dppipe.robot.kinematics import transform_points
 
         self._last_target = np.asarray(keypoints_cam, np.float64)
@@ -522,8 +462,6 @@ class _Robot:
             self.residuals.append(float(np.nanmax(res)))
         if bits is not None:
             return self.inject.update_bits(bits, self.q)
-        if logits is not None:
-            return self.inject.update(logits, self.q)
         return self.q.copy()
 
     def after_step(self) -> np.ndarray:
@@ -550,10 +488,10 @@ class _Chunk:
     """A predicted chunk and where it sits in time: frame j at t0 + (j + 1) / fps; frame -1 is the hand
     at the observation."""
 
-    def __init__(self, t0: float, fps: float, current: np.ndarray, kp: np.ndarray, logits: np.ndarray | None):
+    def __init__(self, t0: float, fps: float, current: np.ndarray, kp: np.ndarray, prob: np.ndarray | None):
         self.t0, self.fps = t0, fps
         self.kp = np.concatenate([current[None], kp])  # (H + 1, 6, 3)
-        self.logits = logits  # (H, 5) | None
+        self.prob = prob  # (H, 5) contact probabilities | None
         self.H = len(kp)
 
     def covers(self, t: float) -> bool:
@@ -564,11 +502,11 @@ class _Chunk:
         i = min(int(math.floor(f)), self.H - 1)
         a = f - i
         kp = (1 - a) * self.kp[i] + a * self.kp[i + 1]
-        lg = None if self.logits is None else self.logits[int(np.clip(round(f) - 1, 0, self.H - 1))]
-        return kp, lg
+        p = None if self.prob is None else self.prob[int(np.clip(round(f) - 1, 0, self.H - 1))]
+        return kp, p
 
 
-def run_trial(policy: PolicyRunner, env, cfg: DeployConfig = DeployConfig(), *, seed: int = 0, record: bool = False,
+def run_trial(policy, env, cfg: DeployConfig = DeployConfig(), *, seed: int = 0, record: bool = False,
               kin=None, progress: Callable[[float, str], None] | None = None) -> TrialResult:
     """One closed-loop trial of `policy` in `env` (freshly reset) until success, a drop or the timeout."""
     dt = 1.0 / CONTROL_HZ
@@ -589,11 +527,13 @@ def run_trial(policy: PolicyRunner, env, cfg: DeployConfig = DeployConfig(), *, 
         if due:
             pts, valid = perceive()
             # the hand history at the policy's frame spacing (repeat the first frame before the start)
-            back = [max(0, step - int(round(k * CONTROL_HZ / cfg.policy_fps))) for k in range(policy.n_obs - 1, -1, -1)]
+            back = [max(0, step - int(round(k * CONTROL_HZ / cfg.policy_fps))) for k in range(policy.cfg.n_obs - 1, -1, -1)]
             hand = np.stack([hist_kp[b] for b in back])
             con = np.stack([hist_c[b] for b in back])
-            kp, logits = policy.act(env.instruction, names, pts, valid, hand, con)
-            chunks.append(_Chunk(t, cfg.policy_fps, hist_kp[step], kp, logits if policy.has_contact else None))
+            chunk = policy.predict(instruction=env.instruction, obj_names=names, obj_points=pts, obj_valid=valid,
+                                   hand=hand, contacts=con)
+            chunks.append(_Chunk(t, cfg.policy_fps, hist_kp[step], chunk.keypoints.astype(np.float64),
+                                 chunk.contact_prob))
             if cfg.control == "replan":
                 chunks = chunks[-1:]
             last_call, calls = step, calls + 1
@@ -603,11 +543,11 @@ def run_trial(policy: PolicyRunner, env, cfg: DeployConfig = DeployConfig(), *, 
             w /= w.sum()
             parts = [c.at(t + dt) for c in live]
             target = sum(wi * p[0] for wi, p in zip(w, parts))
-            lg = None if parts[0][1] is None else sum(wi * p[1] for wi, p in zip(w, parts))
+            prob = None if parts[0][1] is None else sum(wi * p[1] for wi, p in zip(w, parts))
             chunks = live
         else:
-            target, lg = live[-1].at(t + dt)
-        ctrl = robot.targets(target, logits=lg)
+            target, prob = live[-1].at(t + dt)
+        ctrl = robot.targets(target, bits=None if prob is None else prob > cfg.contact_threshold)
         env.step(ctrl)
         hist_kp.append(robot.after_step())
         hist_c.append(robot.inject.grip.astype(np.uint8))
@@ -662,7 +602,7 @@ def video_trials(protocol: Protocol, n: int) -> set[tuple[int, int, int]]:
     return {(oi, protocol.cells[ci], t) for t, ci, oi in order[:n]}
 
 
-def evaluate(policy: PolicyRunner, protocol: Protocol = Protocol(), cfg: DeployConfig = DeployConfig(), *,
+def evaluate(policy, protocol: Protocol = Protocol(), cfg: DeployConfig = DeployConfig(), *,
              videos: int = 0, video_dir: str | Path | None = None, robot=None,
              progress: Callable[[float, str], None] | None = None) -> Evaluation:
     """Run the protocol: every object x cell x trial, each in a fresh seeded env."""

@@ -36,7 +36,7 @@ class Grasp:
 GRASPS = {
     "ball": Grasp(preshape=(1.31, 0.0, 0.0, 0.0, 0.0, 0.0), closed=(1.31, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.03),
     "bottle": Grasp(preshape=(1.31, 0.0, 0.0, 0.0, 0.0, 0.0), closed=(1.31, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.030),
-    "box": Grasp(preshape=(1.31, 0.15, 0.0, 0.0, 0.0, 0.0), closed=(1.31, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.017,
+    "box": Grasp(preshape=(1.31, 0.0, 0.0, 0.0, 0.0, 0.0), closed=(1.31, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.0, back=0.02,
                  squeeze_axis="x"),
     "towel": Grasp(preshape=(1.31, 0.0, 0.0, 0.0, 0.0, 0.0), closed=(1.31, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.03,
                    squeeze_axis="y"),

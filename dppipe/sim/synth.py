@@ -40,7 +40,7 @@ from dppipe.sim.human import FINGERS, HumanHand, bone_lengths, closed, preshape
 FPS = 30.0
 STEPS_PER_FRAME = 16
 TIMESTEP = 1.0 / FPS / STEPS_PER_FRAME
-GRASP_IN_HAND = np.array([0.058, 0.014, 0.142])  # where the object's grasp point sits in the hand frame
+GRASP_IN_HAND = np.array([0.065, 0.0, 0.13])  # where the object's grasp point sits in the hand frame
 GRASP_POINT = {  # grasp point above the object's centre (m), minimum grasp height above the table
     "ball": (0.0, 0.035), "bottle": (0.02, 0.05), "box": (0.0, 0.035), "towel": (0.0, 0.034), "teddy": (0.025, 0.04),
 }
@@ -274,7 +274,7 @@ class Demo:
     def grip(self, on: bool) -> bool:
         """Hold the target in the hand. Skin friction and compliance, which rigid capsules lack, are stood
         in for by a weld between palm and target, switched on only while the closed hand touches the
-        target with the thumb and another finger (or three fingers), and off when the hand opens."""
+        target with at least two digits, and off when the hand opens."""
         m, d = self.model, self.data
         eq = self.hold_eq
         if not on:
@@ -283,7 +283,7 @@ class Demo:
         if d.eq_active[eq]:
             return True
         c = self.contacts()
-        if not ((c[0] and c[1:].sum() >= 1) or c[1:].sum() >= 3):
+        if c.sum() < 2:
             return False
         b1, b2 = m.body("hh_palm").id, m.body(self.target).id
         R1 = d.xmat[b1].reshape(3, 3)

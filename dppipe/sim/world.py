@@ -207,7 +207,7 @@ def _object_xml(spec: ObjectSpec, pos, yaw: float) -> tuple[str, str]:
         )
     elif spec.category == "box":
         m = spec.mass or 0.10
-        geoms = f'<geom name="{n}/box" {cls} type="box" size="{0.0225 * s} {0.040 * s} {0.030 * s}" material="{mat}" mass="{m}"/>'
+        geoms = f'<geom name="{n}/box" {cls} type="box" size="{0.018 * s} {0.040 * s} {0.030 * s}" material="{mat}" mass="{m}"/>'
     elif spec.category == "ball":
         m = spec.mass or 0.058
         geoms = f'<geom name="{n}/ball" {cls} type="sphere" size="{0.0335 * s}" material="{mat}" mass="{m}" condim="6" friction="1.0 0.02 0.002"/>'
