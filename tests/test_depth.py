@@ -273,3 +273,20 @@ def test_filled_masks_stay_flagged_through_depth_lift(store, tmp_path):
     assert art.array("valid")[:, 0].all()
     assert art.array("interpolated")[:, 0].tolist() == [False, False, True, False, False]
     assert art.attrs["interpolated"] is True
+
+
+def test_a_corrupt_frame_mid_episode_is_invalid_in_masks_and_points(store, tmp_path):
+    from dppipe.run import run_stage
+    from dppipe.testing import ingest_folder, make_episode
+
+    path = make_episode(tmp_path / "eps", layout="rgbd", n_frames=5, size=(96, 64))
+    (path.parent / "rgb" / "000002.png").write_bytes(b"\x89PNG not really")
+    src = ingest_folder(store, tmp_path / "eps")["ep0"]
+    seg = run_stage(store, "segment", {}, inputs={"source": src}, episode="ep0")
+    s = store.open("segment", seg)
+    assert s.array("valid")[:, 0].tolist() == [True, True, False, True, True]
+    assert s.array("masks")[2].sum() == 0
+    key = run_stage(store, "depth_lift", {"backend": "sensor"}, inputs={"source": src, "masks": seg}, episode="ep0")
+    d = store.open("depth_lift", key)
+    assert d.array("valid")[:, 0].tolist() == [True, True, False, True, True]
+    assert np.isnan(d.array("points")[2]).all()
