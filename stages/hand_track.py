@@ -168,8 +168,12 @@ class HandTrack(Stage):
         from dppipe.vision.models import hand_landmarker_model
 
         path = _resolve(p.model)
+        if path.is_dir():
+            path, _ = hand_landmarker_model(path)
         if not path.is_file():
-            path, _ = hand_landmarker_model(path)  # a models folder, or an error naming what to do
+            # not fetched yet: planning still works; running fails per episode, saying to fetch it, and
+            # once fetched the model's digest makes a new key
+            return Backend(name="mediapipe", digest=None)
         digest = _file_digest(path)
         if p.hand_model == "mano":
             from dppipe.manifest import sha256_hex
@@ -196,8 +200,13 @@ class HandTrack(Stage):
 
         T = src.n_frames
         model_path = _resolve(p.model)
+        if model_path.is_dir():
+            model_path = model_path / "hand_landmarker.task"
         if not model_path.is_file():
-            raise StageError(f"episode {ctx.episode}: no HandLandmarker model at {model_path}; run `dppipe models fetch`")
+            raise StageError(
+                f"episode {ctx.episode}: no HandLandmarker model at {model_path}; run `dppipe models fetch` "
+                "(it builds one into $DPPIPE_MODELS, default ./models) or set params.model to a .task file"
+            )
         bad = set(src.bad_frames)
         dist = src.sidecar.intrinsics.distortion
         stereo = src.layout in ("stereo_sbs", "stereo_pair")

@@ -63,12 +63,21 @@ def test_params_are_checked_before_anything_runs():
         st.parse_params({"smoothness": 3})
 
 
-def test_missing_model_is_a_clear_error(tmp_path):
+def test_missing_model_is_a_clear_per_episode_failure(tmp_path):
+    from dppipe.errors import DppipeError
+    from dppipe.run import run_stage
     from dppipe.stage import get_stage
+    from dppipe.store import Store
+    from dppipe.testing import ingest_folder, make_episode
 
     st = get_stage("hand_track")
-    with pytest.raises(ConfigError, match="models fetch"):
-        st.backend(st.parse_params({"model": str(tmp_path / "none.task")}))
+    params = {"model": str(tmp_path / "none.task")}
+    assert st.backend(st.parse_params(params)).digest is None  # planning works without the model
+    store = Store(tmp_path / "store")
+    make_episode(tmp_path / "eps", n_frames=2, size=(32, 24))
+    src = ingest_folder(store, tmp_path / "eps")["ep0"]
+    with pytest.raises(DppipeError, match="models fetch"):
+        run_stage(store, "hand_track", params, inputs={"source": src}, episode="ep0")
 
 
 @needs_model

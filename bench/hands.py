@@ -1,0 +1,253 @@
+"""Hand-track figures: accuracy on synthesized demonstrations, shape consistency and depth jitter on real
+clips, agreement with VITRA's labels, speed, and whole-episode extraction time.
+
+    python bench/hands.py [--quick] [--episodes N] [--demos DIR] [--models DIR]
+
+Figures (one JSON line each):
+- `kp6_error_median_mm`, `kp6_error_p90_mm`: six-keypoint error (camera frame, mm) of the mediapipe
+  backend + fixed-shape fit against the synthesizer's ground truth joints, over valid frames;
+  `hand_detection_rate`: share of frames where the left view found the hand (`hand_valid_rate` in the
+  settings: share that came out valid).
+- `bone_cv_raw_<clip>`, `bone_cv_fit_<clip>` for clips `hand_video` and `vitra`: coefficient of
+  variation of each of the 20 bone lengths within the sequence, mean over bones, of MediaPipe's own 3D
+  world landmarks (raw) and of our fitted joints (fit: one shape per sequence, so 0 by construction).
+- `wrist_depth_jitter_ratio_<clip>`: std of the frame-to-frame change of the wrist's depth, raw over
+  fitted. Raw = MediaPipe's world landmarks placed along the viewing rays with their own per-frame
+  scale (MediaPipe's translation solve); fitted = our model's wrist. Neither clip has calibration: the
+  intrinsics are fx = 0.9 x width (hand_video) and VITRA's intrinsics scaled by 1/3 (vitra).
+- `vitra_kp6_2d_error_px`: median pixel distance between our six keypoints and VITRA's labels, both
+  projected with VITRA's intrinsics scaled by 1/3 onto the 480x368 clip; `vitra_detection_rate`.
+- `fps_mediapipe_<res>` for 640x360 and 1280x720 stereo: stereo frames per second of hand tracking
+  (detection in both views, matching, triangulation and the fit; decoding excluded), from the
+  process's CPU time (this machine's cores are shared; wall-clock fps is in the settings). The frames
+  are the real hand video resized, the right view a shifted copy.
+- `extract_realtime_factor`: video seconds per wall second of `dppipe extract` (segment, depth-lift,
+  hand-track) on the synthesized 640x360 stereo demonstrations with 2 workers.
+
+Without the HandLandmarker model (`dppipe models fetch`) nothing can run and the script says so.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import ROOT, figure, note, parser  # noqa: E402
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+DATA = ROOT.parent / "shared" / "data"
+VITRA_NPY = DATA / "vitra_example" / "Ego4D_03cc49c3-a7d1-445b-9a2a-545c4fae6843_ep_example.npy"
+VITRA_MP4 = DATA / "vitra_example" / "03cc49c3-a7d1-445b-9a2a-545c4fae6843.mp4"
+HAND_MP4 = DATA / "hand_video" / "human_hand_video.mp4"
+
+
+def read_frames(path: Path, n: int | None = None) -> tuple[list[np.ndarray], float]:
+    from dppipe.io.video import iter_video, probe_video
+
+    fps = probe_video(path).fps
+    return [fr for _, fr in iter_video(path, 0, n)], fps
+
+
+def bone_cv(joints: np.ndarray) -> float:
+    from dppipe.vision.handmodel import bone_lengths
+
+    b = bone_lengths(joints)
+    b = b[np.isfinite(b).all(1)]
+    return float(np.mean(b.std(0) / b.mean(0))) if len(b) > 1 else float("nan")
+
+
+def jitter(z: np.ndarray) -> float:
+    d = np.diff(z)
+    d = d[np.isfinite(d)]
+    return float(np.std(d)) if d.size > 1 else float("nan")
+
+
+def track_clip(frames, fps, K, task: Path):
+    from dppipe.vision import hands as H
+
+    cands = H.detect_video(enumerate(frames), len(frames), fps, task)
+    return H.track_from_candidates(cands, K)
+
+
+def clip_figures(name: str, frames, fps, K, task: Path, settings: dict):
+    res = track_clip(frames, fps, K, task)
+    fit = res.fit
+    raw_cv = bone_cv(res.raw_world[res.detected])
+    fit_cv = bone_cv(fit.joints[fit.valid])
+    jr, jf = jitter(res.raw_placed[:, 0, 2]), jitter(np.where(fit.valid, fit.joints[:, 0, 2], np.nan))
+    s = dict(settings, frames=len(frames), detected=float(res.detected.mean()), valid=float(fit.valid.mean()),
+             handedness=fit.handedness, handedness_source=res.handedness_source, scale_source=res.shape.scale_source,
+             reproj_px_median=float(np.nanmedian(fit.reproj_px)), wrist_jitter_raw_mm=jr * 1000,
+             wrist_jitter_fit_mm=jf * 1000)  # fmt: skip
+    figure(f"bone_cv_raw_{name}", raw_cv, "fraction", "reference (the issue measured 0.086-0.27)", **s)
+    figure(f"bone_cv_fit_{name}", fit_cv, "fraction", "<= 0.02", note="one shape per sequence: 0 by construction", **s)
+    figure(f"wrist_depth_jitter_ratio_{name}", jr / jf if jf > 0 else float("nan"), "ratio", ">= 3", **s)
+    return res
+
+
+def vitra_figures(task: Path, quick: bool):
+    from dppipe.vision import vitra as V
+
+    if not (VITRA_NPY.exists() and VITRA_MP4.exists()):
+        note(f"hands bench: {VITRA_NPY.parent} absent; vitra figures skipped")
+        return
+    frames, fps = read_frames(VITRA_MP4)
+    vh = V.import_hand(VITRA_NPY)
+    K = V.scaled_intrinsics(vh.intrinsics, 1 / 3)
+    res = clip_figures("vitra", frames, fps, K, task, {"clip": VITRA_MP4.name, "K": "VITRA intrinsics / 3"})
+    fit = res.fit
+    errs = []
+    for t, f in enumerate(vh.frames):
+        if 0 <= f < len(frames) and vh.valid[t] and fit.valid[f]:
+            ours = V.project(fit.keypoints[f], K)
+            theirs = V.project(vh.joints_cam[t][[0, 4, 8, 12, 16, 20]].astype(np.float64), K)
+            errs.append(np.linalg.norm(ours - theirs, axis=-1))
+    errs = np.array(errs)
+    labelled = vh.valid.sum()
+    figure("vitra_kp6_2d_error_px", float(np.median(errs)) if errs.size else float("nan"), "px",
+           "reference (labels are HaWoR's, ~90% accurate)", frames=int(labelled), matched=len(errs),
+           p90=float(np.percentile(errs, 90)) if errs.size else None, image="480x368")  # fmt: skip
+    det = np.mean([res.detected[f] for t, f in enumerate(vh.frames) if vh.valid[t] and f < len(frames)])
+    figure("vitra_detection_rate", float(det), "fraction", "reference", frames=int(labelled))
+
+
+def make_demos(folder: Path, episodes: int) -> list[Path]:
+    existing = sorted(p.parent for p in folder.glob("*/ground_truth.zarr"))
+    if len(existing) >= episodes:
+        return existing[:episodes]
+    try:
+        from dppipe.sim.synth import synthesize
+    except ImportError as exc:
+        note(f"hands bench: dppipe.sim.synth is unavailable ({exc}); synthesized-demo figures skipped")
+        return []
+    try:
+        return synthesize(folder, episodes=episodes, objects=("bottle", "ball", "box"), seed=0, resolution=(640, 360),
+                          progress=lambda i, n, name: note(f"synthesized {i}/{n} {name}"))
+    except Exception as exc:
+        note(f"hands bench: synthesize failed ({type(exc).__name__}: {exc}); synthesized-demo figures skipped")
+        return []
+
+
+def demo_figures(demos: list[Path], task: Path, store_dir: Path):
+    import zarr
+
+    from dppipe.run import run_stage
+    from dppipe.store import Store
+    from stages.ingest import discover
+
+    store = Store(store_dir)
+    errs, det, val, n = [], 0, 0, 0
+    depths = []
+    for ep in discover(demos[0].parent):
+        if demos[0].parent / ep.name not in demos:
+            continue
+        src = run_stage(store, "ingest", {}, source=ep)
+        key = run_stage(store, "hand_track", {"model": str(task)}, inputs={"source": src}, episode=ep.name)
+        art = store.open("hand_track", key)
+        gt = zarr.open_group(str(demos[0].parent / ep.name / "ground_truth.zarr"), mode="r")
+        gt_kp = gt["keypoints"][:].astype(np.float64)
+        kp = art.array("joints_cam")[:, [0, 4, 8, 12, 16, 20]].astype(np.float64)
+        valid = art.array("valid")
+        T = min(len(gt_kp), len(kp))
+        e = np.linalg.norm(kp[:T] - gt_kp[:T], axis=-1)[valid[:T]]  # (N, 6)
+        errs.append(e.ravel())
+        depths.append(gt_kp[:T, 0, 2])
+        det += art.manifest.metrics["detection_rate"] * T
+        val += valid[:T].sum()
+        n += T
+    if not n:
+        return
+    e = np.concatenate(errs) * 1000 if errs else np.array([])
+    z = np.concatenate(depths)
+    s = {"episodes": len(demos), "frames": n, "hand_valid_rate": val / n, "wrist_depth_m": [float(z.min()), float(z.max())],
+         "resolution": "640x360 stereo", "backend": "mediapipe + skeleton fit"}  # fmt: skip
+    figure("kp6_error_median_mm", float(np.median(e)) if e.size else float("nan"), "mm", "<= 10 at 0.3-0.8 m", **s)
+    figure("kp6_error_p90_mm", float(np.percentile(e, 90)) if e.size else float("nan"), "mm", "reference", **s)
+    figure("hand_detection_rate", det / n, "fraction", "reference", **s)
+
+
+def speed_figures(task: Path, quick: bool):
+    import cv2
+
+    from dppipe.vision import hands as H
+
+    if not HAND_MP4.exists():
+        note(f"hands bench: {HAND_MP4} absent; fps figures skipped")
+        return
+    n = 20 if quick else 60
+    frames, fps = read_frames(HAND_MP4, n)
+    for w, h in ((640, 360), (1280, 720)):
+        left = [cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in frames]
+        d = int(0.03 * w)
+        right = [np.roll(f, -d, axis=1) for f in left]
+        K = np.array([[0.9 * w, 0, w / 2], [0, 0.9 * w, h / 2], [0, 0, 1.0]])
+        T_rl = np.eye(4)
+        T_rl[0, 3] = -0.06
+        H.detect_video(enumerate(left[:3]), 3, fps, task)  # warm-up
+        c0, w0 = time.process_time(), time.perf_counter()
+        cl = H.detect_video(enumerate(left), n, fps, task)
+        cr = H.detect_video(enumerate(right), n, fps, task)
+        c1 = time.process_time()
+        H.track_from_candidates(cl, K, cr, K, T_rl)
+        c2, w2 = time.process_time(), time.perf_counter()
+        figure(f"fps_mediapipe_{w}x{h}", n / (c2 - c0), "stereo frames/s (CPU time)", "reference",
+               frames=n, wall_fps=n / (w2 - w0), detect_fps_cpu=n / (c1 - c0), fit_fps_cpu=n / max(c2 - c1, 1e-9))  # fmt: skip
+
+
+def realtime_figure(demos: list[Path], models: Path, store_dir: Path):
+    import zarr
+
+    if not demos:
+        return
+    seconds = sum(len(zarr.open_group(str(d / "ground_truth.zarr"), mode="r")["timestamps"]) / 30.0 for d in demos)
+    env = dict(os.environ, DPPIPE_MODELS=str(models))
+    cmd = [sys.executable, "-m", "dppipe.cli", "extract", str(demos[0].parent), "--store", str(store_dir), "--workers", "2"]
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        note(f"hands bench: `dppipe extract` failed (exit {proc.returncode}); extract_realtime_factor skipped:\n"
+             f"{(proc.stderr or proc.stdout)[-1500:]}")  # fmt: skip
+        return
+    figure("extract_realtime_factor", seconds / wall, "video s per wall s", ">= 1 (640x360 stereo, 2 workers)",
+           episodes=len(demos), video_seconds=seconds, wall_s=wall, workers=2)  # fmt: skip
+
+
+def main():
+    p = parser(__doc__)
+    p.add_argument("--episodes", type=int, default=None, help="synthesized demonstrations (default 4, quick 1)")
+    p.add_argument("--demos", type=Path, default=None, help="a folder of synthesized demos to reuse")
+    p.add_argument("--models", type=Path, default=Path(os.environ.get("DPPIPE_MODELS") or ROOT / "models"))
+    args = p.parse_args()
+    task = args.models / "hand_landmarker.task"
+    if not task.is_file():
+        note(f"hands bench: {task} absent; run `dppipe models fetch` first. No figures.")
+        return 1
+    quick = args.quick
+    if HAND_MP4.exists():
+        frames, fps = read_frames(HAND_MP4, 150 if quick else None)
+        h, w = frames[0].shape[:2]
+        K = np.array([[0.9 * w, 0, w / 2], [0, 0.9 * w, h / 2], [0, 0, 1.0]])
+        clip_figures("hand_video", frames, fps, K, task, {"clip": HAND_MP4.name, "K": "fx = 0.9 width (assumed)"})
+    else:
+        note(f"hands bench: {HAND_MP4} absent; hand_video figures skipped")
+    vitra_figures(task, quick)
+    speed_figures(task, quick)
+    with tempfile.TemporaryDirectory(prefix="dppipe-hands-bench-") as tmp:
+        folder = args.demos or Path(tmp) / "demos"
+        demos = make_demos(folder, args.episodes or (1 if quick else 4))
+        if demos:
+            demo_figures(demos, task, Path(tmp) / "store")
+            realtime_figure(demos, args.models, Path(tmp) / "store-extract")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
