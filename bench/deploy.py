@@ -82,7 +82,8 @@ def main() -> None:
     from dppipe.policy import language as L
     from dppipe.policy.tokenize import tokenize
     from dppipe.policy.train import load_policy, train
-    from dppipe.sim.deploy import DeployConfig, PolicyRunner, Protocol, evaluate, load_demo, replay_demo, results_table
+    from dppipe.policy.inference import PolicyRunner
+    from dppipe.sim.deploy import DeployConfig, Protocol, evaluate, load_demo, replay_demo, results_table
     from dppipe.sim.synth import synthesize
 
     q = args.quick
@@ -162,7 +163,7 @@ def main() -> None:
     rows = {}
     for arch, path in ckpts.items():
         t1 = time.perf_counter()
-        ev = evaluate(PolicyRunner(load_policy(path), L.embed, name=arch), proto, cfg)
+        ev = evaluate(PolicyRunner(load_policy(path), L.embed), proto, cfg)
         wall = time.perf_counter() - t1
         counts = ev.counts()
         rows[arch] = counts

@@ -76,12 +76,12 @@ class Deploy(Stage):
 
         import torch
 
-        from dppipe.sim.deploy import PolicyRunner, evaluate, results_table
+        from dppipe.sim.deploy import evaluate, load_runner, results_table
 
         p: Params = ctx.params
         art = ctx.inputs["policy"]
-        policy = PolicyRunner.from_artifact(art, language=p.language)
-        method = p.method or policy.name
+        policy = load_runner(art, language=p.language)
+        method = p.method or policy.cfg.arch
         out_dir = Path(ctx.scratch or tempfile.mkdtemp(prefix="dppipe-deploy-"))
         threads = torch.get_num_threads()
         torch.set_num_threads(1)  # batch-1 inference: threads only contend with the renderer

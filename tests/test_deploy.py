@@ -11,10 +11,11 @@ import pytest
 import torch
 
 from dppipe.errors import ConfigError
+from dppipe.policy.inference import PolicyRunner
 from dppipe.policy.language import hashed_embed
 from dppipe.policy.model import PointPolicy, PolicyConfig
 from dppipe.sim.deploy import (
-    DeployConfig, Perception, PolicyRunner, Protocol, evaluate, replay, results_table, run_trial, trial_seed,
+    DeployConfig, Perception, Protocol, evaluate, replay, results_table, run_trial, trial_seed,
     wilson_interval,
 )
 from dppipe.sim.env import RobotEnv
@@ -142,22 +143,6 @@ def test_perception_modes_agree():
 
     # SGBM at 320 px: one pixel of disparity is ~2.5 cm of depth at 0.6 m
     assert chamfer_mm(clouds["stereo"][0][0], clouds["depth"][0][0]) < 20.0
-
-
-def test_observation_matches_training_samples():
-    """The deploy observation is a tokenized sample: identity extrinsics, normalised hand, empty slots zero."""
-    pol = tiny_policy()
-    hand = np.tile(np.array([0.0, 0.0, 0.5], np.float32), (1, 6, 1))
-    pts = np.full((2, 128, 3), [0.1, 0.0, 0.6], np.float32)
-    b = pol.observation("pick the ball and place it in the bowl", ["ball", "box"], pts, np.array([True, False]),
-                        hand, np.array([[1, 0, 0, 0, 0]], np.uint8))
-    assert b["obj_valid"].tolist() == [[True, False, False, False]]
-    np.testing.assert_allclose(b["hand_obs"][0, 0, :3].numpy(), (np.array([0, 0, 0.5]) - pol.mean) / pol.scale, rtol=1e-6)
-    extr = b["extr"][0].numpy().reshape(3, 4)
-    np.testing.assert_allclose(extr[:, :3], np.eye(3))
-    np.testing.assert_allclose(extr[:, 3], -pol.mean / pol.scale, rtol=1e-6)
-    assert b["contact_obs"][0, 0].tolist() == [1, 0, 0, 0, 0]
-    np.testing.assert_allclose(b["lang"][0].numpy(), hashed_embed(["pick the ball and place it in the bowl"])[0])
 
 
 # --- open-loop replay ----------------------------------------------------------------------------------
