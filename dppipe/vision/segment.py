@@ -624,8 +624,8 @@ class Sam3VideoSegmenter:
             filled.append(last)
         dtype = self.model.dtype
         session = Sam3VideoInferenceSession(
-            video=self._pixels(filled).to(self.device, dtype), video_height=h, video_width=w,
-            inference_device=self.device, video_storage_device=self.device, inference_state_device=self.device,
+            video=self._pixels(filled).to(dtype), video_height=h, video_width=w,  # frames stay in host memory
+            inference_device=self.device, video_storage_device="cpu", inference_state_device=self.device,
             dtype=dtype,
         )
         for name in names:
