@@ -74,6 +74,28 @@ def test_task_registry_composes_and_refuses_duplicates():
         get_task("pick-place/spoon")
 
 
+def test_task_suites_load_and_name_registered_tasks():
+    from pathlib import Path
+
+    from dppipe.sim.tasks import load_suite
+
+    files = sorted((Path(__file__).resolve().parents[1] / "manifests" / "tasks").glob("*.yaml"))
+    assert {f.stem for f in files} >= {"pick_place", "multi_object", "novel"}
+    for f in files:
+        suite = load_suite(f)
+        assert len(suite.trials()) == 5 * 4 * 6  # the paper's 24 trials per object
+        for name, _, _ in suite.trials()[:3]:
+            get_task(name)
+    bad = f.parent / "__missing__.yaml"
+    with pytest.raises(ConfigError):
+        load_suite(bad)
+    from dppipe.manifest import parse
+    from dppipe.sim.tasks import TaskSuite
+
+    with pytest.raises(ConfigError, match="spoon"):
+        parse(TaskSuite, {"name": "x", "kind": "pick-place", "objects": ["spoon"]}, "suite.yaml")
+
+
 def test_robot_env_api_and_idle_stability():
     env = RobotEnv("pick-place", "bottle", cell=1, seed=3, resolution=(64, 36))
     assert env.object_names[0] == "bottle" and env.instruction == "pick the bottle and place it in the bowl"

@@ -488,6 +488,10 @@ def run_plan(plan: EpisodePlan, resolution=(640, 360), render: bool = True, seed
         segs, _ = pick_place_script(m, d, demo.target, cat, scale, rng, place_xy=plan.place_xy)
     start = W.object_position(m, d, demo.target)
     rec = demo.run(segs, record=render, on_frame=on_frame)
+    for _ in range(int(1.5 / TIMESTEP)):  # success is judged at rest: let it settle (not recorded)
+        if W.object_speed(m, d, demo.target) < 0.02:
+            break
+        mujoco.mj_step(m, d)
     end = W.object_position(m, d, demo.target)
     if plan.kind in ("pick-place",):
         ok = W.in_container(m, d, demo.target)

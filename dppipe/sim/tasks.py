@@ -15,8 +15,10 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
+from pydantic import Field, model_validator
 
 from dppipe.errors import ConfigError
+from dppipe.manifest import Frozen
 from dppipe.sim import world as W
 
 
@@ -89,3 +91,35 @@ def resolve(task: str, category: str) -> TaskSpec:
     if "/" in task:
         return get_task(task)
     return get_task(f"{task}/{category}")
+
+
+# ---- evaluation suites (manifests/tasks/*.yaml) ------------------------------------------------------
+
+
+class TaskSuite(Frozen):
+    """An evaluation protocol: which registered tasks, from which start cells, how many trials each."""
+
+    name: str
+    kind: str = Field(description="Registered task kind: pick-place | multi-object | novel (tool tasks later).")
+    objects: list[str] = Field(description="Object categories; each names the task '<kind>/<object>'.")
+    cells: list[int] = Field(default_factory=lambda: [0, 1, 2, 3], description="Start cells of the 2x2 grid.")
+    trials_per_cell: int = Field(default=6, ge=1, description="Paper: 6 trials per position = 24 per object.")
+
+    @model_validator(mode="after")
+    def _known(self):
+        for o in self.objects:
+            get_task(f"{self.kind}/{o}")
+        bad = [c for c in self.cells if not 0 <= c < len(W.CELLS)]
+        if bad:
+            raise ValueError(f"cells must be in 0..{len(W.CELLS) - 1}, got {bad}")
+        return self
+
+    def trials(self) -> list[tuple[str, int, int]]:
+        """(task name, cell, trial index) for every trial, in a fixed order."""
+        return [(f"{self.kind}/{o}", c, k) for o in self.objects for c in self.cells for k in range(self.trials_per_cell)]
+
+
+def load_suite(path) -> TaskSuite:
+    from dppipe.manifest import load_yaml, parse
+
+    return parse(TaskSuite, load_yaml(path), str(path))
