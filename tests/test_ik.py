@@ -51,6 +51,15 @@ def test_coupled_jacobian_matches_finite_differences(kin, backend):
     else:
         tk = TorchKinematics(kin)
         f = lambda u: tuple(None if a is None else a[0].numpy() for a in tk.fk_jac(torch.tensor(u[None])))  # noqa: E731
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny batches: threads only add overhead
+    try:
+        _fd_check(kin, rng, f)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _fd_check(kin, rng, f):
     for u in kin.sample(rng, 3, margin=0.1):
         _, J = f(u)
         eps = 1e-6
@@ -150,14 +159,22 @@ def test_unreachable_target_is_reported(kin):
 def test_retarget_trajectory_reaches_fk_targets(kin, solver):
     rng = np.random.default_rng(10)
     u, kp = smooth_trajectory(kin, rng, T=16)
-    out = retarget(kp.astype(np.float32), kin, solver=solver, config=IKConfig(restarts=3), chunks=2)
+    out = retarget(kp.astype(np.float32), kin, solver=solver, config=IKConfig(restarts=2), chunks=2, q_init=u[0])
     assert out.q.shape == (16, 13) and out.q.dtype == np.float32
     assert out.residuals.shape == (16, 6) and out.residuals.dtype == np.float32
     assert out.reachable.all(), out.feasibility
     assert out.feasibility["residual_median_mm"] < 1.0
     assert out.joint_names == kin.joint_names
-    # warm start keeps the trajectory continuous (no branch jumps within a chunk)
-    assert np.abs(np.diff(out.q[:8], axis=0)).max() < 0.5
+    # started on the true branch, the warm start follows it without a branch flip (within the first
+    # chunk); the rest pull moves the redundant arm along its null space more than the true path does
+    assert np.abs(np.diff(out.q[:8], axis=0)).max() < 1.0
+
+
+def test_cold_started_trajectory_is_reached(kin):
+    rng = np.random.default_rng(12)
+    u, kp = smooth_trajectory(kin, rng, T=8)
+    out = retarget(kp, kin, solver="mujoco", config=IKConfig(restarts=4))
+    assert out.reachable.all(), out.feasibility
 
 
 def test_nan_keypoints(kin):

@@ -4,19 +4,23 @@ One formulation, two solvers. With actuated joints `u` (couplings folded into th
 `dppipe.robot.kinematics`), site weights `w`, targets `x*` and sites `x(u)`, each iteration takes
 
     e  = w * (x* - x(u))                       (18,)
-    J  = w * dx/du = U S Vᵀ                    (18, n_act)
+    J  = w * dx/du                             (18, n_act), H = JᵀJ
     λ² = ½ eᵀe + λ_min²                        (damping that vanishes at the solution: Sugihara 2011)
-    du = (JᵀJ + λ²I)⁻¹ Jᵀe  +  N k (u_rest - u),   N = I - V_r V_rᵀ
+    du = (H + λ²I)⁻¹ Jᵀe  +  N k (u_rest - u),   N = μ²(H + μ²I)⁻¹,  μ = null_tolerance·‖J‖_F
     u  = clip(u + step-limited du, lower, upper)
 
-The first term is the damped-least-squares step (computed from the SVD as V S/(S²+λ²) Uᵀe); the
-second pulls toward the rest posture inside the null space of J, where V_r are the right singular
-vectors with σ > `null_tolerance`·σ_max. A 7-DoF arm under six position targets keeps one free
-direction (the elbow swivel): that is where the pull acts. Projecting with the exact null space rather
-than the damped projector λ²(JᵀJ + λ²I)⁻¹ keeps the pull from biasing reachable targets (the damped one
-leaves a steady error of order λ²k/σ in weakly determined directions). Joint limits are enforced by
-projection. The pull still moves the sites to second order, so a solve runs in two phases: with the
-pull until the targets are met or the error stalls (a joint limit in the way), then without it.
+The first term is the damped-least-squares step; the second pulls toward the rest posture inside the
+null space of J: N weighs each right-singular direction by μ²/(σ² + μ²), ≈ 1 where J is (near)
+singular and ≈ 0 where the targets determine the posture. A 7-DoF arm under six position targets
+keeps one free direction (the elbow swivel): that is where the pull acts. μ is kept far below the
+task's singular values, unlike the task damping λ: the damped projector λ²(H + λ²I)⁻¹ would leave a
+steady error of order λ²k/σ in weakly determined directions. Joint limits: a joint at a limit that the
+step pushes further out is frozen for that step (its column of J and its pull are dropped), then the
+result is clipped. The pull still moves the sites to second order, so a solve runs in two phases: with
+the pull until the targets are met and the pull has settled, or the error stalls (a joint limit in
+the way), then without it until the targets are met or the error stalls again.
+
+Both solvers run exactly this iteration and stopping logic, so they agree to round-off (tested).
 
 - `MujocoIK` (MuJoCo `mj_jacSite`, batch 1): the online loop, `solve(targets (6, 3), q_init) -> q`.
 - `TorchIK` (pytorch-kinematics, batched): `solve(targets (B, 6, 3), q_init (B, n)) -> (q, residual)`.
@@ -55,7 +59,7 @@ class IKConfig(Frozen):
     )
     rest_weight: float = Field(0.5, ge=0, le=1, description="k: null-space pull toward the rest posture per step.")
     null_tolerance: float = Field(
-        1e-3, gt=0, lt=1, description="Singular values below this fraction of the largest span the null space."
+        1e-4, gt=0, lt=1, description="μ/‖J‖_F of the null-space projector: directions with σ below μ are free."
     )
     tolerance_m: float = Field(1e-5, gt=0, description="Stop once every site is this close to its target...")
     rest_tolerance: float = Field(1e-4, gt=0, description="...and the rest pull's null-space step is below this (rad).")
@@ -88,6 +92,32 @@ def _check_targets(targets: np.ndarray, shape: tuple, what: str) -> np.ndarray:
     if t.shape[-2:] != (N_SITES, 3) or t.ndim != len(shape):
         raise ConfigError(f"{what}: expected keypoints of shape {shape}, got {t.shape}")
     return t
+
+
+# --- one iteration's step (numpy, batch 1; the torch twin is TorchIK._step) ------------------------------
+
+
+def _np_step(Jw: np.ndarray, e: np.ndarray, u: np.ndarray, kin: RobotKinematics, cfg: "IKConfig", pull_on: bool):
+    """The DLS step and the null-space rest pull for J (18, n), e (18,) at u (n,)."""
+    n = len(u)
+    eye = np.eye(n)
+    lam2 = 0.5 * float(e @ e) + cfg.damping**2
+    du = np.linalg.solve(Jw.T @ Jw + lam2 * eye, Jw.T @ e)
+    blocked = ((u <= kin.lower + 1e-9) & (du < 0)) | ((u >= kin.upper - 1e-9) & (du > 0))
+    if blocked.any():  # freeze joints pushed past their limits for this step
+        Jw = Jw * ~blocked
+        du = np.linalg.solve(Jw.T @ Jw + lam2 * eye, Jw.T @ e)
+    if not pull_on:
+        return du, np.zeros(n)
+    H = Jw.T @ Jw
+    mu2 = cfg.null_tolerance**2 * max(float(np.trace(H)), 1e-300)
+    pull = cfg.rest_weight * (kin.rest - u) * ~blocked
+    return du, mu2 * np.linalg.solve(H + mu2 * eye, pull)
+
+
+def _np_limit(du: np.ndarray, max_step: float) -> np.ndarray:
+    big = float(np.max(np.abs(du)))
+    return du * (max_step / big) if big > max_step else du
 
 
 # --- MuJoCo-native, batch 1 ---------------------------------------------------------------------------
@@ -127,7 +157,6 @@ class MujocoIK:
             return u
         w = (self._w * valid)[:, None]  # (6, 1)
         x_star = np.where(valid[:, None], x_star, 0.0)
-        lam_min2 = cfg.damping**2
         pull_on, best, stall, it = cfg.rest_weight > 0, np.inf, 0, 0
         for it in range(1, cfg.iterations + cfg.polish_iterations + 1):
             x, J = self._mk.fk_jac(u)
@@ -135,22 +164,8 @@ class MujocoIK:
             err = float(np.max(np.linalg.norm(d, axis=1)[valid]))
             e = (w * d).reshape(-1)  # (18,)
             Jw = (w[:, :, None] * J).reshape(-1, kin.n_act)  # (18, n)
-            Us, s, Vh = np.linalg.svd(Jw, full_matrices=False)  # (18, r), (r,), (r, n)
-            lam2 = 0.5 * float(e @ e) + lam_min2
-            # active set: a joint at a limit that the step pushes further out is frozen for this step
-            du0 = Vh.T @ (s / (s * s + lam2) * (Us.T @ e))
-            blocked = ((u <= kin.lower + 1e-9) & (du0 < 0)) | ((u >= kin.upper - 1e-9) & (du0 > 0))
-            if blocked.any():
-                Us, s, Vh = np.linalg.svd(Jw * ~blocked, full_matrices=False)
-            null_pull = 0.0
-            if pull_on:
-                Vr = Vh[s > cfg.null_tolerance * s[0]]
-                pull = cfg.rest_weight * (kin.rest - u) * ~blocked
-                null_pull = pull - Vr.T @ (Vr @ pull)
-            du = Vh.T @ (s / (s * s + lam2) * (Us.T @ e)) + null_pull
-            big = np.max(np.abs(du))
-            if big > cfg.max_step:
-                du *= cfg.max_step / big
+            du_task, null_pull = _np_step(Jw, e, u, kin, cfg, pull_on)
+            du = _np_limit(du_task + null_pull, cfg.max_step)
             u_new = kin.clip(u + du)
             met = err < cfg.tolerance_m
             if met and (not pull_on or np.max(np.abs(u_new - u)) < cfg.rest_tolerance):
@@ -159,11 +174,7 @@ class MujocoIK:
             best, stall = (err, 0) if (met or err < best - cfg.stall_m) else (best, stall + 1)
             if pull_on and (stall >= cfg.stall_iterations or it > cfg.iterations):
                 pull_on, best, stall = False, err, 0  # second phase: no pull; redo this step without it
-                du = Vh.T @ (s / (s * s + lam2) * (Us.T @ e))
-                big = np.max(np.abs(du))
-                if big > cfg.max_step:
-                    du *= cfg.max_step / big
-                u_new = kin.clip(u + du)
+                u_new = kin.clip(u + _np_limit(du_task, cfg.max_step))
             elif not pull_on and stall >= cfg.stall_iterations:
                 it -= 1
                 break
@@ -179,6 +190,8 @@ class MujocoIK:
 
 class TorchIK:
     """The same DLS iteration on B target sets at once (offline retargeting of whole datasets)."""
+
+    SMALL_BATCH = 64  # below this many rows a solve runs with one intra-op thread
 
     def __init__(
         self,
@@ -220,65 +233,91 @@ class TorchIK:
         q_init = np.asarray(q_init, dtype=np.float64)
         if q_init.shape != (B, n):
             raise ConfigError(f"TorchIK.solve: q_init has shape {q_init.shape}, expected {(B, n)}")
-        with torch.no_grad():
-            u, res = self._solve(self.tk.tensor(x_np), self.tk.tensor(q_init))
+        # Small batches are a few hundred tiny ops per iteration: intra-op threads only add
+        # synchronisation (30x slower on a loaded 2-core machine), so they run single-threaded.
+        threads = torch.get_num_threads()
+        small = B < self.SMALL_BATCH and threads > 1 and self.tk.device == "cpu"
+        try:
+            if small:
+                torch.set_num_threads(1)
+            with torch.no_grad():
+                u, res = self._solve(self.tk.tensor(x_np), self.tk.tensor(q_init))
+        finally:
+            if small:
+                torch.set_num_threads(threads)
         return u.cpu().numpy(), res.cpu().numpy()
 
+    def _step(self, Jw, e, u, pull_on):
+        """The twin of `_np_step` on a batch: Jw (b, 18, n), e (b, 18), u (b, n), pull_on (b,)."""
+        import torch
+
+        cfg = self.config
+        eye = torch.eye(u.shape[1], dtype=u.dtype, device=u.device)
+        lam2 = (0.5 * (e * e).sum(dim=1) + cfg.damping**2)[:, None, None]  # (b, 1, 1)
+        Jt = Jw.transpose(1, 2)  # (b, n, 18)
+        du = torch.linalg.solve(Jt @ Jw + lam2 * eye, (Jt @ e[..., None]).squeeze(-1))  # (b, n)
+        blocked = ((u <= self._lo + 1e-9) & (du < 0)) | ((u >= self._hi - 1e-9) & (du > 0))  # (b, n)
+        if bool(blocked.any()):
+            Jw = Jw * ~blocked[:, None, :]
+            Jt = Jw.transpose(1, 2)
+            du_b = torch.linalg.solve(Jt @ Jw + lam2 * eye, (Jt @ e[..., None]).squeeze(-1))
+            du = torch.where(blocked.any(dim=1, keepdim=True), du_b, du)
+        H = Jt @ Jw  # (b, n, n)
+        mu2 = (cfg.null_tolerance**2 * H.diagonal(dim1=1, dim2=2).sum(dim=1).clamp(min=1e-300))[:, None, None]
+        pull = cfg.rest_weight * (self._rest - u) * ~blocked * pull_on[:, None]  # (b, n)
+        null_pull = mu2[:, :, 0] * torch.linalg.solve(H + mu2 * eye, pull)  # (b, n)
+        return du, null_pull
+
+    def _limit(self, du):
+        big = du.abs().amax(dim=1, keepdim=True).clamp(min=self.config.max_step) / self.config.max_step
+        return du / big
+
     def _solve(self, x_star, u):
+        """Iterate the rows that are still active only (the batch shrinks as rows converge)."""
         import torch
 
         cfg, n = self.config, self.kin.n_act
+        B = len(u)
         valid = torch.isfinite(x_star).all(dim=-1)  # (B, 6)
         x_star = torch.where(valid[..., None], x_star, torch.zeros_like(x_star))
-        w = (self._w * valid)[..., None]  # (B, 6, 1)
-        lam_min2 = cfg.damping**2
-        B = len(u)
+        w_all = (self._w * valid)[..., None]  # (B, 6, 1)
+        u = torch.maximum(torch.minimum(u, self._hi), self._lo).clone()
         active = valid.any(dim=1)  # (B,) rows still iterating
         pull_on = active & (cfg.rest_weight > 0)
         best = torch.full((B,), float("inf"), dtype=u.dtype, device=u.device)
         stall = torch.zeros(B, dtype=torch.long, device=u.device)
         for it in range(1, cfg.iterations + cfg.polish_iterations + 1):
-            x, J = self.tk.fk_jac(u)  # (B, 6, 3), (B, 6, 3, n)
-            d = x_star - x
-            err = torch.where(valid, d.norm(dim=-1), torch.zeros_like(d[..., 0])).amax(dim=1)  # (B,)
-            e = (w * d).reshape(B, -1)  # (B, 18)
-            Jw = (w[..., None] * J).reshape(B, -1, n)  # (B, 18, n)
-            Us, s, Vh = torch.linalg.svd(Jw, full_matrices=False)  # (B, 18, r), (B, r), (B, r, n)
-            lam2 = 0.5 * (e * e).sum(dim=1, keepdim=True) + lam_min2  # (B, 1)
-            # active set: a joint at a limit that the step pushes further out is frozen for this step
-            coef = s / (s * s + lam2) * (Us.transpose(1, 2) @ e[..., None]).squeeze(-1)  # (B, r)
-            du0 = (Vh.transpose(1, 2) @ coef[..., None]).squeeze(-1)  # (B, n)
-            blocked = ((u <= self._lo + 1e-9) & (du0 < 0)) | ((u >= self._hi - 1e-9) & (du0 > 0))  # (B, n)
-            if bool(blocked.any()):
-                Us, s, Vh = torch.linalg.svd(Jw * ~blocked[:, None, :], full_matrices=False)
-            keep = (s > cfg.null_tolerance * s[:, :1]).to(u.dtype)  # (B, r)
-            pull = cfg.rest_weight * (self._rest - u) * pull_on[:, None] * ~blocked  # (B, n)
-            proj = (Vh @ pull[..., None]).squeeze(-1) * keep  # (B, r)
-            null_pull = pull - (Vh.transpose(1, 2) @ proj[..., None]).squeeze(-1)  # (B, n)
-            coef = s / (s * s + lam2) * (Us.transpose(1, 2) @ e[..., None]).squeeze(-1)  # (B, r)
-            du_task = (Vh.transpose(1, 2) @ coef[..., None]).squeeze(-1)  # (B, n)
-
-            def step(du):
-                big = du.abs().amax(dim=1, keepdim=True).clamp(min=cfg.max_step) / cfg.max_step
-                return torch.maximum(torch.minimum(u + du / big, self._hi), self._lo)
-
-            u_new = step(du_task + null_pull)
-            met = err < cfg.tolerance_m
-            settled = ~pull_on | ((u_new - u).abs().amax(dim=1) < cfg.rest_tolerance)
-            active = active & ~(met & settled)
-            improved = met | (err < best - cfg.stall_m)
-            best = torch.where(improved, err, best)
-            stall = torch.where(improved, torch.zeros_like(stall), stall + 1)
-            end_pull = pull_on & ((stall >= cfg.stall_iterations) | (it > cfg.iterations))
-            active = active & ~(~pull_on & (stall >= cfg.stall_iterations))
-            pull_on = pull_on & ~end_pull
-            best = torch.where(end_pull, err, best)
-            stall = torch.where(end_pull, torch.zeros_like(stall), stall)
-            if bool(end_pull.any()):
-                u_new = torch.where(end_pull[:, None], step(du_task), u_new)
-            if not bool(active.any()):
+            idx = torch.nonzero(active).squeeze(1)
+            if len(idx) == 0:
                 break
-            u = torch.where(active[:, None], u_new, u)
+            ua, pa, va, wa = u[idx], pull_on[idx], valid[idx], w_all[idx]
+            x, J = self.tk.fk_jac(ua)  # (b, 6, 3), (b, 6, 3, n)
+            d = x_star[idx] - x
+            err = torch.where(va, d.norm(dim=-1), torch.zeros_like(d[..., 0])).amax(dim=1)  # (b,)
+            e = (wa * d).reshape(len(idx), -1)  # (b, 18)
+            Jw = (wa[..., None] * J).reshape(len(idx), -1, n)  # (b, 18, n)
+            du_task, null_pull = self._step(Jw, e, ua, pa)
+            u_new = torch.maximum(torch.minimum(ua + self._limit(du_task + null_pull), self._hi), self._lo)
+            met = err < cfg.tolerance_m
+            settled = ~pa | ((u_new - ua).abs().amax(dim=1) < cfg.rest_tolerance)
+            done = met & settled
+            improved = met | (err < best[idx] - cfg.stall_m)
+            b_new = torch.where(improved, err, best[idx])
+            s_new = torch.where(improved, torch.zeros_like(stall[idx]), stall[idx] + 1)
+            end_pull = ~done & pa & ((s_new >= cfg.stall_iterations) | (it > cfg.iterations))
+            done = done | (~pa & (s_new >= cfg.stall_iterations))
+            if bool(end_pull.any()):  # second phase: no pull; redo this step without it
+                u_new = torch.where(
+                    end_pull[:, None],
+                    torch.maximum(torch.minimum(ua + self._limit(du_task), self._hi), self._lo),
+                    u_new,
+                )
+                b_new = torch.where(end_pull, err, b_new)
+                s_new = torch.where(end_pull, torch.zeros_like(s_new), s_new)
+            u[idx] = torch.where(done[:, None], ua, u_new)
+            pull_on[idx] = pa & ~end_pull
+            best[idx], stall[idx] = b_new, s_new
+            active[idx] = ~done
         x, _ = self.tk.fk_jac(u, with_jac=False)
         res = torch.where(valid, (x_star - x).norm(dim=-1), torch.full_like(x[..., 0], float("nan")))
         return u, res
@@ -353,24 +392,34 @@ def _residual(ik: "MujocoIK | TorchIK", target: np.ndarray, q: np.ndarray) -> np
 
 def _cold_start(ik: "MujocoIK | TorchIK", target: np.ndarray, cfg: IKConfig, warm: np.ndarray | None = None) -> np.ndarray:
     """Best of `warm` (if given), the rest posture and `restarts` random configurations for one target
-    set; `warm` wins unless another seed beats its worst site by more than a millimetre (continuity)."""
+    set; `warm` wins unless another seed beats its worst site by more than a millimetre (continuity).
+    The seeds get a short solve each (a fifth of the iterations); the winner is then solved in full."""
     kin = ik.kin
     rng = np.random.default_rng(cfg.seed)
     seeds = [kin.rest[None], kin.sample(rng, cfg.restarts, margin=0.05)]
     if warm is not None:
         seeds.insert(0, np.asarray(warm, dtype=np.float64)[None])
     seeds = np.concatenate(seeds)  # (S, n)
-    if isinstance(ik, TorchIK):
-        q, res = ik.solve(np.broadcast_to(target, (len(seeds), N_SITES, 3)), seeds)
-    else:
-        q, res = np.empty_like(seeds), np.empty((len(seeds), N_SITES))
-        for k, s in enumerate(seeds):
-            q[k], res[k] = ik.solve(target, s), ik.last_residual
+    short = cfg.model_copy(
+        update={"iterations": max(1, cfg.iterations // 5), "polish_iterations": max(1, cfg.polish_iterations // 5)}
+    )
+    full, ik.config = ik.config, short
+    try:
+        if isinstance(ik, TorchIK):
+            q, res = ik.solve(np.broadcast_to(target, (len(seeds), N_SITES, 3)), seeds)
+        else:
+            q, res = np.empty_like(seeds), np.empty((len(seeds), N_SITES))
+            for k, s in enumerate(seeds):
+                q[k], res[k] = ik.solve(target, s), ik.last_residual
+    finally:
+        ik.config = full
     score = np.nanmax(np.where(np.isfinite(res), res, -np.inf), axis=1)
     best = int(np.argmin(score))
     if warm is not None and score[0] <= score[best] + 1e-3:
         best = 0
-    return q[best]
+    if isinstance(ik, TorchIK):
+        return ik.solve(target[None], q[best][None])[0][0]
+    return ik.solve(target, q[best])
 
 
 def retarget(

@@ -1,0 +1,220 @@
+"""IK benchmarks: solve rates of both solvers, against dex-retargeting, and residuals on reachable targets.
+
+Figures (one JSON line each on stdout):
+- ik_solves_per_s_b1: MuJoCo-native DLS (`MujocoIK`), one target set at a time, warm-started along
+  trajectories (the online loop's case);
+- ik_solves_per_s_b1024: the pytorch-kinematics solver (`TorchIK`) on 1024 trajectories side by side,
+  torch.set_num_threads(2), each row warm-started from its previous frame;
+- ik_speedup_vs_dex_retargeting: ik_solves_per_s_b1 / dex-retargeting's PositionOptimizer (nlopt SLSQP on
+  pinocchio) on the same robot (exported to URDF here, couplings through its MimicJointKinematicAdaptor)
+  and the same trajectories in the same run; omitted, with a note, if dex_retargeting is not installed;
+- ik_residual_median_mm, ik_residual_p95_mm: the worst site's residual per frame (MuJoCo solver) on
+  reachable targets: FK of random smooth joint trajectories inside the limits (goal <= 1 mm median).
+
+    python bench/ik.py [--quick]
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import ROOT, figure, note, parser  # noqa: E402
+
+REAL_ROBOT = ROOT / "manifests" / "robots" / "openarm_inspire.yaml"
+TEST_ROBOT = ROOT / "tests" / "assets" / "ik_test_robot.yaml"
+
+
+def trajectories(kin, rng, n: int, T: int, n_way: int = 4):
+    """(n, T, n_act) smooth joint paths through random waypoints inside the limits, and their FK (n, T, 6, 3)."""
+    U = np.empty((n, T, kin.n_act))
+    s = np.linspace(0, n_way - 1, T)
+    for k in range(n):
+        way = kin.sample(rng, n_way, margin=0.15)
+        U[k] = np.stack([np.interp(s, np.arange(n_way), way[:, j]) for j in range(kin.n_act)], axis=1)
+    return U, kin.fk(U.reshape(-1, kin.n_act)).reshape(n, T, 6, 3)
+
+
+# --- dex-retargeting on the same robot -------------------------------------------------------------
+
+
+def mjcf_to_urdf(kin) -> str:
+    """The bodies between the world and the keypoint sites as a URDF (sites become fixed links)."""
+    import mujoco
+
+    from dppipe.robot.kinematics import _mat_from_pos_quat, _translation
+
+    m = kin.model
+    if np.any(kin.qpos0[kin.qpos_adr] != 0):
+        raise RuntimeError("mjcf_to_urdf: joints with a nonzero qpos0 (ref) are not handled")
+    from scipy.spatial.transform import Rotation
+
+    def origin(T):
+        rpy = Rotation.from_matrix(T[:3, :3]).as_euler("xyz")
+        return f'<origin xyz="{T[0, 3]:.9g} {T[1, 3]:.9g} {T[2, 3]:.9g}" rpy="{rpy[0]:.9g} {rpy[1]:.9g} {rpy[2]:.9g}"/>'
+
+    inertial = '<inertial><mass value="0.01"/><inertia ixx="1e-6" iyy="1e-6" izz="1e-6" ixy="0" ixz="0" iyz="0"/></inertial>'
+    links, joints = ['<link name="world">' + inertial + "</link>"], []
+    needed = set()
+    for s in kin.site_ids:
+        b = int(m.site_bodyid[s])
+        while b > 0:
+            needed.add(b)
+            b = int(m.body_parentid[b])
+    chain = set(kin.chain_joint_names)
+    link_of = {0: "world"}
+    name = lambda b: mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b)  # noqa: E731
+    for b in sorted(needed):
+        parent, pending = link_of[int(m.body_parentid[b])], _mat_from_pos_quat(m.body_pos[b], m.body_quat[b])
+        for j in range(m.body_jntadr[b], m.body_jntadr[b] + m.body_jntnum[b]):
+            jn = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, j)
+            if jn not in chain:
+                continue
+            p = m.jnt_pos[j]
+            child = f"{name(b)}__{jn}"
+            lo, hi = m.jnt_range[j] if m.jnt_limited[j] else (-3.14, 3.14)
+            links.append(f'<link name="{child}">{inertial}</link>')
+            joints.append(
+                f'<joint name="{jn}" type="revolute"><parent link="{parent}"/><child link="{child}"/>'
+                f'{origin(pending @ _translation(p))}<axis xyz="{" ".join(f"{a:.9g}" for a in m.jnt_axis[j])}"/>'
+                f'<limit lower="{lo}" upper="{hi}" effort="10" velocity="10"/></joint>'
+            )
+            parent, pending = child, _translation(-p)
+        links.append(f'<link name="{name(b)}">{inertial}</link>')
+        joints.append(f'<joint name="{name(b)}__fixed" type="fixed"><parent link="{parent}"/><child link="{name(b)}"/>{origin(pending)}</joint>')
+        link_of[b] = name(b)
+    for s in kin.site_ids:
+        sn = "site_" + mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_SITE, int(s))
+        links.append(f'<link name="{sn}">{inertial}</link>')
+        joints.append(
+            f'<joint name="{sn}__fixed" type="fixed"><parent link="{link_of[int(m.site_bodyid[s])]}"/>'
+            f'<child link="{sn}"/>{origin(_mat_from_pos_quat(m.site_pos[s], m.site_quat[s]))}</joint>'
+        )
+    return '<robot name="bench">' + "".join(links) + "".join(joints) + "</robot>"
+
+
+def dex_optimizer(kin):
+    from dex_retargeting.kinematics_adaptor import MimicJointKinematicAdaptor
+    from dex_retargeting.optimizer import PositionOptimizer
+    from dex_retargeting.robot_wrapper import RobotWrapper
+
+    import mujoco
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "robot.urdf"
+        path.write_text(mjcf_to_urdf(kin))
+        robot = RobotWrapper(str(path))
+    sites = ["site_" + mujoco.mj_id2name(kin.model, mujoco.mjtObj.mjOBJ_SITE, int(s)) for s in kin.site_ids]
+    opt = PositionOptimizer(robot, kin.joint_names, sites, np.arange(6))
+    cp = kin.robot.couplings
+    if cp:
+        opt.set_kinematic_adaptor(
+            MimicJointKinematicAdaptor(
+                robot, kin.joint_names, [c.source for c in cp], [c.joint for c in cp], [c.ratio for c in cp], [c.offset for c in cp]
+            )
+        )
+    opt.set_joint_limit(np.stack([kin.lower, kin.upper], axis=1))
+    return opt
+
+
+# --- the figures -------------------------------------------------------------------------------------
+
+
+def main() -> None:
+    args = parser(__doc__).parse_args()
+    import torch
+
+    from dppipe.robot.ik import MujocoIK, TorchIK
+    from dppipe.robot.kinematics import RobotKinematics
+
+    torch.set_num_threads(2)
+    manifest = REAL_ROBOT if REAL_ROBOT.exists() else TEST_ROBOT
+    kin = RobotKinematics.load(manifest)
+    rng = np.random.default_rng(0)
+    n_traj, T = (3, 40) if args.quick else (10, 100)
+    U, X = trajectories(kin, rng, n_traj, T)
+    common = {"robot": kin.robot.name, "n_act": kin.n_act, "trajectories": n_traj, "frames": T,
+              "targets": "FK of smooth random joint paths (4 waypoints, 15% limit margin)",
+              "warm_start": "previous frame's solution; frame 0 from the true configuration"}
+
+    # batch 1, MuJoCo-native
+    ik = MujocoIK(kin)
+    res, its = [], []
+    t0 = time.perf_counter()
+    for k in range(n_traj):
+        q = U[k, 0]
+        for t in range(T):
+            q = ik.solve(X[k, t], q)
+            res.append(np.max(ik.last_residual))
+            its.append(ik.last_iterations)
+    dt_b1 = time.perf_counter() - t0
+    rate_b1 = n_traj * T / dt_b1
+    res_mm = np.array(res) * 1e3
+    note(f"mujoco b1: {rate_b1:.0f} solves/s, mean {np.mean(its):.1f} iterations, residual median {np.median(res_mm):.4f} mm")
+    figure("ik_solves_per_s_b1", round(rate_b1, 1), "solves/s", "about 20x the batch-1 rate of the torch solver",
+           solver="mujoco", mean_iterations=round(float(np.mean(its)), 2), **common)
+
+    # batch 1024, pytorch-kinematics
+    B, Tb = 1024, (4 if args.quick else 12)
+    Ub, Xb = trajectories(kin, rng, B, Tb)
+    tik = TorchIK(kin)
+    tik.solve(Xb[:2, 0], Ub[:2, 0])  # warm-up
+    q = Ub[:, 0]
+    t0 = time.perf_counter()
+    res_b = []
+    for t in range(Tb):
+        q, r = tik.solve(Xb[:, t], q)
+        res_b.append(r.max(axis=1))
+    dt_b = time.perf_counter() - t0
+    rate_b = B * Tb / dt_b
+    # and the torch solver at batch 1, for the ratio the issue names
+    t0 = time.perf_counter()
+    q1 = U[0, 0][None]
+    for t in range(min(T, 20)):
+        q1, _ = tik.solve(X[0, t][None], q1)
+    rate_t1 = min(T, 20) / (time.perf_counter() - t0)
+    note(f"torch b1024: {rate_b:.0f} solves/s; torch b1: {rate_t1:.1f} solves/s (mujoco b1 / torch b1 = {rate_b1 / rate_t1:.1f}x)")
+    figure("ik_solves_per_s_b1024", round(rate_b, 1), "solves/s", "batched offline retargeting", solver="torch",
+           batch=B, threads=2, steps=Tb, torch_b1_solves_per_s=round(rate_t1, 2),
+           mujoco_b1_over_torch_b1=round(rate_b1 / rate_t1, 2),
+           residual_median_mm=round(float(np.median(np.concatenate(res_b)) * 1e3), 5),
+           **{k: v for k, v in common.items() if k not in ("trajectories", "frames")})
+
+    # dex-retargeting's position optimiser on the same robot and trajectories
+    try:
+        import dex_retargeting  # noqa: F401
+    except ImportError:
+        note("dex_retargeting is not installed: ik_speedup_vs_dex_retargeting omitted")
+    else:
+        opt = dex_optimizer(kin)
+        n_dex = min(n_traj, 3)
+        res_d = []
+        t0 = time.perf_counter()
+        for k in range(n_dex):
+            q = U[k, 0].astype(np.float64)
+            for t in range(T):
+                q = opt.retarget(X[k, t], np.array([]), q).astype(np.float64)
+                res_d.append(np.linalg.norm(kin.fk(q) - X[k, t], axis=1).max())
+        dt_d = time.perf_counter() - t0
+        rate_d = n_dex * T / dt_d
+        note(f"dex-retargeting PositionOptimizer: {rate_d:.0f} solves/s, residual median {np.median(res_d) * 1e3:.3f} mm")
+        figure("ik_speedup_vs_dex_retargeting", round(rate_b1 / rate_d, 2), "x", "> 1 (dex-retargeting: 114 solves/s on the issue's machine)",
+               ours_solves_per_s=round(rate_b1, 1), dex_solves_per_s=round(rate_d, 1),
+               dex_residual_median_mm=round(float(np.median(res_d) * 1e3), 4),
+               dex_residual_p95_mm=round(float(np.percentile(res_d, 95) * 1e3), 4),
+               dex_version=__import__("importlib.metadata").metadata.version("dex_retargeting"),
+               dex_frames=n_dex * T, **common)
+
+    figure("ik_residual_median_mm", round(float(np.median(res_mm)), 5), "mm", "<= 1 mm", solver="mujoco", **common)
+    figure("ik_residual_p95_mm", round(float(np.percentile(res_mm, 95)), 5), "mm", "small", solver="mujoco",
+           max_mm=round(float(res_mm.max()), 4), **common)
+
+
+if __name__ == "__main__":
+    main()
