@@ -9,10 +9,14 @@ Figures (one JSON line each on stdout):
   overlay and timeline are drawn, in headless Chromium (goal < 1 s); annotator_all_frames_s: until every
   frame of it has loaded.
 
-Ground truth: the simulated world's synthesizer (`dppipe.sim.synth.synthesize`) when it is there; until
-then a synthetic pick-and-place trajectory fixture defined below (said on stderr and in `settings`).
+Ground truth: the simulated world's synthesizer (`dppipe.sim.synth.synthesize`: pick-and-place of the
+five objects, MuJoCo's contacts between each distal phalanx and the target). The proposals see the
+ground-truth hand keypoints and the target's points lifted from its ground-truth mask and depth the way
+depth_lift samples them, i.e. extraction without its own errors; `settings` adds F1 with 5 mm of
+keypoint noise. Without the synthesizer (or with --fixture) a synthetic pick-and-place trajectory
+fixture defined below stands in (said on stderr and in `settings`).
 
-    python bench/contacts.py [--quick] [--no-browser]
+    python bench/contacts.py [--quick] [--no-browser] [--synth-dir DIR] [--fixture]
 """
 
 from __future__ import annotations
@@ -151,43 +155,124 @@ def fixture_episode(seed: int, obj: str, fps: float = 30.0):
     return kp.astype(np.float32), pts.astype(np.float32), pts_valid, hand_valid, truth
 
 
-def ground_truth_episodes(n: int, seed: int):
-    """(source description, list of episodes) from the synthesizer if it is there, else the fixture."""
-    try:
-        from dppipe.sim import synth  # noqa: F401
+def _lift(mask: np.ndarray, depth_m: np.ndarray, K: np.ndarray, rng) -> np.ndarray | None:
+    """The target's 128 points from its mask and a depth map, the way depth_lift samples them."""
+    from dppipe.vision.depth import LiftConfig, candidate_pixels, sample_points
 
-        have_synth = hasattr(synth, "synthesize")
-    except ImportError:
-        have_synth = False
-    if have_synth:
-        print("bench/contacts: dppipe.sim.synth is present but its ground-truth layout is not wired into this "
-              "bench yet; using the synthetic pick-and-place fixture", file=sys.stderr)
-    else:
-        print("bench/contacts: dppipe.sim.synth.synthesize is not there yet; using the synthetic "
-              "pick-and-place fixture in bench/contacts.py", file=sys.stderr)
+    cfg = LiftConfig()
+    uv = candidate_pixels(mask, cfg, rng)
+    if len(uv) == 0:
+        return None
+    u, v = uv[:, 0].astype(int), uv[:, 1].astype(int)
+    z = depth_m[v, u].astype(np.float64)
+    z[z <= 0] = np.nan
+    cam = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
+    return sample_points(cam, cfg, rng)
+
+
+def synth_episodes(n: int, seed: int, resolution: tuple[int, int], folder: Path | None):
+    """Synthesized pick-and-place demonstrations -> per episode (keypoints, points, points_valid,
+    hand_valid, truth): the ground-truth hand, and the target's points lifted from its ground-truth mask
+    and depth (extraction with perfect masks and depth)."""
+    from dppipe.sim.synth import synthesize
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    tmp = None
+    if folder is None:
+        tmp = tempfile.TemporaryDirectory(prefix="dppipe-bench-contacts-")
+        folder = Path(tmp.name)
+    folder = Path(folder)
+    want = {"task": "pick-place", "objects": list(OBJECTS), "episodes": n, "seed": seed, "diverse": False,
+            "resolution": list(resolution)}
+    meta = folder / "synth.json"
+    if not (meta.exists() and json.loads(meta.read_text()) == want):
+        t0 = time.perf_counter()
+        synthesize(folder, objects=list(OBJECTS), episodes=n, seed=seed, resolution=resolution,
+                   progress=lambda i, k, name: print(f"bench/contacts: synthesized {name} ({i}/{k})", file=sys.stderr))
+        print(f"bench/contacts: synthesized {n} episodes in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+    out = load_synthesized(folder, seed)
+    if tmp is not None:
+        tmp.cleanup()
+    return out
+
+
+def load_synthesized(folder: Path, seed: int = 0):
+    """Every synthesized episode in `folder` -> (keypoints, points, points_valid, hand_valid, truth)."""
+    import zarr
+
+    from dppipe.io.sidecar import Sidecar
+
+    rng = np.random.default_rng(seed)
+    out = []
+    for ep in sorted(p.parent for p in folder.glob("*/ground_truth.zarr")):
+        g = zarr.open_group(str(ep / "ground_truth.zarr"), mode="r")
+        sc = Sidecar.model_validate_json((ep / "episode.json").read_text())
+        K = sc.intrinsics.matrix()
+        kp = np.asarray(g["keypoints"][...], np.float32)
+        truth = np.asarray(g["contacts"][...], np.uint8)
+        j = list(g.attrs["names"]).index(g.attrs["target"])
+        masks = g["masks"]
+        depth = g["depth_mm"]
+        T = kp.shape[0]
+        pts = np.full((T, 128, 3), np.nan, np.float32)
+        pv = np.zeros(T, bool)
+        for t in range(T):
+            p = _lift(np.asarray(masks[t, j]), np.asarray(depth[t]) * 0.001, K, rng)
+            if p is not None:
+                pts[t], pv[t] = p, True
+        out.append((kp, pts, pv, np.ones(T, bool), truth))
+    return out
+
+
+def ground_truth_episodes(n: int, seed: int, quick: bool, folder: Path | None, use_fixture: bool):
+    """(origin, episodes): the synthesizer's when it is there, else the fixture above."""
+    if not use_fixture:
+        try:
+            from dppipe.sim import synth
+
+            have = hasattr(synth, "synthesize")
+        except ImportError:
+            have = False
+        if have:
+            res = (320, 180) if quick else (640, 360)
+            return f"dppipe.sim.synth {res[0]}x{res[1]}, ground-truth hand, points lifted from ground-truth masks and depth", \
+                synth_episodes(n, seed, res, folder)
+        print("bench/contacts: dppipe.sim.synth.synthesize is not there; using the synthetic pick-and-place "
+              "fixture in bench/contacts.py", file=sys.stderr)
     names = list(OBJECTS)
-    return "fixture", [fixture_episode(seed + i, names[i % len(names)]) for i in range(n)]
+    return "fixture (bench/contacts.py)", [fixture_episode(seed + i, names[i % len(names)]) for i in range(n)]
 
 
-def bench_f1(n: int, seed: int) -> None:
+def _propose(eps, p, noise_m: float = 0.0, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    preds = []
+    for kp, pts, pv, hv, _ in eps:
+        kp = kp + rng.normal(scale=noise_m, size=kp.shape).astype(np.float32) if noise_m else kp
+        c, _ = C.propose_contacts(kp, pts, pv, hv, on_m=p.on_m, off_m=p.off_m, k=p.k, min_on_frames=p.min_on_frames,
+                                  min_off_frames=p.min_off_frames, max_gap_frames=p.max_gap_frames,
+                                  max_hidden_frames=p.max_hidden_frames, occluded_below=p.occluded_below,
+                                  template=p.template, back=p.back)
+        preds.append(c)
+    return np.concatenate(preds)
+
+
+def bench_f1(n: int, seed: int, quick: bool, folder: Path | None, use_fixture: bool) -> None:
     from stages.contact_annotate import Params
 
     p = Params()
-    origin, eps = ground_truth_episodes(n, seed)
-    preds, truths = [], []
+    origin, eps = ground_truth_episodes(n, seed, quick, folder, use_fixture)
+    truth = np.concatenate([e[4] for e in eps])
     t0 = time.perf_counter()
-    for kp, pts, pv, hv, truth in eps:
-        c, _ = C.propose_contacts(kp, pts, pv, hv, on_m=p.on_m, off_m=p.off_m, k=p.k, min_on_frames=p.min_on_frames,
-                                  min_off_frames=p.min_off_frames, max_gap_frames=p.max_gap_frames, back=p.back)
-        preds.append(c)
-        truths.append(truth)
+    pred = _propose(eps, p)
     secs = time.perf_counter() - t0
-    pred, truth = np.concatenate(preds), np.concatenate(truths)
     f1 = C.f1_scores(pred, truth)
-    edges = C.edge_errors(pred, truth)  # across episode boundaries runs do not merge: truth is 0 at both ends
-    settings = {"ground_truth": origin, "episodes": n, "frames": int(pred.shape[0]), "seed": seed,
-                "params": {k: getattr(p, k) for k in ("on_m", "off_m", "k", "min_on_frames", "min_off_frames", "max_gap_frames", "back")},
-                "propose_s": round(secs, 3)}
+    noisy = C.f1_scores(_propose(eps, p, noise_m=0.005, seed=seed), truth)["all"]
+    edges = C.edge_errors(pred, truth)  # episodes are concatenated; truth is 0 at their ends, so runs never merge
+    settings = {"ground_truth": origin, "episodes": len(eps), "frames": int(pred.shape[0]), "seed": seed,
+                "params": {k: getattr(p, k) for k in ("on_m", "off_m", "k", "min_on_frames", "min_off_frames",
+                                                      "max_gap_frames", "max_hidden_frames", "occluded_below", "template", "back")},
+                "true_contact_fraction": round(float(truth.mean()), 4), "propose_s": round(secs, 3),
+                "f1_with_5mm_keypoint_noise": round(noisy, 4)}
     emit("contact_f1", round(f1["all"], 4), "fraction", ">= 0.9 on synthesized pick-and-place", settings)
     for name in C.FINGERS:
         emit(f"contact_f1_{name}", round(f1[name], 4), "fraction", ">= 0.9", settings)
@@ -284,10 +369,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer episodes and one browser run")
     ap.add_argument("--no-browser", action="store_true", help="skip annotator_load_s")
-    ap.add_argument("--episodes", type=int, default=None)
+    ap.add_argument("--episodes", type=int, default=None, help="episodes (default 5 quick, 10 full)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--synth-dir", type=Path, default=None, help="keep (and reuse) the synthesized episodes here")
+    ap.add_argument("--fixture", action="store_true", help="use the trajectory fixture, not the synthesizer")
     a = ap.parse_args()
-    bench_f1(a.episodes or (10 if a.quick else 50), a.seed)
+    bench_f1(a.episodes or (5 if a.quick else 10), a.seed, a.quick, a.synth_dir, a.fixture)
     if not a.no_browser:
         bench_load(a.quick)
 

@@ -10,12 +10,15 @@ The proposal, per frame and fingertip:
 
 1. distance: the mean distance from the fingertip keypoint to its k nearest target points, so one
    stray point from a noisy mask cannot make a contact on its own; depth-lifted points cover only the
-   side the camera sees, so a mirrored back side is added first (`complete_back`), or fingertips
-   wrapped round the object would never touch it;
+   side the camera sees and the hand hides the part it touches, so the object as first seen is
+   carried along by registering it to each frame (`track_template`) and a mirrored back side is added
+   (`complete_back`), or fingertips on the hidden parts would never touch it;
 2. hysteresis: contact starts when that distance falls below `on_m` and ends only when it rises
    above `off_m` (>= on_m), so a fingertip hovering at the threshold does not flicker;
-3. gaps: frames where the hand or the target is not seen hold the previous state for at most
-   `max_gap_frames` frames; a longer gap is no contact;
+3. gaps and occlusion: frames without the hand hold the previous state for at most `max_gap_frames`,
+   frames with the hand but without the target (a holding hand hides what it holds) for at most
+   `max_hidden_frames`; in frames where the target is only partly seen its points miss the part under
+   the fingers, so a contact then ends only once the fingertip is an object diameter further away;
 4. durations: off-gaps shorter than `min_off_frames` between two contacts are filled, then contacts
    shorter than `min_on_frames` are dropped.
 
@@ -88,6 +91,35 @@ def fingertip_distances(
     return out
 
 
+def _frame_shape(p: np.ndarray):
+    """One frame's points relative to the camera (M, 3) -> (line of sight u, depths along it, the two
+    principal half-extents across it (narrow, wide), robust 95th percentiles)."""
+    m = np.median(p, axis=0)
+    u = m / max(np.linalg.norm(m), 1e-9)
+    depth = p @ u
+    lateral = p - depth[:, None] * u - (m - (m @ u) * u)  # (M, 3) across the line of sight, about the median
+    _, _, vt = np.linalg.svd(lateral - lateral.mean(0), full_matrices=False)
+    half = sorted(float(np.percentile(np.abs(lateral @ vt[i]), 95)) for i in range(2))
+    return u, depth, half
+
+
+def _cams(camera: np.ndarray | None, T: int) -> np.ndarray:
+    return np.zeros((T, 3)) if camera is None else np.broadcast_to(np.asarray(camera, dtype=np.float64), (T, 3))
+
+
+def visible_extent(points: np.ndarray, camera: np.ndarray | None = None) -> np.ndarray:
+    """(T, N, 3) points -> (T, 2) the narrow and wide half-extents (m) across the line of sight; NaN
+    where fewer than 3 points are seen."""
+    pts = np.asarray(points, dtype=np.float64)
+    cam = _cams(camera, pts.shape[0])
+    out = np.full((pts.shape[0], 2), np.nan)
+    for t in range(pts.shape[0]):
+        good = np.isfinite(pts[t]).all(-1)
+        if good.sum() >= 3:
+            out[t] = _frame_shape(pts[t, good] - cam[t])[2]
+    return out
+
+
 def complete_back(points: np.ndarray, camera: np.ndarray | None = None) -> np.ndarray:
     """Add a mirrored back side to depth-lifted object points, which only cover the side the camera sees.
 
@@ -105,39 +137,103 @@ def complete_back(points: np.ndarray, camera: np.ndarray | None = None) -> np.nd
     """
     pts = np.asarray(points, dtype=np.float64)
     T = pts.shape[0]
-    cam = np.zeros((T, 3)) if camera is None else np.broadcast_to(np.asarray(camera, dtype=np.float64), (T, 3))
+    cam = _cams(camera, T)
     back = np.full_like(pts, np.nan)
     for t in range(T):
         good = np.isfinite(pts[t]).all(-1)
         if good.sum() < 3:
             continue
         p = pts[t, good] - cam[t]  # (M, 3) relative to the camera
-        m = np.median(p, axis=0)
-        u = m / max(np.linalg.norm(m), 1e-9)  # line of sight to the object
-        depth = p @ u  # (M,)
-        lateral = p - depth[:, None] * u - (m - (m @ u) * u)  # (M, 3) across the line of sight, about the median
-        # the narrower of the two principal lateral half-extents (robust percentiles)
-        _, _, vt = np.linalg.svd(lateral - lateral.mean(0), full_matrices=False)
-        half = [np.percentile(np.abs(lateral @ vt[i]), 95) for i in range(2)]
-        radius = float(min(half))
-        near = float(np.percentile(depth, 5))
-        centre_depth = near + radius
+        u, depth, (narrow, _) = _frame_shape(p)
+        centre_depth = float(np.percentile(depth, 5)) + narrow
         mirrored = p + (2.0 * (centre_depth - depth))[:, None] * u
         back[t, good] = mirrored + cam[t]
     return np.concatenate([pts, back, 0.5 * (pts + back)], axis=1)
 
 
-def hysteresis(distance: np.ndarray, on_m: float, off_m: float, max_gap_frames: int = 5) -> np.ndarray:
-    """(T, F) distances -> (T, F) bool: on below `on_m`, off above `off_m`, NaN gaps held briefly.
+def _kabsch(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """R, t minimising |R A + t - B| over paired rows."""
+    ca, cb = A.mean(0), B.mean(0)
+    U, _, Vt = np.linalg.svd((A - ca).T @ (B - cb))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return R, cb - R @ ca
 
-    A run of NaN frames of length <= `max_gap_frames` keeps the state it started in (a finger in
-    contact that is occluded for a moment stays in contact); a longer run is off, and so is the
-    state after it.
+
+def track_template(
+    points: np.ndarray, ref_fraction: float = 0.3, iters: int = 8, accept_m: float = 0.006, min_points: int = 8
+) -> tuple[np.ndarray, np.ndarray]:
+    """The object as first seen, carried through the episode: its parts hidden later come back.
+
+    Fingers touching an object hide the part they touch, and a hand moving it hides more. The template
+    is the widest view of the object in the first `ref_fraction` of the frames it is seen in (usually at
+    rest, before the hand arrives); every frame's visible points are registered to it by rigid ICP
+    (trimmed point-to-point, started from the neighbouring frame's pose) and the template is put where
+    they say. A frame whose points do not fit (median residual above `accept_m`) gets none.
+
+    points: (T, N, 3), NaN where invalid. Returns (template points per frame (T, M, 3) NaN where not
+    tracked, tracked (T,) bool).
+    """
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(points, dtype=np.float64)
+    T = pts.shape[0]
+    good = np.isfinite(pts).all(-1)  # (T, N)
+    n = good.sum(1)
+    seen = np.flatnonzero(n >= min_points)
+    if len(seen) == 0:
+        return np.full((T, 0, 3), np.nan), np.zeros(T, bool)
+    extent = np.array([np.ptp(pts[t][good[t]], axis=0).max() if n[t] >= min_points else 0.0 for t in range(T)])
+    early = seen[: max(1, int(len(seen) * ref_fraction))]
+    ref = int(early[np.argmax(extent[early])])
+    tmpl = np.unique(np.round(pts[ref][good[ref]], 4), axis=0)  # depth-lifted samples repeat pixels
+    tree = cKDTree(tmpl)
+    out = np.full((T, len(tmpl), 3), np.nan)
+    ok = np.zeros(T, bool)
+    for order in (range(ref, T), range(ref - 1, -1, -1)):
+        R, t = np.eye(3), np.zeros(3)  # the pose of the last frame that fitted
+        for f in order:
+            if n[f] < min_points:
+                continue
+            cur = pts[f][good[f]]
+            Rf, tf = R, t
+            for _ in range(iters):
+                d, idx = tree.query((cur - tf) @ Rf)  # current points in template coordinates
+                keep = d <= np.percentile(d, 80)  # trimmed: parts the template never saw do not pull
+                Rf, tf = _kabsch(tmpl[idx[keep]], cur[keep])
+            d, _ = tree.query((cur - tf) @ Rf)
+            if np.median(d) < accept_m:
+                R, t = Rf, tf
+                out[f] = tmpl @ R.T + t
+                ok[f] = True
+    return out, ok
+
+
+def hysteresis(
+    distance: np.ndarray,
+    on_m: float,
+    off_m: float,
+    max_gap_frames: int = 5,
+    hidden: np.ndarray | None = None,
+    max_hidden_frames: int = 0,
+    occluded: np.ndarray | None = None,
+    occluded_off_m: float | None = None,
+) -> np.ndarray:
+    """(T, F) distances -> (T, F) bool: on below `on_m`, off above `off_m`, gaps held for a while.
+
+    A run of NaN frames keeps the state it started in if at most `max_gap_frames` of its frames are
+    plain gaps (the hand not tracked) and at most `max_hidden_frames` are `hidden` (T,) frames (the hand
+    tracked, the object not seen: a hand holding an object often hides it); a longer run is off, and so
+    is the state after it. In `occluded` (T,) frames the object is only partly seen, so distances are too
+    large: a contact then ends only above `occluded_off_m`.
     """
     if off_m < on_m:
         raise ValueError(f"off_m ({off_m}) must be >= on_m ({on_m})")
     d = np.asarray(distance, dtype=np.float64)
     T, F = d.shape
+    hid = np.zeros(T, bool) if hidden is None else np.asarray(hidden, bool)
+    occ = np.zeros(T, bool) if occluded is None else np.asarray(occluded, bool)
+    off_occ = off_m if occluded_off_m is None else max(off_m, occluded_off_m)
     out = np.zeros((T, F), dtype=bool)
     for f in range(F):
         state = False
@@ -148,13 +244,14 @@ def hysteresis(distance: np.ndarray, on_m: float, off_m: float, max_gap_frames: 
                 stop = t
                 while stop < T and np.isnan(d[stop, f]):
                     stop += 1
-                if stop - t <= max_gap_frames:
+                n_hidden = int(hid[t:stop].sum())
+                if stop - t - n_hidden <= max_gap_frames and n_hidden <= max_hidden_frames:
                     out[t:stop, f] = state
                 else:
                     state = False
                 t = stop
                 continue
-            state = x < off_m if state else x < on_m
+            state = x < (off_occ if occ[t] else off_m) if state else x < on_m
             out[t, f] = state
             t += 1
     return out
@@ -187,24 +284,52 @@ def propose_contacts(
     points_valid: np.ndarray | None = None,
     hand_valid: np.ndarray | None = None,
     *,
-    on_m: float = 0.02,
-    off_m: float = 0.03,
+    on_m: float = 0.03,
+    off_m: float = 0.04,
     k: int = 4,
     min_on_frames: int = 3,
     min_off_frames: int = 3,
     max_gap_frames: int = 5,
+    max_hidden_frames: int = 45,
+    occluded_below: float = 0.5,
+    template: bool = True,
     back: bool = True,
     camera: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Contact proposals for one episode and one target object.
 
-    `back`: complete the object's unseen back side first (`complete_back`, with camera centres `camera`).
+    `template`: add the object as first seen, registered to each frame (`track_template`), so that the
+    parts the hand hides still count. `back`: then complete the unseen back side (`complete_back`, with
+    camera centres `camera`).
+    A frame whose visible object size (the geometric mean of its half-extents) is below `occluded_below`
+    times the episode's usual size (90th percentile) counts as occluded: a contact then ends only once
+    the fingertip is an object diameter further away than `off_m`. Frames without the object but with
+    the hand hold the state for up to `max_hidden_frames`.
     Returns (contacts (T, 5) uint8, distance (T, 5) float64 with NaN where unseen).
     """
+    T = np.asarray(keypoints).shape[0]
+    pts = np.asarray(points, dtype=np.float64)
+    if points_valid is not None:
+        pts = np.where(np.asarray(points_valid, bool)[:, None, None], pts, np.nan)
+    ext = visible_extent(pts, camera)  # (T, 2)
+    seen = np.isfinite(ext).all(1)
+    size = np.sqrt(np.prod(ext, axis=1))
+    occluded = np.zeros(T, bool)
+    occluded_off = off_m
+    if seen.any() and occluded_below > 0:
+        usual = float(np.percentile(size[seen], 90))
+        occluded = seen & (size < occluded_below * usual)
+        occluded_off = off_m + 2.0 * float(np.percentile(ext[seen, 0], 90))  # + the object's usual diameter
+    kp = np.asarray(keypoints, dtype=np.float64)
+    hand_ok = np.isfinite(kp).all((1, 2)) if hand_valid is None else np.asarray(hand_valid, bool) & np.isfinite(kp).all((1, 2))
+    hidden = hand_ok & ~seen
+    if template:
+        pts = np.concatenate([pts, track_template(pts)[0]], axis=1)
     if back:
-        points = complete_back(points, camera)
-    dist = fingertip_distances(keypoints, points, points_valid, hand_valid, k=k)
-    on = hysteresis(dist, on_m, off_m, max_gap_frames=max_gap_frames)
+        pts = complete_back(pts, camera)
+    dist = fingertip_distances(kp, pts, None, hand_valid, k=k)
+    on = hysteresis(dist, on_m, off_m, max_gap_frames=max_gap_frames, hidden=hidden, max_hidden_frames=max_hidden_frames,
+                    occluded=occluded, occluded_off_m=occluded_off)
     on = enforce_durations(on, min_on_frames=min_on_frames, min_off_frames=min_off_frames)
     return on.astype(np.uint8), dist
 

@@ -5,9 +5,10 @@ contact head to the policy (paper, "Policy"). The paper has a person label it, a
 demonstration, and notes it can be inferred from fingertip-object proximity. This stage does both:
 
 - `mode: auto` proposes labels from the hand keypoints and the target's object points
-  (`dppipe.contacts.propose_contacts`: the object's unseen back side mirrored from the visible points,
-  mean distance to the k nearest points, an on and a larger off threshold, brief gaps held, short
-  contacts and short breaks removed). The target is the object to be
+  (`dppipe.contacts.propose_contacts`: the object as first seen carried along by ICP, its unseen back
+  side mirrored from the visible points,
+  mean distance to the k nearest points, an on and a larger off threshold, gaps held for a while, a
+  contact kept while the holding hand hides the object, short contacts and short breaks removed). The target is the object to be
   grasped: the first of the objects artifact's `names` (they come target-first from the instruction).
 - `mode: manual` stores labels a person made in the annotator (`dppipe annotate-contacts --serve`), and
   `mode: import` labels made elsewhere (`--import FILE`, CSV or JSON intervals). The labels live in the
@@ -37,13 +38,23 @@ class Params(Frozen):
     )
 
     # --- proposals (mode auto) ---
-    on_m: float = Field(0.02, gt=0, description="Contact starts when the k-nearest distance falls below this (m).")
-    off_m: float = Field(0.03, gt=0, description="Contact ends when the k-nearest distance rises above this (m); >= on_m.")
+    # The fingertip keypoint is the finger's end; a touch by the pad of the distal phalanx puts it
+    # 1-3 cm from the surface (chosen on synthesized pick-and-place: bench/contacts.py).
+    on_m: float = Field(0.03, gt=0, description="Contact starts when the k-nearest distance falls below this (m).")
+    off_m: float = Field(0.04, gt=0, description="Contact ends when the k-nearest distance rises above this (m); >= on_m.")
     k: int = Field(4, ge=1, le=128, description="Nearest object points averaged per fingertip (robust to stray points).")
     min_on_frames: int = Field(3, ge=1, description="Contacts shorter than this many frames are dropped.")
     min_off_frames: int = Field(3, ge=0, description="Breaks shorter than this many frames between two contacts are filled.")
-    max_gap_frames: int = Field(
-        5, ge=0, description="Frames without hand or target hold the previous state for at most this many frames."
+    max_gap_frames: int = Field(5, ge=0, description="Frames without the hand hold the previous state for at most this many.")
+    max_hidden_frames: int = Field(
+        45, ge=0, description="Frames with the hand but without the target (hidden in the hand) hold the state for at most this many."
+    )
+    occluded_below: float = Field(
+        0.5, ge=0, le=1, description="Visible target size below this fraction of its usual size = occluded: contacts then "
+        "end only an object diameter further out (0 = off)."
+    )
+    template: bool = Field(
+        True, description="Register the target as first seen to every frame, so parts the hand hides still count."
     )
     back: bool = Field(
         True, description="Mirror the visible object points to the unseen back side first (depth-lifted points cover one side)."
@@ -143,6 +154,9 @@ class ContactAnnotate(Stage):
                 min_on_frames=p.min_on_frames,
                 min_off_frames=p.min_off_frames,
                 max_gap_frames=p.max_gap_frames,
+                max_hidden_frames=p.max_hidden_frames,
+                occluded_below=p.occluded_below,
+                template=p.template,
                 back=p.back,
                 camera=self._camera_centres(ctx.inputs.get("source"), T),
             )

@@ -139,7 +139,7 @@ def test_params_are_checked_before_anything_runs():
 
     with pytest.raises(ConfigError, match=r"mode 'manual' needs 'labels'"):
         parse(Params, {"mode": "manual"}, "params")
-    with pytest.raises(ConfigError, match=r"off_m \(0.01\) must be >= on_m \(0.02\)"):
+    with pytest.raises(ConfigError, match=r"off_m \(0.01\) must be >= on_m \(0.03\)"):
         parse(Params, {"off_m": 0.01}, "params")
     with pytest.raises(ConfigError, match="mode 'auto' takes no 'labels' or 'proposal'"):
         parse(Params, {"labels": {"index": [[0, 2]]}}, "params")

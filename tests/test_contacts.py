@@ -253,3 +253,35 @@ def test_back_completion_keeps_nan_and_sparse_frames():
     assert out.shape == (2, 24, 3)
     np.testing.assert_array_equal(out[0, :8][:2], pts[0, :2])
     assert np.isnan(out[0, 8:]).all() and np.isnan(out[1]).all()
+
+
+def test_template_brings_back_the_part_the_hand_hides():
+    # a box-ish object seen whole in frame 0, then carried 5 cm to the right and 1 cm up while its left
+    # half is hidden (as under a hand); the template follows it and restores the hidden half
+    rng = np.random.default_rng(3)
+    obj = rng.uniform([-0.04, -0.02, -0.01], [0.04, 0.02, 0.01], size=(128, 3)) + [0, 0, 0.5]
+    T = 12
+    shift = np.linspace(0, 1, T)[:, None] * np.array([0.05, -0.01, 0.0])
+    pts = np.repeat(obj[None], T, axis=0) + shift[:, None, :]
+    hidden = np.zeros((T, 128), bool)
+    hidden[4:] = obj[:, 0] < 0  # from frame 4 on, the left half is not seen
+    pts[hidden] = np.nan
+    tmpl, ok = C.track_template(pts)
+    assert ok.all()
+    full = np.repeat(obj[None], T, axis=0) + shift[:, None, :]
+    assert np.nanmax(np.abs(np.nanmean(tmpl, axis=1) - full.mean(axis=1))) < 0.003
+    # a fingertip on the hidden left end in the last frame: close to the template, far from what is seen
+    kp = np.full((T, 6, 3), 1.0)
+    kp[:, 1] = full[:, np.argmin(obj[:, 0])] + [-0.005, 0, 0]
+    seen_only = C.fingertip_distances(kp, pts, k=4)[-1, 0]
+    with_tmpl = C.fingertip_distances(kp, np.concatenate([pts, tmpl], axis=1), k=4)[-1, 0]
+    assert seen_only > 0.03 and with_tmpl < 0.02
+
+
+def test_template_refuses_what_does_not_fit():
+    pts = np.repeat(sphere_points([0, 0, 0.5], 0.03, seed=2)[None], 6, axis=0)
+    pts[3:] = sphere_points([0.2, 0.1, 0.6], 0.06, seed=9)  # another object entirely
+    _, ok = C.track_template(pts)
+    assert ok[:3].all() and not ok[3:].any()
+    empty, ok2 = C.track_template(np.full((4, 8, 3), np.nan))
+    assert empty.shape == (4, 0, 3) and not ok2.any()
