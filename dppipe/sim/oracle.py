@@ -38,7 +38,7 @@ GRASPS = {
     "bottle": Grasp(preshape=(1.31, 0.0, 0.0, 0.0, 0.0, 0.0), closed=(1.31, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.030),
     "box": Grasp(preshape=(1.31, 0.0, 0.0, 0.0, 0.0, 0.0), closed=(1.31, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.0, back=0.02,
                  squeeze_axis="x"),
-    "towel": Grasp(preshape=(1.31, 0.0, 0.0, 0.0, 0.0, 0.0), closed=(1.31, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.03,
+    "towel": Grasp(preshape=(1.31, 0.0, 0.0, 0.0, 0.0, 0.0), closed=(1.31, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.0, back=0.017,
                    squeeze_axis="y"),
     "teddy": Grasp(preshape=(1.31, 0.0, 0.0, 0.0, 0.0, 0.0), closed=(1.31, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.058,
                    squeeze_axis="y"),

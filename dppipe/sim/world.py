@@ -14,7 +14,8 @@ Layout (top view, metres, MuJoCo world):
     +--> x   camera at (0.04, -0.36, 0.52), the robot's shoulder at (0.20, -0.20, 0.40)
 
 The object's start pose is random within its 2x2 start cell (+-2 cm, any yaw); lights and textures are
-random per episode (`Appearance`).
+random per episode (`Appearance`). Offscreen multisampling is off (`offsamples="0"`): four times faster
+on a software GL and the segmentation ids stay exact.
 """
 
 from __future__ import annotations
@@ -340,7 +341,7 @@ class Scene:
 BASE = """<mujoco model="dppipe_tabletop">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="0.002" cone="elliptic" impratio="10" integrator="implicitfast"/>
-  <visual><global offwidth="1280" offheight="720"/><quality shadowsize="1024"/>
+  <visual><global offwidth="1280" offheight="720"/><quality shadowsize="1024" offsamples="0"/>
     <headlight ambient="{amb} {amb} {amb}" diffuse="0.1 0.1 0.1" specular="0 0 0"/></visual>
   <default>
     <default class="world"><geom contype="1" conaffinity="3" friction="0.8 0.01 0.0001" solref="0.004 1" solimp="0.95 0.99 0.001 0.5 2"/></default>
