@@ -5,8 +5,8 @@ four objects as a semantic token (the name's embedding) followed by a geometry t
 camera extrinsics and the six hand keypoints; fine-tuning adds the 5-bit contact vector. This stage
 gathers those per frame from the extraction artifacts, once over the whole set:
 
-- `hand` (hand_track): `keypoints` (T, 6, 3) world and `valid`; invalid frames are filled by
-  interpolation for the input side and never supervised;
+- `hand` (hand_track): `keypoints` (T, 6, 3) world and `valid`; invalid frames (and frames the tracker
+  marked `interpolated`) are filled by interpolation for the input side and never supervised;
 - `objects` (depth_lift): `points` (T, K, 128, 3), `valid` and the K `names` (target first); episodes
   without one get empty slots (zero embeddings);
 - `contacts` (contact_annotate, optional): `contacts` (T, 5); episodes without labels are marked so the
@@ -172,7 +172,10 @@ class Tokenize(Stage):
         X = source.array("T_world_from_cam") if source.has("T_world_from_cam") else None
         if X is not None and X.shape[0] != T:
             raise StageError(f"episode '{name}': {X.shape[0]} extrinsics but {T} hand frames")
-        ep = EpisodeData(name=name, keypoints=kp, hand_valid=hand.array("valid"), instruction=instr, T_world_from_cam=X)
+        valid = hand.array("valid")
+        if hand.has("interpolated"):  # the tracker's gap fills are inputs, never targets
+            valid = valid & ~hand.array("interpolated")
+        ep = EpisodeData(name=name, keypoints=kp, hand_valid=valid, instruction=instr, T_world_from_cam=X)
         if objects is not None:
             pts = objects.array("points")
             if pts.shape[0] != T:

@@ -32,13 +32,16 @@ class FakeHand(Stage):  # shaped like hand_track's outputs
     slots = {"source": Slot(default="ingest")}
 
     def outputs(self, p):
-        return {"keypoints": ArraySpec("float32", ("T", 6, 3), doc="NaN where invalid"), "valid": ArraySpec("bool", ("T",))}
+        return {"keypoints": ArraySpec("float32", ("T", 6, 3), doc="NaN where invalid"), "valid": ArraySpec("bool", ("T",)),
+                "interpolated": ArraySpec("bool", ("T",))}
 
     def run(self, ctx):
         ep = _synthetic(ctx.episode)
         kp = ep.keypoints.copy()
         kp[2] = np.nan
-        return Outputs(arrays={"keypoints": kp, "valid": np.isfinite(kp).all(axis=(1, 2))})
+        interp = np.zeros(len(kp), bool)
+        interp[5] = True  # a gap the tracker filled: valid, but not a target
+        return Outputs(arrays={"keypoints": kp, "valid": np.isfinite(kp).all(axis=(1, 2)), "interpolated": interp})
 
 
 class FakeObjects(Stage):  # shaped like depth_lift's outputs
@@ -94,7 +97,8 @@ def test_tokenize_stage_writes_the_dataset(store_and_dataset):
     assert art.array("episode_ends").tolist() == [12, 24, 36]
     assert art.attrs["episodes"] == ["ep0", "ep1", "ep2"]
     assert set(art.attrs["texts"]) >= {"pick the thing 0", "pick the thing 1"}
-    assert not art.array("hand_valid")[2] and art.array("contact_valid").all()
+    hv = art.array("hand_valid")
+    assert not hv[2] and not hv[5] and hv[[0, 1, 3, 4, 6]].all() and art.array("contact_valid").all()
     assert art.manifest.metrics["n_val_episodes"] == 1
     assert art.spec.backend.name == "hashed"
 
