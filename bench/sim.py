@@ -28,6 +28,7 @@ def machine() -> str:
 
 
 def emit(figure, value, unit, goal, **settings):
+    settings["loadavg_1m"] = round(os.getloadavg()[0], 2)  # shared machines: context for the timings
     print(json.dumps({"figure": figure, "value": value, "unit": unit, "goal": goal, "machine": machine(),
                       "settings": settings}), flush=True)
 

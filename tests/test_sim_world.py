@@ -136,7 +136,7 @@ def test_human_hand_model_loads_idles_and_has_21_keypoints():
     mujoco.mj_forward(m, d)
     bound = HumanHand.bind(m)
     k0 = HumanHand.keypoints21(m, d, bound)
-    for _ in range(2500):  # 5 s hanging from the mocap wrist
+    for _ in range(5000):  # 10 s hanging from the mocap wrist
         mujoco.mj_step(m, d)
     k1 = HumanHand.keypoints21(m, d, bound)
     assert np.isfinite(d.qpos).all() and np.abs(k1[0] - k0[0]).max() < 0.01
