@@ -181,3 +181,27 @@ def test_same_input_same_masks_within_one_process():
     cv2.randu(np.zeros((4, 4), np.uint8), 0, 255)  # advance OpenCV's global RNG, which GrabCut draws from
     b = segment_prompted(enumerate(frames), 8, (W, H), [BOX])
     assert np.array_equal(a.masks, b.masks) and np.array_equal(a.valid, b.valid)
+
+
+def test_a_lost_textured_object_is_found_again_by_its_appearance():
+    import cv2
+
+    from dppipe.vision.segment import TrackerConfig, _Track
+
+    rng = np.random.default_rng(3)
+    bg = rng.integers(0, 255, (H, W, 3)).astype(np.uint8)
+    patch = np.kron((np.indices((4, 4)).sum(0) % 2) * 180 + 40, np.ones((6, 6)))[..., None].repeat(3, 2).astype(np.uint8)
+
+    def frame(x, y):
+        img = bg.copy()
+        img[y : y + 24, x : x + 24] = patch
+        return img
+
+    f0, f1 = frame(40, 40), frame(52, 47)
+    tr = _Track(TrackerConfig())
+    assert tr.init(f0, cv2.cvtColor(f0, cv2.COLOR_RGB2GRAY), PromptSpec("board", box=(38, 38, 66, 66))) is not None
+    guess = tr._template_match(cv2.cvtColor(f1, cv2.COLOR_RGB2GRAY), (0, 0, W, H))
+    truth = np.zeros((H, W), bool)
+    truth[47:71, 52:76] = True
+    assert guess is not None and mask_iou(guess, truth) > 0.8
+    assert tr._template_match(cv2.cvtColor(bg, cv2.COLOR_RGB2GRAY), (0, 0, W, H)) is None  # not there: nothing

@@ -78,6 +78,7 @@ class TrackerConfig:
     bg_rate: float = 0.3  # how fast the background model follows the surroundings
     exclude_skin: bool = True  # skin-coloured pixels are never the object, unless the object is skin-coloured
     min_similarity: float = 0.6  # re-acquisition: colour-histogram similarity a candidate needs
+    min_template_score: float = 0.6  # re-acquisition by appearance: normalised correlation needed
 
 
 # --- colour model ------------------------------------------------------------------------------------
@@ -241,6 +242,7 @@ class _Track:
         self.gray: np.ndarray | None = None  # gray frame of the last accepted mask
         self.colour: ColourModel | None = None
         self.ref_area = 0.0
+        self.template: tuple[np.ndarray, np.ndarray] | None = None  # prompt-frame gray crop and its mask
         self.skip_skin = False
         self.lost_for = 0
         self.skipped = 0  # corrupt frames since the last accepted mask
@@ -290,6 +292,8 @@ class _Track:
         ring = ~_dilate(fg, 3)
         self.colour = ColourModel(idx, fg, ring)
         self.skip_skin = self.cfg.exclude_skin and float(skin_mask(crop)[fg].mean()) < 0.05
+        bx0, by0, bx1, by1 = _bbox(full)
+        self.template = (gray[by0:by1, bx0:bx1].copy(), full[by0:by1, bx0:bx1].copy())
         score = float(self.colour.posterior(idx[fg]).mean())
         self._accept(full, gray)
         return full, score
@@ -409,25 +413,36 @@ class _Track:
         return self._refine(rgb, warped)
 
     def _search(self, rgb, gray):
+        """Find a lost object again near its last place: first as a blob of its colours, then (textured
+        objects whose colours the hand or table share) by matching its prompt-frame appearance."""
+        h, w = gray.shape
+        grow = min(self.cfg.search_growth ** (self.lost_for + self.skipped + 1), max(w, h))
+        win = _grow(self.last_box, 0.5 * grow, 8, w, h)
+        for guess in (self._colour_blob(rgb, win), self._template_match(gray, win)):
+            if guess is None:
+                continue
+            out = self._refine(rgb, guess)
+            if out is not None and self.colour.similarity(self._last_idx) >= self.cfg.min_similarity:
+                return out
+        return None
+
+    def _colour_blob(self, rgb, win) -> np.ndarray | None:
         import cv2
 
-        h, w = gray.shape
+        x0, y0, x1, y1 = win
+        h, w = rgb.shape[:2]
         bx = self.last_box
-        grow = min(self.cfg.search_growth ** (self.lost_for + self.skipped + 1), max(w, h))
-        x0, y0, x1, y1 = _grow(bx, 0.5 * grow, 8, w, h)
         post = self.colour.posterior(_hsv_index(rgb[y0:y1, x0:x1]))
         cand = post > 0.6
         if self.skip_skin:
             cand &= ~skin_mask(rgb[y0:y1, x0:x1])
-        cand = cand.astype(np.uint8)
-        cand = cv2.morphologyEx(cand, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+        cand = cv2.morphologyEx(cand.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
         n, lab, stats, cents = cv2.connectedComponentsWithStats(cand, connectivity=8)
         lo, hi = self.cfg.area_ratio
         last_c = np.array([(bx[0] + bx[2]) / 2 - x0, (bx[1] + bx[3]) / 2 - y0])
         best, best_d = None, np.inf
         for i in range(1, n):
-            area = stats[i, cv2.CC_STAT_AREA]
-            if not (lo <= area / max(self.ref_area, 1.0) <= hi):
+            if not (lo <= stats[i, cv2.CC_STAT_AREA] / max(self.ref_area, 1.0) <= hi):
                 continue
             d = float(np.linalg.norm(cents[i] - last_c))
             if d < best_d:
@@ -436,10 +451,36 @@ class _Track:
             return None
         guess = np.zeros((h, w), bool)
         guess[y0:y1, x0:x1] = lab == best
-        out = self._refine(rgb, guess)
-        if out is None or self.colour.similarity(self._last_idx) < self.cfg.min_similarity:
-            return None  # something of the object's colours, but not the object's mix of them
-        return out
+        return guess
+
+    def _template_match(self, gray, win) -> np.ndarray | None:
+        """The prompt-frame mask placed where the prompt-frame appearance correlates best with the
+        window (three scales around the current size); None below `min_template_score`."""
+        import cv2
+
+        if self.template is None:
+            return None
+        tmpl, tmask = self.template
+        x0, y0, x1, y1 = win
+        region = gray[y0:y1, x0:x1]
+        base = math.sqrt(max(self.ref_area, 1.0) / max(np.count_nonzero(tmask), 1))
+        best = (-1.0, None)
+        for f in (0.85 * base, base, 1.15 * base):
+            th, tw = int(round(tmpl.shape[0] * f)), int(round(tmpl.shape[1] * f))
+            if th < 8 or tw < 8 or th > region.shape[0] or tw > region.shape[1]:
+                continue
+            t = cv2.resize(tmpl, (tw, th), interpolation=cv2.INTER_AREA)
+            res = cv2.matchTemplate(region, t, cv2.TM_CCOEFF_NORMED)
+            _, score, _, loc = cv2.minMaxLoc(res)
+            if score > best[0]:
+                m = cv2.resize(tmask.astype(np.uint8), (tw, th), interpolation=cv2.INTER_NEAREST).astype(bool)
+                best = (score, (loc, m))
+        if best[1] is None or best[0] < self.cfg.min_template_score:
+            return None
+        (lx, ly), m = best[1]
+        guess = np.zeros(gray.shape, bool)
+        guess[y0 + ly : y0 + ly + m.shape[0], x0 + lx : x0 + lx + m.shape[1]] = m
+        return guess
 
 
 def _dilate(mask: np.ndarray, r: int) -> np.ndarray:
