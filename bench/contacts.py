@@ -51,6 +51,8 @@ def emit(figure: str, value, unit: str, goal: str, settings: dict) -> None:
 
 # --- a synthetic pick-and-place fixture ------------------------------------------------------------------
 
+SYNTH_OBJECTS = ("bottle", "box", "ball", "towel", "teddy")  # the paper's five, in its order
+
 # which fingers close on each object (pre-shapes), and the object's size
 OBJECTS = {
     "ball": ("sphere", 0.035, (1, 1, 1, 0, 0)),
@@ -182,29 +184,31 @@ def synth_episodes(n: int, seed: int, resolution: tuple[int, int], folder: Path 
         tmp = tempfile.TemporaryDirectory(prefix="dppipe-bench-contacts-")
         folder = Path(tmp.name)
     folder = Path(folder)
-    want = {"task": "pick-place", "objects": list(OBJECTS), "episodes": n, "seed": seed, "diverse": False,
+    want = {"task": "pick-place", "objects": list(SYNTH_OBJECTS), "episodes": n, "seed": seed, "diverse": False,
             "resolution": list(resolution)}
     meta = folder / "synth.json"
-    if not (meta.exists() and json.loads(meta.read_text()) == want):
+    if meta.exists() and json.loads(meta.read_text()) == want:
+        dirs = sorted(p.parent for p in folder.glob("*/ground_truth.zarr"))
+    else:
         t0 = time.perf_counter()
-        synthesize(folder, objects=list(OBJECTS), episodes=n, seed=seed, resolution=resolution,
-                   progress=lambda i, k, name: print(f"bench/contacts: synthesized {name} ({i}/{k})", file=sys.stderr))
+        dirs = synthesize(folder, objects=list(SYNTH_OBJECTS), episodes=n, seed=seed, resolution=resolution,
+                          progress=lambda i, k, name: print(f"bench/contacts: synthesized {name} ({i}/{k})", file=sys.stderr))
         print(f"bench/contacts: synthesized {n} episodes in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
-    out = load_synthesized(folder, seed)
+    out = load_synthesized(dirs, seed)
     if tmp is not None:
         tmp.cleanup()
     return out
 
 
-def load_synthesized(folder: Path, seed: int = 0):
-    """Every synthesized episode in `folder` -> (keypoints, points, points_valid, hand_valid, truth)."""
+def load_synthesized(dirs, seed: int = 0):
+    """Synthesized episode folders -> per episode (keypoints, points, points_valid, hand_valid, truth)."""
     import zarr
 
     from dppipe.io.sidecar import Sidecar
 
     rng = np.random.default_rng(seed)
     out = []
-    for ep in sorted(p.parent for p in folder.glob("*/ground_truth.zarr")):
+    for ep in dirs:
         g = zarr.open_group(str(ep / "ground_truth.zarr"), mode="r")
         sc = Sidecar.model_validate_json((ep / "episode.json").read_text())
         K = sc.intrinsics.matrix()

@@ -218,18 +218,20 @@ function drawView() {
   if (J === 0) return;
   const bones = J === 21 ? BONES21 : BONES6, tips = J === 21 ? TIPS21 : TIPS6;
   const at = (j) => pt((t * J + j) * 2);
-  vctx.lineWidth = 2;
+  vctx.lineWidth = Math.max(1, W / 320);
   for (const [a, b, f] of bones) {
     const pa = at(a), pb = at(b);
     if (!pa || !pb) continue;
     vctx.strokeStyle = f < 0 ? "#ccc" : FINGER_COLORS[f];
     vctx.beginPath(); vctx.moveTo(pa[0], pa[1]); vctx.lineTo(pb[0], pb[1]); vctx.stroke();
   }
+  const r = Math.max(2.5, W / 90);  // tip markers scale with the video, not the screen
+  vctx.lineWidth = Math.max(1, W / 320);
   tips.forEach((j, f) => {
     const p = at(j);
     if (!p) return;
     const on = S.labels[t * 5 + f] === 1;
-    vctx.beginPath(); vctx.arc(p[0], p[1], on ? 7 : 4, 0, 2 * Math.PI);
+    vctx.beginPath(); vctx.arc(p[0], p[1], on ? r : 0.6 * r, 0, 2 * Math.PI);
     vctx.fillStyle = on ? FINGER_COLORS[f] : "rgba(0,0,0,0.6)";
     vctx.strokeStyle = FINGER_COLORS[f];
     vctx.fill(); vctx.stroke();
