@@ -157,17 +157,19 @@ def demo_figures(demos: list[Path], task: Path, store_dir: Path):
         valid = art.array("valid")
         T = min(len(gt_kp), len(kp))
         e = np.linalg.norm(kp[:T] - gt_kp[:T], axis=-1)[valid[:T]]  # (N, 6)
-        errs.append(e.ravel())
+        errs.append(e)
         depths.append(gt_kp[:T, 0, 2])
         det += art.manifest.metrics["detection_rate"] * T
         val += valid[:T].sum()
         n += T
     if not n:
         return
-    e = np.concatenate(errs) * 1000 if errs else np.array([])
+    per_kp = np.concatenate(errs) * 1000 if errs else np.zeros((0, 6))
+    e = per_kp.ravel()
     z = np.concatenate(depths)
     s = {"episodes": len(demos), "frames": n, "hand_valid_rate": val / n, "wrist_depth_m": [float(z.min()), float(z.max())],
-         "resolution": "640x360 stereo", "backend": "mediapipe + skeleton fit"}  # fmt: skip
+         "resolution": "640x360 stereo", "backend": "mediapipe + skeleton fit",
+         "median_mm_per_keypoint": np.median(per_kp, 0).round(1).tolist() if len(per_kp) else None}  # fmt: skip
     figure("kp6_error_median_mm", float(np.median(e)) if e.size else float("nan"), "mm", "<= 10 at 0.3-0.8 m", **s)
     figure("kp6_error_p90_mm", float(np.percentile(e, 90)) if e.size else float("nan"), "mm", "reference", **s)
     figure("hand_detection_rate", det / n, "fraction", "reference", **s)

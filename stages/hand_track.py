@@ -86,6 +86,9 @@ class Params(Frozen):
         "auto", description="Which hand to follow: auto (the most prominent; handedness from geometry), or only detections of that hand."
     )
     num_hands: int = Field(2, ge=1, le=4, description="mediapipe: hands detected per frame (one of them is followed).")
+    both_views: bool = Field(
+        True, description="Stereo: fit only frames where both views found the hand (one view cannot fix the depth)."
+    )
     mirror_left: bool = Field(True, description="vitra-import: mirror a left hand into a right-hand frame (camera x -> -x).")
 
     # --- the fit (residual / sigma for each term; see dppipe.vision.handmodel.FitWeights) ---
@@ -93,7 +96,12 @@ class Params(Frozen):
     sigma_px: float = Field(3.0, gt=0, description="Reprojection scale in pixels (Cauchy loss).")
     w_depth: float = Field(1.0, ge=0, description="Weight of the joint-depth term (triangulated or sensor depth).")
     sigma_depth_m: float = Field(0.015, gt=0, description="Depth scale in metres.")
-    w_bone_dir: float = Field(1.0, ge=0, description="Weight of the bone-direction term (detector's 3D landmarks).")
+    w_bone_dir: float = Field(1.0, ge=0, description="Weight of the bone-direction term (detector's 3D landmarks), mono and RGB-D.")
+    w_bone_dir_stereo: float = Field(
+        0.2, ge=0,
+        description="The same with stereo, where triangulation fixes the 3D better than the detector's own landmarks "
+        "(on synthesized demos 0.2 gave 16.4 mm six-keypoint median error against 19.6 mm at 1.0).",
+    )
     sigma_dir: float = Field(0.15, gt=0, description="Bone-direction scale (unit-vector difference).")
     w_smooth: float = Field(1.0, ge=0, description="Weight of the temporal-smoothness term (joint accelerations).")
     sigma_accel_m: float = Field(0.004, gt=0, description="Acceleration scale in metres per frame squared.")
@@ -114,12 +122,12 @@ class Params(Frozen):
             raise ValueError("hand_model 'mano' needs 'mano': the MANO_RIGHT.pkl (a name under $DPPIPE_MODELS or a path)")
         return self
 
-    def weights(self):
+    def weights(self, stereo: bool = False):
         from dppipe.vision.handmodel import FitWeights
 
         return FitWeights(
             reproj=self.w_reproj, sigma_px=self.sigma_px, depth=self.w_depth, sigma_depth_m=self.sigma_depth_m,
-            bone_dir=self.w_bone_dir, sigma_dir=self.sigma_dir, smooth=self.w_smooth,
+            bone_dir=self.w_bone_dir_stereo if stereo else self.w_bone_dir, sigma_dir=self.sigma_dir, smooth=self.w_smooth,
             sigma_accel_m=self.sigma_accel_m, prior=self.w_prior, iterations=self.iterations,
             max_norm_error=self.max_norm_error,
         )  # fmt: skip
@@ -247,7 +255,7 @@ class HandTrack(Stage):
 
         res = H.track_from_candidates(
             left, src.K, right, K_r, T_rl, depth_xyz=depth_xyz, side=p.hand, model=p.hand_model,
-            mano_path=_resolve(p.mano) if p.mano else None, weights=p.weights(),
+            mano_path=_resolve(p.mano) if p.mano else None, weights=p.weights(stereo), both_views=p.both_views,
             progress=lambda f, m: ctx.progress(0.6 + 0.4 * f, m),
         )  # fmt: skip
         fit = res.fit

@@ -2,7 +2,6 @@
 known skeleton, geometric handedness, and frames without a hand."""
 
 import numpy as np
-import pytest
 
 from dppipe.vision import handmodel as hm
 from dppipe.vision import hands as H

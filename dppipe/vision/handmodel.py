@@ -12,7 +12,8 @@ the hand has ONE shape per sequence and only its pose moves, MANO-style:
   the camera frame) and 22 joint angles (per long finger: knuckle flexion and abduction, two hinge
   flexions; thumb: three at the base, two at the MCP, one hinge).
 
-`fit_sequence` finds all frames' poses at once (torch L-BFGS) minimising: the reprojection error of
+`fit_sequence` finds all frames' poses at once (Levenberg-Marquardt; the smoothness term couples only
+neighbouring frames, so each step is one banded linear solve) minimising: the reprojection error of
 the 21 joints in every view that saw the hand (robust Cauchy loss), the depth of the joints against a
 metric 3D estimate where one exists (triangulation, sensor depth), the bone directions against the
 detector's 3D landmarks, a temporal-smoothness term on joint accelerations within runs of consecutive
@@ -531,6 +532,7 @@ class _LM:
         import torch
 
         self.model, self.data, self.trip, self.w, self.P = model, data, trip, w, P
+        self.chunk = 256
         self.S = torch.as_tensor(S, dtype=torch.float64)
         self.child = [b for _, b in BONES]
         self.parent = [a for a, _ in BONES]
@@ -611,30 +613,36 @@ class _LM:
         E = np.zeros((P + 1, P))
         E[1:] = np.eye(P) * eps
         dR = _rotvec_to_matrix(E[:, :3])  # (P+1, 3, 3)
-        Rm = (st.Rm[:, None] @ dR[None]).reshape(-1, 3, 3)
-        tr = (st.tr[:, None, :] + E[None, :, 3:6]).reshape(-1, 3)
-        pose = (st.pose[:, None, :] + E[None, :, 6:]).reshape(-1, P - 6)
-        rows = torch.arange(N).repeat_interleave(P + 1)
-        with torch.no_grad():
-            J, rob, quad = self._forward(torch.as_tensor(Rm), torch.as_tensor(tr), torch.as_tensor(pose), rows)
-            # IRLS weights from the unperturbed residuals, shared by the perturbed ones
-            rob_w = []
-            for tw, r in rob:
-                r = r.reshape(N, P + 1, *r.shape[1:])
-                s = (r[:, :1] ** 2).sum(-1, keepdim=True)
-                rob_w.append((r * torch.sqrt(tw / (1 + s))).reshape(N, P + 1, -1))
-            quad_w = [(r * tw**0.5).reshape(N, P + 1, -1) for tw, r in quad]
-            R = torch.cat(rob_w + quad_w, -1).numpy()  # (N, P+1, M)
-        J = J.numpy().reshape(N, P + 1, 63)
-        r0 = R[:, 0]  # (N, M)
-        Jr = (R[:, 1:] - R[:, :1]) / eps  # (N, P, M)
-        g = (Jr @ r0[:, :, None])[..., 0]
-        D = Jr @ Jr.transpose(0, 2, 1)
+        g = np.zeros((N, P))
+        D = np.zeros((N, P, P))
+        G = np.zeros((N, P, 63))  # joint Jacobians, for the smoothness blocks
+        J0 = np.zeros((N, 63))
+        for a in range(0, N, self.chunk):  # frames in chunks: memory stays bounded on long videos
+            b = min(N, a + self.chunk)
+            n = b - a
+            Rm = (st.Rm[a:b, None] @ dR[None]).reshape(-1, 3, 3)
+            tr = (st.tr[a:b, None, :] + E[None, :, 3:6]).reshape(-1, 3)
+            pose = (st.pose[a:b, None, :] + E[None, :, 6:]).reshape(-1, P - 6)
+            rows = torch.arange(a, b).repeat_interleave(P + 1)
+            with torch.no_grad():
+                J, rob, quad = self._forward(torch.as_tensor(Rm), torch.as_tensor(tr), torch.as_tensor(pose), rows)
+                # IRLS weights from the unperturbed residuals, shared by the perturbed ones
+                rob_w = []
+                for tw, r in rob:
+                    r = r.reshape(n, P + 1, *r.shape[1:])
+                    s2 = (r[:, :1] ** 2).sum(-1, keepdim=True)
+                    rob_w.append((r * torch.sqrt(tw / (1 + s2))).reshape(n, P + 1, -1))
+                quad_w = [(r * tw**0.5).reshape(n, P + 1, -1) for tw, r in quad]
+                R = torch.cat(rob_w + quad_w, -1).numpy()  # (n, P+1, M)
+            J = J.numpy().reshape(n, P + 1, 63)
+            Jr = (R[:, 1:] - R[:, :1]) / eps  # (n, P, M)
+            g[a:b] = (Jr @ R[:, 0, :, None])[..., 0]
+            D[a:b] = Jr @ Jr.transpose(0, 2, 1)
+            G[a:b] = (J[:, 1:] - J[:, :1]) / eps
+            J0[a:b] = J[:, 0]
         O1 = np.zeros((max(N - 1, 0), P, P))
         O2 = np.zeros((max(N - 2, 0), P, P))
         if self.trip.size and self.w.smooth > 0:
-            G = (J[:, 1:] - J[:, :1]) / eps  # (N, P, 63) joint Jacobians
-            J0 = J[:, 0]
             t = self.trip
             c = self.w.smooth**0.5 / self.w.sigma_accel_m
             rs = (J0[t] - 2 * J0[t + 1] + J0[t + 2]) * c  # (K, 63)

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Callable, Iterable, Iterator
+from typing import Callable, Iterable
 
 import numpy as np
 
@@ -289,15 +289,20 @@ def track_from_candidates(
     model: str = "skeleton",
     mano_path: str | Path | None = None,
     weights: hm.FitWeights = hm.FitWeights(),
+    both_views: bool = True,
     progress: Progress | None = None,
 ) -> TrackResult:
     """From per-frame detector candidates to the fitted fixed-shape hand (left camera frame).
 
     `depth_xyz` (T, 21, 3): optional depth-lifted joints (see `lift_depth`) for RGB-D sources; it is
-    used only where it is finite.
+    used only where it is finite. With stereo and `both_views`, a frame whose hand the right view did
+    not confirm (no detection on the epipolar lines) is not fitted: one view alone cannot fix its depth
+    (on synthesized demonstrations such frames came out 10-45 cm too deep while the hand was occluded
+    by the grasped object), so it stays invalid instead of being guessed.
     """
     track = select_track(left, side if side != "auto" else "auto")
     uv_l, world, score, labels = stack_track(track)
+    uv_seen = uv_l  # the left view's landmarks, whatever the stereo check decides
     T = len(track)
     views = [hm.View(K)]
     uv_views = [uv_l]
@@ -313,6 +318,9 @@ def track_from_candidates(
         det_r = np.isfinite(uv_r).all(axis=(1, 2))
         views.append(hm.View(K_right, T_right_from_left))
         uv_views.append(uv_r)
+        if both_views:
+            uv_l = np.where(det_r[:, None, None], uv_l, np.nan)
+            uv_views[0] = uv_l
         xyz = triangulate(uv_l, uv_r, K, K_right, T_right_from_left)
         bad = ~(xyz[..., 2] > 0.05).all(-1) | ~(xyz[..., 2] < 5.0).all(-1)
         xyz[bad] = np.nan
@@ -320,7 +328,7 @@ def track_from_candidates(
     elif depth_xyz is not None:
         xyz = np.asarray(depth_xyz, dtype=np.float64)
         scale_source = "depth"
-    detected = np.isfinite(uv_l).all(axis=(1, 2))
+    detected = np.array([c is not None for c in track], bool)  # the left view found the hand
 
     # the shape: bone lengths (and palm layout) from the best metric 3D per frame, medians
     if scale_source == "depth":
@@ -373,8 +381,8 @@ def track_from_candidates(
     s_fit = float(np.median(hand_model.bone_lengths() / ratio)) if np.isfinite(ratio).all() else 1.0
     init = np.full((T, 21, 3), np.nan)
     for t in np.flatnonzero(detected):
-        raw_placed[t] = hm.place_relative(world[t], uv_l[t], K, 1.0)
-        init[t] = hm.place_relative(world[t], uv_l[t], K, s_fit)
+        raw_placed[t] = hm.place_relative(world[t], uv_seen[t], K, 1.0)
+        init[t] = hm.place_relative(world[t], uv_seen[t], K, s_fit)
     if xyz is not None and scale_source == "triangulated":
         tri_ok = np.isfinite(xyz).all(axis=(1, 2))
         init[tri_ok] = xyz[tri_ok]
