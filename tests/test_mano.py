@@ -201,3 +201,29 @@ def test_missing_keys_and_file_are_named(tmp_path):
         M.load_mano(p)
     with pytest.raises(ConfigError, match="no such MANO"):
         M.load_mano(tmp_path / "absent.pkl")
+
+
+def test_the_fit_runs_with_the_mano_model(release):
+    import torch
+
+    from dppipe.vision import handmodel as hm
+
+    path, _ = release
+    hand = M.ManoHand(M.load_mano(path))
+    # full skinning and the fingertips-only path agree
+    pose = torch.tensor(np.random.default_rng(3).normal(0, 0.2, (2, 45)))
+    b = torch.zeros(2, 10, dtype=torch.float64)
+    _, full = M.mano_forward(hand.data, b, pose)
+    _, tips = M.mano_forward(hand.data, b, pose, tips_only=True)
+    np.testing.assert_allclose(full.numpy(), tips.numpy(), atol=1e-12)
+    # joints of a known pose, seen by a camera 0.4 m away, are recovered by the same fit as the skeleton
+    T = 4
+    truth = pose[:1].repeat(T, 1) * 0.5
+    loc = hand.local_joints(truth).numpy()
+    J = loc + np.array([0.0, 0.0, 0.4])
+    K = np.array([[500.0, 0, 320], [0, 500.0, 180], [0, 0, 1]])
+    uv = (J @ K.T)[..., :2] / J[..., 2:3]
+    obs = hm.HandObservations([uv], rel=J - J[:, :1], score=np.ones(T))
+    fit = hm.fit_sequence(obs, [hm.View(K)], hand, "right", hm.FitWeights(iterations=10), init_xyz=J)
+    assert fit.valid.all() and np.nanmedian(fit.reproj_px) < 1.0
+    assert np.median(np.linalg.norm(fit.joints - J, axis=-1)) < 0.003

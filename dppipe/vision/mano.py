@@ -184,10 +184,11 @@ def _rodrigues(v):
     return axis_angle_to_matrix(v)
 
 
-def mano_forward(m: ManoData, betas, pose, global_orient=None, transl=None):
+def mano_forward(m: ManoData, betas, pose, global_orient=None, transl=None, tips_only: bool = False):
     """MANO in torch (float64). betas (B, nb), pose (B, 45) axis-angle of the 15 finger joints (full,
     not relative to hands_mean), global_orient (B, 3), transl (B, 3) ->
-    (vertices (B, V, 3), joints (B, 21, 3) in OpenPose order)."""
+    (vertices (B, V, 3), joints (B, 21, 3) in OpenPose order). `tips_only` skins only the five
+    fingertip vertices (what the joints need); the vertices returned are then those five."""
     import torch
 
     dt = torch.float64
@@ -203,7 +204,8 @@ def mano_forward(m: ManoData, betas, pose, global_orient=None, transl=None):
     R = _rodrigues(full)  # (B, 16, 3, 3)
     eye = torch.eye(3, dtype=dt)
     feat = (R[:, 1:] - eye).reshape(Bn, -1)  # (B, 135)
-    v_posed = v_shaped + torch.einsum("vck,nk->nvc", torch.as_tensor(m.posedirs, dtype=dt), feat)
+    vid = list(FINGERTIP_VERTICES) if tips_only else slice(None)
+    v_posed = v_shaped[:, vid] + torch.einsum("vck,nk->nvc", torch.as_tensor(m.posedirs[vid], dtype=dt), feat)
     # forward kinematics over the tree
     G = [None] * 16
     for j in range(16):
@@ -218,13 +220,13 @@ def mano_forward(m: ManoData, betas, pose, global_orient=None, transl=None):
     corr = Gs[..., :3, :3] @ J[..., None]  # (B, 16, 3, 1)
     A = Gs.clone()
     A[..., :3, 3] = Gs[..., :3, 3] - corr[..., 0]
-    W = torch.as_tensor(m.weights, dtype=dt)
+    W = torch.as_tensor(m.weights[vid], dtype=dt)
     Tv = torch.einsum("vj,njab->nvab", W, A)  # (B, V, 4, 4)
     verts = (Tv[..., :3, :3] @ v_posed[..., None])[..., 0] + Tv[..., :3, 3]
     if transl is not None:
         verts = verts + transl[:, None]
         posed_J = posed_J + transl[:, None]
-    tips = verts[:, list(FINGERTIP_VERTICES)]
+    tips = verts if tips_only else verts[:, list(FINGERTIP_VERTICES)]
     joints21 = torch.cat([posed_J, tips], dim=1)[:, list(MANO_TO_OPENPOSE)]
     return verts, joints21
 
@@ -248,7 +250,7 @@ class ManoHand:
 
         b = torch.as_tensor(self.betas, dtype=torch.float64).expand(pose.shape[0], -1)
         mean = torch.as_tensor(self.data.hands_mean, dtype=torch.float64)
-        _, J = mano_forward(self.data, b, pose + mean)
+        _, J = mano_forward(self.data, b, pose + mean, tips_only=True)
         return J
 
     def _palm_frame(self) -> np.ndarray:
@@ -302,7 +304,7 @@ class ManoHand:
 
         def closure():
             opt.zero_grad()
-            _, J = mano_forward(self.data, b, torch.zeros(1, 45, dtype=torch.float64) + mean)
+            _, J = mano_forward(self.data, b, torch.zeros(1, 45, dtype=torch.float64) + mean, tips_only=True)
             L = (J[0, chi] - J[0, par]).norm(dim=-1)
             loss = (((L - tgt) / 0.005) ** 2).sum() + 1e-2 * (b**2).sum()
             loss.backward()
