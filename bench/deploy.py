@@ -74,6 +74,10 @@ def main() -> None:
     ap.add_argument("--work", help="folder for demonstrations and checkpoints (default: a temp folder)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1 on this shared machine)")
     ap.add_argument("--replay-speed", type=float, default=0.5, help="replay speed of the demonstrations (1 = theirs)")
+    ap.add_argument("--demos-per-object", type=int, help="fine-tuning demonstrations per object (default 4, quick 1)")
+    ap.add_argument("--diverse", type=int, help="pretraining episodes (default 12, quick 10)")
+    ap.add_argument("--timeout", type=float, help="seconds per closed-loop trial (default 15, quick 10; paper 60)")
+    ap.add_argument("--steps", type=int, help="optimizer steps of each pretraining and fine-tuning (default 800, quick 100)")
     args = ap.parse_args()
     os.environ.setdefault("MUJOCO_GL", "egl")
     import torch
@@ -88,12 +92,12 @@ def main() -> None:
 
     q = args.quick
     res = (160, 90)
-    n_per_object = 1 if q else 4  # demonstrations per object (one per start cell in the full run)
-    n_diverse = 10 if q else 40
-    steps_pre, steps_ft = (100, 100) if q else (1500, 1500)
+    n_per_object = args.demos_per_object or (1 if q else 4)  # per object; episode i starts in cell (i // 5) % 4
+    n_diverse = args.diverse or (10 if q else 12)
+    steps_pre = steps_ft = args.steps or (100 if q else 800)
     cells = (0,) if q else (0, 1, 2, 3)
     trials = 1
-    timeout = 10.0 if q else 20.0
+    timeout = args.timeout or (10.0 if q else 15.0)
     speed = args.replay_speed
     sizes = dict(n_layer=2, n_head=2, n_embd=64, pointnet_width=64, horizon=16)
     opt = dict(batch_size=32, lr=5e-4, warmup_steps=50, checkpoint_every=10**6, val_samples=64, seed=0)
