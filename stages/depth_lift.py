@@ -41,8 +41,11 @@ class Params(Frozen):
     sampling: Literal["uniform", "fps"] = Field(
         "uniform", description="uniform (paper) or farthest-point sampling of the 128 points."
     )
-    min_points: int = Field(32, ge=4, description="Fewer valid points than this make the object invalid in a frame.")
-    erode_px: int = Field(2, ge=0, description="Erode masks by this many pixels first (edges see the background).")
+    min_points: int = Field(16, ge=4, description="Fewer valid points than this make the object invalid in a frame.")
+    erode_px: int = Field(
+        2, ge=0, description="Erode masks by up to this many pixels first (edges see the background); less where "
+        "that would drop over half of a small mask."
+    )
     outlier_neighbors: int = Field(16, ge=2, description="open3d statistical outlier removal: neighbours.")
     outlier_std: float = Field(2.0, gt=0, description="open3d statistical outlier removal: std ratio.")
     seed: int = Field(0, description="Seed of the point sampling (per frame and object).")

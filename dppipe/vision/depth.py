@@ -345,7 +345,7 @@ def remove_outliers(pts: np.ndarray, nb_neighbors: int = 16, std_ratio: float = 
 class LiftConfig:
     n_points: int = N_POINTS
     sampling: str = "uniform"  # or "fps"
-    min_points: int = 32
+    min_points: int = 16
     erode_px: int = 2
     max_candidates: int = 4096
     outlier_neighbors: int = 16
@@ -353,15 +353,19 @@ class LiftConfig:
 
 
 def mask_pixels(mask: np.ndarray, erode_px: int) -> np.ndarray:
-    """(N, 2) float (u, v) of mask pixels, eroded by `erode_px` (unless that empties it)."""
+    """(N, 2) float (u, v) of mask pixels, eroded by up to `erode_px`: the largest erosion that keeps at
+    least half of the mask (a small or thin mask is eroded less, or not at all)."""
     m = mask.astype(bool)
-    if erode_px > 0:
+    n = np.count_nonzero(m)
+    if erode_px > 0 and n:
         import cv2
 
-        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * erode_px + 1, 2 * erode_px + 1))
-        e = cv2.erode(m.astype(np.uint8), k).astype(bool)
-        if e.any():
-            m = e
+        for r in range(erode_px, 0, -1):
+            k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+            e = cv2.erode(m.astype(np.uint8), k).astype(bool)
+            if np.count_nonzero(e) >= 0.5 * n:
+                m = e
+                break
     v, u = np.nonzero(m)
     return np.stack([u, v], axis=1).astype(np.float64)
 
