@@ -59,3 +59,22 @@ def test_an_artifact_without_a_source_is_refused(tmp_path):
 
     with pytest.raises(StageError, match="has no source video upstream"):
         O.render_artifact_video(None, Fake(), tmp_path / "x.mp4")
+
+
+def test_dppipe_show_video_writes_the_overlay(tmp_path):
+    from typer.testing import CliRunner
+
+    from dppipe.cli import app
+    from dppipe.io.video import probe_video
+    from dppipe.run import run_stage
+    from dppipe.store import Store
+    from dppipe.testing import ingest_folder, make_episode
+
+    store = Store(tmp_path / "store")
+    make_episode(tmp_path / "eps", n_frames=4, size=(64, 48))
+    src = ingest_folder(store, tmp_path / "eps")["ep0"]
+    seg = run_stage(store, "segment", {}, inputs={"source": src}, episode="ep0")
+    out = tmp_path / "look.mp4"
+    r = CliRunner().invoke(app, ["show", seg[:16], "--store", str(tmp_path / "store"), "--video", str(out)])
+    assert r.exit_code == 0, r.output
+    assert probe_video(out).n_frames == 4
