@@ -141,7 +141,8 @@ def main() -> None:
     U, X = trajectories(kin, rng, n_traj, T)
     common = {"robot": kin.robot.name, "n_act": kin.n_act, "trajectories": n_traj, "frames": T,
               "targets": "FK of smooth random joint paths (4 waypoints, 15% limit margin)",
-              "warm_start": "previous frame's solution; frame 0 from the true configuration"}
+              "warm_start": "previous frame's solution; frame 0 from the true configuration",
+              "load_average_1min_at_start": round(os.getloadavg()[0], 2)}
 
     # batch 1, MuJoCo-native
     ik = MujocoIK(kin)
@@ -199,7 +200,9 @@ def main() -> None:
         for k in range(n_dex):
             q = U[k, 0].astype(np.float64)
             for t in range(T):
-                q = opt.retarget(X[k, t], np.array([]), q).astype(np.float64)
+                # dex returns float32, which can land 1e-9 past its own (limit - 1e-3) bound and make
+                # nlopt refuse the next start; its SeqRetargeting clips to the limits the same way
+                q = np.clip(opt.retarget(X[k, t], np.array([]), q).astype(np.float64), kin.lower, kin.upper)
                 res_d.append(np.linalg.norm(kin.fk(q) - X[k, t], axis=1).max())
         dt_d = time.perf_counter() - t0
         rate_d = n_dex * T / dt_d

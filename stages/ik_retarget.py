@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from dppipe.errors import ConfigError, StageError
 from dppipe.manifest import Backend, Frozen, sha256_hex
@@ -52,6 +52,15 @@ class Params(Frozen):
     rest_weight: float = Field(0.5, ge=0, le=1, description="Null-space pull toward the manifest's rest posture.")
     reach_tolerance_m: float = Field(0.01, gt=0, description="A frame is reachable when all its sites end this close.")
     restarts: int = Field(8, ge=0, description="Random restarts for cold starts and lost tracks.")
+
+    @field_validator("T_scene_from_cam")
+    @classmethod
+    def _four_by_four(cls, v):
+        if v is not None:
+            T = np.asarray(v, dtype=np.float64)
+            if T.shape != (4, 4) or not np.allclose(T[3], [0, 0, 0, 1]):
+                raise ValueError(f"must be a 4x4 rigid transform with last row [0, 0, 0, 1], got shape {T.shape}")
+        return v
 
     def ik_config(self):
         from dppipe.robot.ik import IKConfig
@@ -119,8 +128,6 @@ class IkRetarget(Stage):
         if p.keypoint_frame == "sim_camera":
             if p.T_scene_from_cam is not None:
                 T_scene_from_cam = np.asarray(p.T_scene_from_cam, dtype=np.float64)
-                if T_scene_from_cam.shape != (4, 4):
-                    raise ConfigError(f"ik_retarget: T_scene_from_cam must be 4x4, got {T_scene_from_cam.shape}")
             else:
                 from dppipe.sim.world import Camera
 

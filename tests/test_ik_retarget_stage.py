@@ -77,6 +77,8 @@ def test_stage_params_refuse_unknown_keys_and_missing_robot():
 
     with pytest.raises(ConfigError, match="unknown key 'dampin'"):
         IkRetarget().parse_params({"dampin": 0.1})
+    with pytest.raises(ConfigError, match="T_scene_from_cam.*must be a 4x4 rigid transform"):
+        IkRetarget().parse_params({"T_scene_from_cam": [[1, 0, 0, 0]] * 3})
     p = IkRetarget().parse_params({"robot": "manifests/robots/nope.yaml"})
     with pytest.raises(ConfigError, match="robot manifest 'manifests/robots/nope.yaml' not found"):
         IkRetarget().backend(p)
