@@ -384,3 +384,18 @@ def test_contact_step_in_a_pipeline_plans_runs_and_hits(tmp_path):
     finally:
         unregister("t_ca_hand")
         unregister("t_ca_objects")
+
+
+def test_serve_prints_its_url_and_stops_on_interrupt(tmp_path, capsys, monkeypatch):
+    from dppipe.annotate import server as S
+
+    store, _ = build_store(tmp_path, episodes=("a",), n_frames=6)
+
+    def interrupt(self, poll_interval=0.5):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(S.AnnotatorServer, "serve_forever", interrupt)
+    S.serve(store, None, port=0)
+    out, err = capsys.readouterr()
+    assert out.startswith("http://127.0.0.1:") and out.strip().endswith("/")
+    assert "annotating 1 episode(s)" in err

@@ -263,7 +263,11 @@ def serve(
     """Serve the annotator until Ctrl-C. Prints its URL on stdout; request logs (unless quiet) on stderr."""
     log = None if quiet else (lambda line: print(line, file=sys.stderr))
     srv = make_server(store, host=host, port=port, proposals=proposals, log=log)
-    n = len(srv.annotator.episodes())
+    eps = srv.annotator.episodes()
+    first = next((e["episode"] for e in eps if e["state"] == "proposed"), eps[0]["episode"] if eps else None)
+    if first is not None:
+        srv._prefetch(first)  # read, project and start decoding it while the user opens the page
+    n = len(eps)
     print(srv.url, flush=True)
     print(f"annotating {n} episode(s) from {store.url}; Ctrl-C to stop", file=sys.stderr, flush=True)
     if open_browser:
