@@ -21,8 +21,10 @@ Figures (one JSON line each):
   (detection in both views, matching, triangulation and the fit; decoding excluded), from the
   process's CPU time (this machine's cores are shared; wall-clock fps is in the settings). The frames
   are the real hand video resized, the right view a shifted copy.
-- `extract_realtime_factor`: video seconds per wall second of `dppipe extract` (segment, depth-lift,
-  hand-track) on the synthesized 640x360 stereo demonstrations with 2 workers.
+- `extract_realtime_factor`: video seconds per wall second of the extraction pipeline (ingest,
+  segment, depth-lift, hand-track: what `dppipe extract` runs) via `dppipe run --workers 2` on the
+  synthesized 640x360 stereo demonstrations, from a cold store. Wall time, so it depends on how busy the
+  machine is.
 
 Without the HandLandmarker model (`dppipe models fetch`) nothing can run and the script says so.
 """
@@ -210,12 +212,18 @@ def realtime_figure(demos: list[Path], models: Path, store_dir: Path):
         return
     seconds = sum(len(zarr.open_group(str(d / "ground_truth.zarr"), mode="r")["timestamps"]) / 30.0 for d in demos)
     env = dict(os.environ, DPPIPE_MODELS=str(models))
-    cmd = [sys.executable, "-m", "dppipe.cli", "extract", str(demos[0].parent), "--store", str(store_dir), "--workers", "2"]
+    manifest = store_dir.parent / "extract_bench.yaml"
+    manifest.write_text(
+        f"name: extract_bench\nsources: {demos[0].parent}\nsteps:\n  - {{id: ingest, stage: ingest}}\n"
+        "  - {id: segment, stage: segment}\n  - {id: depth_lift, stage: depth_lift}\n"
+        "  - {id: hand_track, stage: hand_track}\n"
+    )  # what `dppipe extract` runs, on just these demos
+    cmd = [sys.executable, "-m", "dppipe.cli", "run", str(manifest), "--store", str(store_dir), "--workers", "2"]
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True)
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
-        note(f"hands bench: `dppipe extract` failed (exit {proc.returncode}); extract_realtime_factor skipped:\n"
+        note(f"hands bench: the extraction pipeline failed (exit {proc.returncode}); extract_realtime_factor skipped:\n"
              f"{(proc.stderr or proc.stdout)[-1500:]}")  # fmt: skip
         return
     figure("extract_realtime_factor", seconds / wall, "video s per wall s", ">= 1 (640x360 stereo, 2 workers)",

@@ -104,7 +104,10 @@ class Params(Frozen):
     )
     sigma_dir: float = Field(0.15, gt=0, description="Bone-direction scale (unit-vector difference).")
     w_smooth: float = Field(1.0, ge=0, description="Weight of the temporal-smoothness term (joint accelerations).")
-    sigma_accel_m: float = Field(0.004, gt=0, description="Acceleration scale in metres per frame squared.")
+    sigma_accel_m: float = Field(
+        0.0025, gt=0,
+        description="Acceleration scale in metres per frame squared (0.0025: hand_video wrist-depth jitter 3.1x lower than raw; 0.004: 2.7x).",
+    )
     w_prior: float = Field(1.0, ge=0, description="Weight of the soft joint limits.")
     iterations: int = Field(25, ge=1, le=200, description="Levenberg-Marquardt iterations at most.")
     max_norm_error: float = Field(

@@ -20,7 +20,7 @@ def true_sequence(T=24, scale=1.07, side="right", seed=0):
 
     shape = hm.SkeletonShape(hm.DEFAULT_BONE_LENGTHS * scale, hm.DEFAULT_PALM_DIRS)
     model = hm.SkeletonModel(shape)
-    t = np.linspace(0, 1, T)
+    t = np.arange(T) / 48.0  # one open-close cycle in 48 frames (1.6 s at 30 fps)
     pose = np.zeros((T, hm.N_ANGLES))
     for f in range(4):
         a = 6 + 4 * f

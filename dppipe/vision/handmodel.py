@@ -383,7 +383,7 @@ class FitWeights:
     bone_dir: float = 1.0
     sigma_dir: float = 0.15
     smooth: float = 1.0
-    sigma_accel_m: float = 0.004
+    sigma_accel_m: float = 0.0025
     prior: float = 1.0
     iterations: int = 25
     """Levenberg-Marquardt iterations at most (each solves for all frames at once)."""
