@@ -162,7 +162,7 @@ def main() -> None:
            solver="mujoco", mean_iterations=round(float(np.mean(its)), 2), **common)
 
     # batch 1024, pytorch-kinematics
-    B, Tb = 1024, (4 if args.quick else 12)
+    B, Tb = 1024, (3 if args.quick else 12)
     Ub, Xb = trajectories(kin, rng, B, Tb)
     tik = TorchIK(kin)
     tik.solve(Xb[:2, 0], Ub[:2, 0])  # warm-up

@@ -261,10 +261,9 @@ class MujocoKinematics:
 def build_chain(kin: RobotKinematics, dtype: "torch.dtype | None" = None):
     """A pytorch-kinematics `Chain` of the bodies between the world and the six keypoint sites.
 
-    Each MuJoCo body becomes a fixed frame at its pose in the parent; each of its chain joints becomes a
-    revolute/prismatic frame whose origin is the joint anchor (MuJoCo rotates a body about
-    `jnt_pos` in its own frame, so the anchor shift is undone in the next frame's offset); each site is
-    a fixed frame on its body. Joint values are `q - qpos0` (MuJoCo's `ref` convention). Joints on the
+    Each chain joint becomes a revolute/prismatic frame whose origin is the joint anchor (MuJoCo rotates
+    a body about `jnt_pos` in its own frame, so the anchor shift is undone in the next frame's offset);
+    body offsets are folded into the next frame; each site is a fixed frame. Joint values are `q - qpos0` (MuJoCo's `ref` convention). Joints on the
     path that the IK does not move stay at qpos0, i.e. contribute no motion, and are left out.
 
     Returns (chain, joint_names in the chain's parameter order, site frame names).
@@ -292,10 +291,13 @@ def build_chain(kin: RobotKinematics, dtype: "torch.dtype | None" = None):
     chain_joint_ids = {int(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)) for n in kin.chain_joint_names}
 
     root = pk.Frame(name="world", link=pk.Link("world"), joint=pk.Joint("world_fixed", dtype=dtype))
-    body_frame: dict[int, Any] = {0: root}
+    # body -> (the chain frame it rides on, that frame -> body transform). Only joints and sites become
+    # frames; fixed offsets are folded into the next frame's offset, which keeps the tree shallow (each
+    # tree level is one batched matmul in pytorch-kinematics' FK).
+    body_frame: dict[int, tuple[Any, np.ndarray]] = {0: (root, np.eye(4))}
     for b in sorted(needed):  # MuJoCo orders bodies so that parents come first
-        parent = body_frame[int(m.body_parentid[b])]
-        pending = _mat_from_pos_quat(m.body_pos[b], m.body_quat[b])
+        parent, rest = body_frame[int(m.body_parentid[b])]
+        pending = rest @ _mat_from_pos_quat(m.body_pos[b], m.body_quat[b])
         for j in range(m.body_jntadr[b], m.body_jntadr[b] + m.body_jntnum[b]):
             jtype = int(m.jnt_type[j])
             jname = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, j) or f"joint{j}"
@@ -320,22 +322,14 @@ def build_chain(kin: RobotKinematics, dtype: "torch.dtype | None" = None):
             )
             parent.add_child(frame)
             parent, pending = frame, _translation(-p)
-        frame = pk.Frame(
-            name=body_name(b),
-            link=pk.Link(body_name(b)),
-            joint=pk.Joint(f"{body_name(b)}_fixed", offset=tf(pending), dtype=dtype),
-        )
-        parent.add_child(frame)
-        body_frame[b] = frame
+        body_frame[b] = (parent, pending)
     site_frames = []
     for s in kin.site_ids:
         name = "site:" + (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_SITE, int(s)) or f"site{s}")
-        frame = pk.Frame(
-            name=name,
-            link=pk.Link(name),
-            joint=pk.Joint(name + "_fixed", offset=tf(_mat_from_pos_quat(m.site_pos[s], m.site_quat[s])), dtype=dtype),
-        )
-        body_frame[int(m.site_bodyid[s])].add_child(frame)
+        parent, rest = body_frame[int(m.site_bodyid[s])]
+        T_site = rest @ _mat_from_pos_quat(m.site_pos[s], m.site_quat[s])
+        frame = pk.Frame(name=name, link=pk.Link(name), joint=pk.Joint(name + "_fixed", offset=tf(T_site), dtype=dtype))
+        parent.add_child(frame)
         site_frames.append(name)
     chain = pk.Chain(root, dtype=dtype)
     return chain, list(chain.get_joint_parameter_names()), site_frames
@@ -395,9 +389,16 @@ class TorchKinematics:
         Tj = T[self.joint_frame_idx]  # (n_pk, B, 4, 4)
         z = (Tj[:, :, :3, :3] @ self.axes[:, None, :, None]).squeeze(-1).transpose(0, 1)  # (B, n_pk, 3)
         o = Tj[:, :, :3, 3].transpose(0, 1)  # (B, n_pk, 3)
-        lever = x[:, :, None, :] - o[:, None, :, :]  # (B, 6, n_pk, 3)
-        zz = z[:, None, :, :].expand_as(lever)
-        cols = torch.where(self.revolute[None, None, :, None], torch.cross(zz, lever, dim=-1), zz)  # (B, 6, n_pk, 3)
-        cols = cols * self.mask[None, :, :, None]
-        J = torch.einsum("bsjc,ja->bsca", cols, self.A)  # (B, 6, 3, n_act)
+        lv = x[:, :, None, :] - o[:, None, :, :]  # (B, 6, n_pk, 3) lever arms
+        z = z[:, None]  # (B, 1, n_pk, 3)
+        cross = torch.stack(
+            [
+                z[..., 1] * lv[..., 2] - z[..., 2] * lv[..., 1],
+                z[..., 2] * lv[..., 0] - z[..., 0] * lv[..., 2],
+                z[..., 0] * lv[..., 1] - z[..., 1] * lv[..., 0],
+            ],
+            dim=-1,
+        )  # (B, 6, n_pk, 3), written out: torch.cross would first expand z into a copy
+        cols = torch.where(self.revolute[None, None, :, None], cross, z) * self.mask[None, :, :, None]
+        J = cols.transpose(2, 3) @ self.A  # (B, 6, 3, n_act)
         return x, J
