@@ -290,7 +290,7 @@ def propose_contacts(
     min_on_frames: int = 3,
     min_off_frames: int = 3,
     max_gap_frames: int = 5,
-    max_hidden_frames: int = 45,
+    max_hidden_frames: int = 90,
     occluded_below: float = 0.5,
     template: bool = True,
     back: bool = True,

@@ -47,7 +47,8 @@ class Params(Frozen):
     min_off_frames: int = Field(3, ge=0, description="Breaks shorter than this many frames between two contacts are filled.")
     max_gap_frames: int = Field(5, ge=0, description="Frames without the hand hold the previous state for at most this many.")
     max_hidden_frames: int = Field(
-        45, ge=0, description="Frames with the hand but without the target (hidden in the hand) hold the state for at most this many."
+        90, ge=0, description="Frames with the hand but without the target (hidden in the hand) hold the state for at most "
+        "this many (3 s at 30 fps: a carry)."
     )
     occluded_below: float = Field(
         0.5, ge=0, le=1, description="Visible target size below this fraction of its usual size = occluded: contacts then "
