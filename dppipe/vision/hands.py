@@ -300,7 +300,7 @@ def track_from_candidates(
     (on synthesized demonstrations such frames came out 10-45 cm too deep while the hand was occluded
     by the grasped object), so it stays invalid instead of being guessed.
     """
-    track = select_track(left, side if side != "auto" else "auto")
+    track = select_track(left, side)
     uv_l, world, score, labels = stack_track(track)
     uv_seen = uv_l  # the left view's landmarks, whatever the stereo check decides
     T = len(track)
