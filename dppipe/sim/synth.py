@@ -45,6 +45,7 @@ GRASP_POINT = {  # grasp point above the object's centre (m), minimum grasp heig
     "ball": (0.0, 0.035), "bottle": (0.02, 0.05), "box": (0.0, 0.035), "towel": (0.0, 0.034), "teddy": (0.025, 0.04),
 }
 SQUEEZE = {"box": "x", "teddy": "y", "towel": "y"}
+HOLD_TIMECONST = 0.02  # the grip weld's stiffness (s); it loosens to 0.5 s while the hand opens
 
 
 def _quat(R: np.ndarray) -> np.ndarray:
@@ -94,6 +95,7 @@ class Segment:
     h1: dict
     bulge: np.ndarray = field(default_factory=lambda: np.zeros(3))
     hold: bool = False  # the hand holds the object through this segment (see Demo.run)
+    soften: bool = False  # the hold loosens through this segment (letting go gently)
 
     def __post_init__(self):
         self.p0, self.p1 = np.asarray(self.p0, float), np.asarray(self.p1, float)
@@ -179,9 +181,17 @@ def pick_place_script(model, data, name: str, category: str, scale: float, rng, 
     # release: the thumb stays opposed but swings back (sweeping it sideways would scoop the object up)
     h_release = {"thumb_cmc_abd": h_close["thumb_cmc_abd"], "thumb_cmc": -0.35, "thumb_mcp": -0.1, "thumb_ip": 0.0,
                  **{f"{f}_{j}": -0.1 for f in FINGERS[1:] for j in ("mcp", "pip", "dip")}}
-    segs.append(Segment(float(rng.uniform(0.3, 0.5)), drop_palm, drop_palm, R_drop, R_drop, h_close, h_release))
+    # the fingers open while the hand still holds the object, so no squeeze is left when it lets go
+    segs.append(Segment(float(rng.uniform(0.3, 0.5)), drop_palm, drop_palm, R_drop, R_drop, h_close, h_release,
+                        hold=True, soften=True))
     segs.append(Segment(float(rng.uniform(0.2, 0.4)), drop_palm, drop_palm, R_drop, R_drop, h_release, h_release))
-    up = drop_palm + np.array([0, 0, rng.uniform(0.06, 0.09)])
+    # slide the fingers out backwards before rising, so a soft object draped over them stays put
+    fdir = R_drop[:, 2] * np.array([1.0, 1.0, 0.0])
+    fdir /= np.linalg.norm(fdir) + 1e-9
+    back = drop_palm - fdir * rng.uniform(0.05, 0.07) + np.array([0, 0, 0.015])
+    segs.append(Segment(float(rng.uniform(0.4, 0.6)), drop_palm, back, R_drop, R_drop, h_release, h_release))
+    drop_palm = back
+    up = drop_palm + np.array([0, 0, rng.uniform(0.05, 0.08)])
     segs.append(Segment(float(rng.uniform(0.4, 0.6)), drop_palm, up, R_drop, R_drop, h_release, h_release))
     away = up + np.array([rng.uniform(-0.02, 0.05), rng.uniform(-0.12, -0.05), rng.uniform(0.0, 0.04)])
     segs.append(Segment(float(rng.uniform(0.6, 0.9)), up, away, R_drop, R_start, h_release, h_open, bend(0.02)))
@@ -238,7 +248,7 @@ class Demo:
         self.scene = scene
         xml = W.build_xml(scene).replace('timestep="0.002"', f'timestep="{TIMESTEP:.9f}"')
         hold = (f'<weld name="hold" body1="hh_palm" body2="{scene.names[0]}" active="false" '
-                f'solref="0.02 1" solimp="0.9 0.95 0.001 0.5 2"/></equality>')
+                f'solref="{HOLD_TIMECONST} 1" solimp="0.9 0.95 0.001 0.5 2"/></equality>')
         xml = xml.replace("</equality>", hold, 1)
         self.model = mujoco.MjModel.from_xml_string(xml)
         self.data = mujoco.MjData(self.model)
@@ -365,6 +375,8 @@ class Demo:
                 self.set_hand(p, q, h)
                 if k == 0:
                     self.grip(segs[i].hold)
+                    s_rel = (t - bounds[i]) / max(segs[i].duration, 1e-9) if segs[i].soften else 0.0
+                    m.eq_solref[self.hold_eq, 0] = HOLD_TIMECONST + s_rel * (0.5 - HOLD_TIMECONST)
                 mj.mj_step(m, d)
             rec["t"].append(f / FPS)
             rec["joints"].append(W.to_cam(self.T, HumanHand.keypoints21(m, d, self.bound)))
