@@ -39,7 +39,8 @@ def ensure_synth(pipe: Pipeline, base: Path, progress: bool = True) -> dict[str,
 
         tmp = folder.with_name(f".{folder.name}.{uuid.uuid4().hex[:8]}")
         t0 = time.perf_counter()
-        print(f"synthesizing '{name}': {spec.episodes} x {len(spec.objects)} {spec.task} episodes -> {folder}",
+        kind = "diverse" if spec.diverse else spec.task
+        print(f"synthesizing '{name}': {spec.episodes} {kind} episodes of {', '.join(spec.objects)} -> {folder}",
               file=sys.stderr, flush=True)
         synthesize(tmp, task=spec.task, objects=list(spec.objects), episodes=spec.episodes, seed=spec.seed,
                    diverse=spec.diverse, resolution=tuple(spec.resolution))
@@ -58,7 +59,6 @@ def run_demo(store: str | None = None, workers: int = 2, manifest: Path | None =
 
     t0 = time.perf_counter()
     pipe, base = load_pipeline(manifest or DEMO_MANIFEST)
-    ensure_synth(pipe, base)
     summary = _run_pipeline(pipe, base, store, None, workers)
     _print_deploy_tables(summary)
     minutes = (time.perf_counter() - t0) / 60

@@ -197,6 +197,14 @@ class Step(Frozen):
     sources: str | None = Field(
         default=None, description="Source stages only: which of the pipeline's `sources` folders to read."
     )
+    prefer_ref: str | None = Field(
+        default=None,
+        description=(
+            "Per-episode steps: a ref pattern with '{episode}' (e.g. 'contacts/{episode}'). Where that ref "
+            "names an artifact of this stage made from the same inputs (a person's reviewed labels), it "
+            "stands in for this step's output for that episode."
+        ),
+    )
 
     @property
     def step_id(self) -> str:
@@ -208,7 +216,7 @@ class SynthSpec(Frozen):
 
     task: str = Field("pick-place", description="Task name in the sim registry.")
     objects: list[str] = Field(default_factory=lambda: ["bottle", "box", "ball", "towel", "teddy"])
-    episodes: int = Field(4, ge=1, description="Episodes (per object for pick-place).")
+    episodes: int = Field(4, ge=1, description="Episodes in all (objects are cycled).")
     seed: int = 0
     diverse: bool = Field(False, description="A pretraining corpus of many shapes and tasks.")
     resolution: tuple[int, int] = (640, 360)

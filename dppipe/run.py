@@ -100,6 +100,20 @@ def _why(store: Store, item: PlanItem) -> str:
     return "scheme changed"
 
 
+def _preferred(store: Store, step: Step, stage: str, episode: str, spec: KeySpec) -> KeySpec:
+    """The spec of the artifact `step.prefer_ref` names for this episode, if it was made from the same
+    inputs (for every slot the planned spec has); else the planned spec."""
+    if not step.prefer_ref:
+        return spec
+    ref = store.get_ref(step.prefer_ref.format(episode=episode))
+    if ref is None or ref[0] != stage or not store.exists(*ref):
+        return spec
+    other = store.manifest(*ref).spec
+    if all(other.inputs.get(slot) == key for slot, key in spec.inputs.items()):
+        return other
+    return spec
+
+
 def plan(
     pipeline: Pipeline,
     store: Store,
@@ -173,6 +187,7 @@ def plan(
                     in_stages[slot] = stage_of[up]
                 if ok:
                     spec = KeySpec(stage=stage.name, version=stage.version, params=pdict, inputs=inputs, backend=backend)
+                    spec = _preferred(store, step, stage.name, ep, spec)
                     made[ep] = PlanItem(step, stage, ep, spec, params, deps, in_stages)
         else:  # set: `many` slots list the same episodes, in the same order (those every such slot has)
             inputs, deps, in_stages = {}, [], {}

@@ -106,6 +106,12 @@ def gc_store(store: Store, dry_run: bool = False, staging_age_s: float = 3600.0)
             if now - d.stat().st_mtime > staging_age_s:
                 shutil.rmtree(d, ignore_errors=True)
         shutil.rmtree(Path(store.root) / ".corrupt", ignore_errors=True)
+        # resumable training states of keys that are now committed, or abandoned long ago
+        resume = Path(store.root) / ".resume"
+        for stage_dir in resume.iterdir() if resume.exists() else []:
+            for d in stage_dir.iterdir():
+                if store.exists(stage_dir.name, d.name) or now - d.stat().st_mtime > 7 * 24 * 3600:
+                    shutil.rmtree(d, ignore_errors=True)
         locks = Path(store.root) / ".locks"
         for f in locks.iterdir() if locks.exists() else []:
             try:

@@ -5,9 +5,9 @@ sources:
   pretrain: ../cache/pick_place/videos_pretrain   # the diverse synthetic corpus (no contacts)
   task: ../cache/pick_place/videos_task           # pick-and-place demonstrations of the five objects
 synth:
-  pretrain: {task: pick-place, diverse: true, episodes: 200, seed: 100, resolution: [640, 360],
+  pretrain: {task: pick-place, diverse: true, episodes: 1000, seed: 100, resolution: [640, 360],
              objects: [bottle, box, ball, towel, teddy]}
-  task: {task: pick-place, episodes: 100, seed: 0, resolution: [640, 360],
+  task: {task: pick-place, episodes: 500, seed: 0, resolution: [640, 360],
          objects: [bottle, box, ball, towel, teddy]}
 steps:
   # --- pretraining corpus: extraction without contacts, then pretrain
@@ -28,7 +28,8 @@ steps:
   - {id: segment, stage: segment}
   - {id: depth_lift, stage: depth_lift}
   - {id: hand_track, stage: hand_track}
-  - {id: contact_annotate, stage: contact_annotate, params: {mode: auto}}
+  # a person's reviewed labels (`dppipe annotate-contacts --serve`) replace the proposal where they exist
+  - {id: contact_annotate, stage: contact_annotate, params: {mode: auto}, prefer_ref: "contacts/{episode}"}
   - {id: tokenize, stage: tokenize}
   - id: finetune
     stage: train

@@ -6,6 +6,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+os.environ.setdefault("GLOG_minloglevel", "2")
+# one intra-op thread per test process: on two busy cores, two torch threads spin against each other
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import pytest
 

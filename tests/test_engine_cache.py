@@ -147,3 +147,28 @@ def test_process_pool_gives_same_artifacts(world):
     key = first.keys[("t_double", "ep0")]
     assert (store2.open("t_double", key).array("value") == store.open("t_double", key).array("value")).all()
     assert s.keys == first.keys
+
+
+def test_prefer_ref_substitutes_a_reviewed_artifact_with_the_same_inputs(world):
+    """A person's reviewed output (a ref per episode) stands in for the step's own, only if made from the
+    same inputs."""
+    import yaml
+
+    from dppipe.run import run_stage
+
+    tmp_path, store, videos, first = world
+    src0 = first.keys[("ingest", "ep0")]
+    reviewed = run_stage(store, "t_double", {"factor": 10.0}, inputs={"source": src0}, episode="ep0")
+    store.set_ref("reviewed/ep0", "t_double", reviewed)
+    stale = run_stage(store, "t_double", {"factor": 11.0}, inputs={"source": first.keys[("ingest", "ep2")]}, episode="ep1")
+    store.set_ref("reviewed/ep1", "t_double", stale)  # made from another episode's source: ignored
+    pipe_doc = yaml.safe_load((tmp_path / "pipe.yaml").read_text())
+    pipe_doc["steps"][1]["prefer_ref"] = "reviewed/{episode}"
+    (tmp_path / "pref.yaml").write_text(yaml.safe_dump(pipe_doc))
+    pipe, _ = load_pipeline(tmp_path / "pref.yaml")
+    s = Runner(store).run(plan(pipe, store, videos))
+    assert s.keys[("t_double", "ep0")] == reviewed
+    assert s.keys[("t_double", "ep1")] == first.keys[("t_double", "ep1")]
+    assert kinds(s, "RUN") == [("t_sum", None)]
+    total = store.open("t_sum", s.keys[("t_sum", None)])
+    assert total.manifest.spec.inputs["parts"][0] == reviewed

@@ -5,9 +5,9 @@ sources:
   pretrain: ../../cache/demo/videos_pretrain   # the diverse synthetic corpus (no contacts)
   task: ../../cache/demo/videos_task           # pick-and-place demonstrations of the five objects
 synth:
-  pretrain: {task: pick-place, diverse: true, episodes: 4, seed: 100, resolution: [320, 180],
+  pretrain: {task: pick-place, diverse: true, episodes: 10, seed: 100, resolution: [320, 180],
              objects: [bottle, box, ball, towel, teddy]}
-  task: {task: pick-place, episodes: 2, seed: 0, resolution: [320, 180],
+  task: {task: pick-place, episodes: 10, seed: 0, resolution: [320, 180],
          objects: [bottle, box, ball, towel, teddy]}
 steps:
   # --- pretraining corpus: extraction without contacts, then pretrain
@@ -28,7 +28,8 @@ steps:
   - {id: segment, stage: segment}
   - {id: depth_lift, stage: depth_lift}
   - {id: hand_track, stage: hand_track}
-  - {id: contact_annotate, stage: contact_annotate, params: {mode: auto}}
+  # a person's reviewed labels (`dppipe annotate-contacts --serve`) replace the proposal where they exist
+  - {id: contact_annotate, stage: contact_annotate, params: {mode: auto}, prefer_ref: "contacts/{episode}"}
   - {id: tokenize, stage: tokenize}
   - id: finetune
     stage: train
