@@ -210,7 +210,7 @@ def realtime_figure(demos: list[Path], models: Path, store_dir: Path):
 
     if not demos:
         return
-    seconds = sum(len(zarr.open_group(str(d / "ground_truth.zarr"), mode="r")["timestamps"]) / 30.0 for d in demos)
+    seconds = sum(zarr.open_group(str(d / "ground_truth.zarr"), mode="r")["timestamps"].shape[0] / 30.0 for d in demos)
     env = dict(os.environ, DPPIPE_MODELS=str(models))
     manifest = store_dir.parent / "extract_bench.yaml"
     manifest.write_text(
