@@ -246,13 +246,19 @@ class Pipeline(Frozen):
 
 
 def resolve_sources(pipe: Pipeline, base: Path, override: str | Path | dict | None = None) -> dict[str, Path]:
-    """name -> folder of episodes; a single folder is named 'default'."""
-    raw = override if override is not None else pipe.sources
+    """name -> folder of episodes. A manifest's single folder is named 'default'. A single folder given
+    as `override` replaces the manifest's 'task' source if it has one (else 'default'); the others stay."""
+    raw = pipe.sources
     if raw is None:
-        return {}
-    if isinstance(raw, (str, Path)):
+        raw = {}
+    elif isinstance(raw, (str, Path)):
         raw = {"default": str(raw)}
-    return {k: (base / v if not Path(v).is_absolute() else Path(v)) for k, v in raw.items()}
+    out = {k: (base / v if not Path(v).is_absolute() else Path(v)) for k, v in raw.items()}
+    if isinstance(override, dict):
+        out.update({k: Path(v) for k, v in override.items()})
+    elif override is not None:
+        out["task" if "task" in out else "default"] = Path(override)
+    return out
 
 
 def load_pipeline(path: str | Path) -> tuple[Pipeline, Path]:

@@ -142,5 +142,5 @@ def test_cli_error_is_one_line_and_exit_1(tmp_path):
     r = subprocess.run(_cmd("plan", bad), env=_env(), capture_output=True, text=True, timeout=60)
     assert r.returncode == 1
     assert r.stderr.strip().splitlines() == [
-        f"error: {bad}: unknown key 'steps.0.parms'; valid keys: id, inputs, params, ref, sources, stage"
+        f"error: {bad}: unknown key 'steps.0.parms'; valid keys: id, inputs, params, prefer_ref, ref, sources, stage"
     ]

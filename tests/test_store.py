@@ -99,7 +99,7 @@ def test_key_is_sha256_of_canonical_json():
 def test_manifest_typo_names_the_key_and_the_valid_ones():
     with pytest.raises(ConfigError) as e:
         parse(Pipeline, {"name": "p", "steps": [{"stage": "ingest", "parmas": {}}]}, "p.yaml")
-    assert str(e.value) == "p.yaml: unknown key 'steps.0.parmas'; valid keys: id, inputs, params, ref, sources, stage"
+    assert str(e.value) == "p.yaml: unknown key 'steps.0.parmas'; valid keys: id, inputs, params, prefer_ref, ref, sources, stage"
     with pytest.raises(ConfigError, match=r"params of stage 't_double': unknown key 'factr'; valid keys: factor, fail_on, sleep_s"):
         get_stage("t_double").parse_params({"factr": 3})
     with pytest.raises(Exception):
