@@ -231,8 +231,8 @@ def _object_xml(spec: ObjectSpec, pos, yaw: float) -> tuple[str, str]:
         m = spec.mass or 0.08
         r, half, gap = 0.024 * s, 0.010 * s, 0.026 * s
 
-        def seg(k):  # contype 4: the segments do not collide with each other, only with the world
-            return (f'<geom name="{n}/seg{k}" {cls} contype="4" type="capsule" size="{r} {half}" quat="0.7071068 0 0.7071068 0" '
+        def seg(k):
+            return (f'<geom name="{n}/seg{k}" {cls} type="capsule" size="{r} {half}" quat="0.7071068 0 0.7071068 0" '
                     f'material="{mat}" mass="{m / 5}"/>')
 
         joint = 'type="ball" stiffness="0.08" damping="0.01" range="0 0.6"'
