@@ -39,6 +39,8 @@ class _Restricted(pickle.Unpickler):
         self._where = where
 
     def find_class(self, module: str, name: str):
+        if module == "__builtin__":  # Python 2 pickles (MANO's release files) name builtins this way
+            module = "builtins"
         if (module, name) in self._replace:
             return self._replace[(module, name)]
         if (module, name) in _ALLOWED:
