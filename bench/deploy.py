@@ -76,6 +76,7 @@ def main() -> None:
     ap.add_argument("--replay-speed", type=float, default=0.5, help="replay speed of the demonstrations (1 = theirs)")
     ap.add_argument("--demos-per-object", type=int, help="fine-tuning demonstrations per object (default 4, quick 1)")
     ap.add_argument("--diverse", type=int, help="pretraining episodes (default 12, quick 10)")
+    ap.add_argument("--trials", type=int, help="closed-loop trials per object and start cell (default 1; paper 6)")
     ap.add_argument("--timeout", type=float, help="seconds per closed-loop trial (default 15, quick 10; paper 60)")
     ap.add_argument("--steps", type=int, help="optimizer steps of each pretraining and fine-tuning (default 800, quick 100)")
     args = ap.parse_args()
@@ -96,7 +97,7 @@ def main() -> None:
     n_diverse = args.diverse or (10 if q else 12)
     steps_pre = steps_ft = args.steps or (100 if q else 800)
     cells = (0,) if q else (0, 1, 2, 3)
-    trials = 1
+    trials = args.trials or 1
     timeout = args.timeout or (10.0 if q else 15.0)
     speed = args.replay_speed
     sizes = dict(n_layer=2, n_head=2, n_embd=64, pointnet_width=64, horizon=16)
