@@ -7,18 +7,18 @@ The closed loop (paper, "Deployment"), once per policy call:
    eroded mask, outlier removal, 128 points per object), in the left camera frame, which is the world
    frame (identity extrinsics). Options: `depth` (the rendered depth map instead of stereo matching, the
    RGB-D path) and `privileged` (128 points on the camera-facing side of the objects' true geometry).
-2. The observation, built by the tokenizer and the training dataset themselves (`tokenize` on a one-call
-   episode, then `PolicyDataset.batch`), so that it is exactly what a training sample looks like: the
-   instruction's embedding, each object's name embedding and points (target first), identity
-   extrinsics, the robot's six keypoints from forward kinematics of the current joint state as the
-   hand token, and the last contact bits (the grip bits in force).
-3. The policy predicts a chunk of H future keypoint sets (and contact logits); each step of the chunk is
-   one frame at `policy_fps` after the observation.
+2. The observation, built by `dppipe.policy.inference.PolicyRunner` as `PolicyDataset.batch` builds a
+   training sample (the checkpoint's normalisation and language backend): the instruction's embedding,
+   each object's name embedding and points (target first), identity extrinsics, the robot's six
+   keypoints from forward kinematics of the current joint state as the hand token, and the last contact
+   bits (the grip bits in force).
+3. The policy predicts a chunk of H future keypoint sets (and contact probabilities); each step of the
+   chunk is one frame at `policy_fps` after the observation.
 4. At every control step (20 Hz; physics at 2 ms, 25 steps per control period) the keypoint target for
    that moment is taken from the chunk (linear interpolation between its frames), turned into joint
    targets by position-only DLS IK on the wrist and five fingertip sites (`MujocoIK`, warm-started from
    the previous solution, in the robot model's frame), and contact-force injection adds the per-finger
-   closing offsets ramped in while the sigmoid of the contact logit is over the threshold
+   closing offsets ramped in while the predicted contact probability is over the threshold
    (`ForceInjector`). Policies without a contact head (Point Policy) get the same IK without offsets.
 5. Re-planning: a new chunk when the current one is used up (`control: replan`, the paper's), or every
    `replan_every` steps with temporal ensembling (`control: ensemble`, ACT's: every chunk that covers the
@@ -45,7 +45,7 @@ from typing import Any, Callable, Literal, Sequence
 import numpy as np
 from pydantic import Field, model_validator
 
-from dppipe.errors import ConfigError, StageError
+from dppipe.errors import ConfigError, DppipeError, StageError
 from dppipe.manifest import Frozen
 
 CONTROL_HZ = 20.0
@@ -88,7 +88,7 @@ class DeployConfig(Frozen):
     z_range_m: tuple[float, float] = Field((0.2, 1.5), description="Working depth range for lifting (m).")
 
     # --- robot ---
-    contact_threshold: float = Field(0.5, gt=0, lt=1, description="Grip bit: sigmoid(contact logit) above this.")
+    contact_threshold: float = Field(0.5, gt=0, lt=1, description="Grip bit: the predicted contact probability above this.")
     ik_iterations: int = Field(50, ge=1, description="Online IK: first-phase iterations per control step (warm-started).")
     ik_polish_iterations: int = Field(25, ge=0, description="Online IK: second-phase iterations.")
 
@@ -240,7 +240,7 @@ def language_of(art) -> str:
             break
         try:
             ds = store.open(store.find(key), key)
-        except Exception:  # lineage not in this store (copied artifact): fall back to the default
+        except DppipeError:  # lineage not in this store (a copied artifact): fall back to the default
             continue
         if ds.attrs.get("language"):
             return str(ds.attrs["language"])
