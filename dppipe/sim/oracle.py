@@ -127,7 +127,7 @@ class Oracle:
         drop = np.array([*W.CONTAINER_XY, lift[2]])
         place = np.array([*W.CONTAINER_XY, 0.006 + 0.015 + hang])
         R2 = hand_rotation([0, 0, -1.0], [0.3, 1.0, 0.0])
-        self.move(drop, R2, 1.8)
+        self.move(drop, R2, 2.2)
         self.move(place, R2, 0.6)
         q = W.object_position(env.model, env.data, obj)
         self.log.append({"phase": "over_container", "dist": float(np.linalg.norm(q[:2] - W.CONTAINER_XY))})
@@ -135,6 +135,10 @@ class Oracle:
         self.hold(0.3)
         self.move(drop + np.array([0, 0, 0.04]), R2, 0.8)
         self.hold(1.0)
+        for _ in range(30):  # success is judged at rest: wait up to 1.5 s more for the object to settle
+            if W.object_speed(env.model, env.data, obj) < 0.02:
+                break
+            self.hold(0.05)
         return env.success()
 
 
