@@ -4,7 +4,8 @@ Figures (one JSON line each on stdout):
 - ik_solves_per_s_b1: MuJoCo-native DLS (`MujocoIK`), one target set at a time, warm-started along
   trajectories (the online loop's case);
 - ik_solves_per_s_b1024: the pytorch-kinematics solver (`TorchIK`) on 1024 trajectories side by side,
-  torch.set_num_threads(2), each row warm-started from its previous frame;
+  torch.set_num_threads(2), each row warm-started from its previous frame (the same at one thread is in
+  its settings: on a loaded shared machine two intra-op threads can be far slower than one);
 - ik_speedup_vs_dex_retargeting: ik_solves_per_s_b1 / dex-retargeting's PositionOptimizer (nlopt SLSQP on
   pinocchio) on the same robot (exported to URDF here, couplings through its MimicJointKinematicAdaptor)
   and the same trajectories in the same run; omitted, with a note, if dex_retargeting is not installed;
@@ -166,25 +167,30 @@ def main() -> None:
     Ub, Xb = trajectories(kin, rng, B, Tb)
     tik = TorchIK(kin)
     tik.solve(Xb[:2, 0], Ub[:2, 0])  # warm-up
-    q = Ub[:, 0]
-    t0 = time.perf_counter()
-    res_b = []
-    for t in range(Tb):
-        q, r = tik.solve(Xb[:, t], q)
-        res_b.append(r.max(axis=1))
-    dt_b = time.perf_counter() - t0
-    rate_b = B * Tb / dt_b
+
+    def batched_rate(threads: int) -> tuple[float, np.ndarray]:
+        torch.set_num_threads(threads)
+        q, res = Ub[:, 0], []
+        t0 = time.perf_counter()
+        for t in range(Tb):
+            q, r = tik.solve(Xb[:, t], q)
+            res.append(r.max(axis=1))
+        return B * Tb / (time.perf_counter() - t0), np.concatenate(res)
+
+    rate_b1t, _ = batched_rate(1)  # for comparison: on a shared machine intra-op threads can cost more than they give
+    rate_b, res_b = batched_rate(2)
     # and the torch solver at batch 1, for the ratio the issue names
     t0 = time.perf_counter()
     q1 = U[0, 0][None]
     for t in range(min(T, 20)):
         q1, _ = tik.solve(X[0, t][None], q1)
     rate_t1 = min(T, 20) / (time.perf_counter() - t0)
-    note(f"torch b1024: {rate_b:.0f} solves/s; torch b1: {rate_t1:.1f} solves/s (mujoco b1 / torch b1 = {rate_b1 / rate_t1:.1f}x)")
+    note(f"torch b1024: {rate_b:.0f} solves/s with 2 threads, {rate_b1t:.0f} with 1; torch b1: {rate_t1:.1f} solves/s (mujoco b1 / torch b1 = {rate_b1 / rate_t1:.1f}x)")
     figure("ik_solves_per_s_b1024", round(rate_b, 1), "solves/s", "batched offline retargeting", solver="torch",
-           batch=B, threads=2, steps=Tb, torch_b1_solves_per_s=round(rate_t1, 2),
+           batch=B, threads=2, steps=Tb, one_thread_solves_per_s=round(rate_b1t, 1),
+           torch_b1_solves_per_s=round(rate_t1, 2),
            mujoco_b1_over_torch_b1=round(rate_b1 / rate_t1, 2),
-           residual_median_mm=round(float(np.median(np.concatenate(res_b)) * 1e3), 5),
+           residual_median_mm=round(float(np.median(res_b) * 1e3), 5),
            **{k: v for k, v in common.items() if k not in ("trajectories", "frames")})
 
     # dex-retargeting's position optimiser on the same robot and trajectories
