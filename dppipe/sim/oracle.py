@@ -40,7 +40,7 @@ GRASPS = {
                  squeeze_axis="x"),
     "towel": Grasp(preshape=(1.31, 0.0, 0.0, 0.0, 0.0, 0.0), closed=(1.31, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.0, back=0.017,
                    squeeze_axis="y"),
-    "teddy": Grasp(preshape=(1.31, 0.0, 0.0, 0.0, 0.0, 0.0), closed=(1.31, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.058,
+    "teddy": Grasp(preshape=(1.31, 0.0, 0.0, 0.0, 0.0, 0.0), closed=(1.31, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.045,
                    squeeze_axis="y"),
 }
 
