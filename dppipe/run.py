@@ -53,6 +53,7 @@ class PlanItem:
     deps: list[tuple[str, str | None]]  # (step id, episode) this item reads
     input_stages: dict[str, str]  # slot -> stage name of the upstream artifact(s)
     source: Any = None
+    slot_deps: dict[str, Any] = dataclasses.field(default_factory=dict)  # slot -> node | [node]
     set_episodes: list[str] = dataclasses.field(default_factory=list)
     many_slots: dict[str, str] = dataclasses.field(default_factory=dict)  # slot -> upstream step id
     cached: bool = False
@@ -170,7 +171,7 @@ def plan(
             per_ep = [set(keys[up]) for up in slot_steps.values() if up is not None and None not in keys[up]]
             episodes = sorted(set.intersection(*per_ep)) if per_ep else []
             for ep in episodes:
-                inputs, deps, in_stages = {}, [], {}
+                inputs, deps, in_stages, slot_deps = {}, [], {}, {}
                 ok = True
                 for slot, up in slot_steps.items():
                     if up is None:
@@ -179,18 +180,20 @@ def plan(
                     if None in upstream:  # a set step feeding per-episode ones (e.g. a policy)
                         inputs[slot] = upstream[None].key
                         deps.append((up, None))
+                        slot_deps[slot] = (up, None)
                     elif ep in upstream:
                         inputs[slot] = upstream[ep].key
                         deps.append((up, ep))
+                        slot_deps[slot] = (up, ep)
                     else:
                         ok = False
                     in_stages[slot] = stage_of[up]
                 if ok:
                     spec = KeySpec(stage=stage.name, version=stage.version, params=pdict, inputs=inputs, backend=backend)
                     spec = _preferred(store, step, stage.name, ep, spec)
-                    made[ep] = PlanItem(step, stage, ep, spec, params, deps, in_stages)
+                    made[ep] = PlanItem(step, stage, ep, spec, params, deps, in_stages, slot_deps=slot_deps)
         else:  # set: `many` slots list the same episodes, in the same order (those every such slot has)
-            inputs, deps, in_stages = {}, [], {}
+            inputs, deps, in_stages, slot_deps = {}, [], {}, {}
             many = {slot: up for slot, up in slot_steps.items() if up is not None and stage.slots[slot].many}
             per_ep = [set(keys[up]) - {None} for up in many.values()]
             set_eps = sorted(set.intersection(*per_ep)) if per_ep else []
@@ -202,14 +205,16 @@ def plan(
                 if slot in many:
                     inputs[slot] = [upstream[e].key for e in set_eps]
                     deps.extend((up, e) for e in set_eps)
+                    slot_deps[slot] = [(up, e) for e in set_eps]
                 else:
                     if None not in upstream:
                         raise ConfigError(f"step '{step.step_id}' slot '{slot}' needs a set step, '{up}' maps over episodes")
                     inputs[slot] = upstream[None].key
                     deps.append((up, None))
+                    slot_deps[slot] = (up, None)
             spec = KeySpec(stage=stage.name, version=stage.version, params=pdict, inputs=inputs, backend=backend)
-            made[None] = PlanItem(step, stage, None, spec, params, deps, in_stages, set_episodes=set_eps,
-                                  many_slots=many)
+            made[None] = PlanItem(step, stage, None, spec, params, deps, in_stages, slot_deps=slot_deps,
+                                  set_episodes=set_eps, many_slots=many)
         keys[step.step_id] = made
         items.extend(made.values())
     hash_cache.save()
@@ -442,6 +447,7 @@ class Runner:
                         self._emit(Event("SKIP", step_id, it.stage.name, it.episode, it.key, f"upstream failed: {bad[0][0]}"))
                         failed.add(node)
                         continue
+                    it = self._rebind(it, done)
                     if store.exists(it.stage.name, it.key):
                         self._emit(Event("HIT", step_id, it.stage.name, it.episode, it.key))
                         done[node] = it.key
@@ -478,11 +484,26 @@ class Runner:
         if it.step.ref and self.store.get_ref(it.step.ref) != (it.stage.name, it.key):
             self.store.set_ref(it.step.ref, it.stage.name, it.key)
 
+    def _rebind(self, it: PlanItem, done) -> PlanItem:
+        """Inputs as upstream actually produced them (a set item that ran over fewer episodes has
+        another key than planned, and so has everything downstream of it)."""
+        inputs = dict(it.spec.inputs)
+        for slot, dep in it.slot_deps.items():
+            if isinstance(dep, list):
+                if all(d in done for d in dep):
+                    inputs[slot] = [done[d] for d in dep]
+            elif dep in done:
+                inputs[slot] = done[dep]
+        if inputs == it.spec.inputs:
+            return it
+        spec = it.spec.model_copy(update={"inputs": inputs})
+        return dataclasses.replace(it, spec=spec, reason=(it.reason + "; " if it.reason else "") + "upstream re-keyed")
+
     def _rekey_without(self, it: PlanItem, failed, done) -> PlanItem | None:
         """A set stage runs over the episodes that made it through every `many` slot; its key then
         names only those."""
         good = [e for e in it.set_episodes if all((up, e) in done for up in it.many_slots.values())]
-        if not good:
+        if it.many_slots and not good:
             self._emit(Event("SKIP", it.step.step_id, it.stage.name, None, it.key, "no episode made it through upstream"))
             return None
         inputs = dict(it.spec.inputs)

@@ -28,6 +28,8 @@ steps:
   - {id: segment, stage: segment}
   - {id: depth_lift, stage: depth_lift}
   - {id: hand_track, stage: hand_track}
+  # the human trajectories on the robot hand (offline IK; `dppipe retarget`), with a feasibility report
+  - {id: ik_retarget, stage: ik_retarget}
   # a person's reviewed labels (`dppipe annotate-contacts --serve`) replace the proposal where they exist
   - {id: contact_annotate, stage: contact_annotate, params: {mode: auto}, prefer_ref: "contacts/{episode}"}
   - {id: tokenize, stage: tokenize}

@@ -76,3 +76,22 @@ class TBadSchema(Stage):
 
     def run(self, ctx):
         return Outputs(arrays={"value": np.zeros((4, 2))})
+
+
+class AfterParams(Frozen):
+    scale: float = Field(1.0, description="multiplier of the total")
+
+
+@register
+class TAfter(Stage):
+    name = "t_after"
+    version = "1"
+    Params = AfterParams
+    mode = "set"
+    slots = {"total": Slot(default="t_sum")}
+
+    def outputs(self, p):
+        return {"scaled": ArraySpec("float64", (1,))}
+
+    def run(self, ctx):
+        return Outputs(arrays={"scaled": ctx.inputs["total"].array("total") * ctx.params.scale})

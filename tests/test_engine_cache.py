@@ -172,3 +172,21 @@ def test_prefer_ref_substitutes_a_reviewed_artifact_with_the_same_inputs(world):
     assert kinds(s, "RUN") == [("t_sum", None)]
     total = store.open("t_sum", s.keys[("t_sum", None)])
     assert total.manifest.spec.inputs["parts"][0] == reviewed
+
+
+def test_downstream_of_a_rekeyed_set_step_reads_what_it_produced(tmp_path):
+    """A set step that ran over fewer episodes than planned has another key; the step after it must
+    read that key, not the planned one."""
+    import yaml
+
+    videos = make_videos(tmp_path / "videos")
+    store = Store(tmp_path / "cache")
+    doc = {"name": "chain", "steps": [{"stage": "ingest"}, {"stage": "t_double", "params": {"fail_on": ["ep1"]}},
+                                      {"stage": "t_sum"}, {"stage": "t_after"}]}
+    (tmp_path / "chain.yaml").write_text(yaml.safe_dump(doc))
+    pipe, _ = load_pipeline(tmp_path / "chain.yaml")
+    s = Runner(store).run(plan(pipe, store, videos))
+    assert [(e.step, e.episode) for e in s.failed] == [("t_double", "ep1")]
+    after = store.open("t_after", s.keys[("t_after", None)])
+    assert after.spec.inputs["total"] == s.keys[("t_sum", None)]
+    assert store.open("t_sum", s.keys[("t_sum", None)]).attrs["episodes"] == ["ep0", "ep2"]

@@ -5,9 +5,9 @@ sources:
   pretrain: ../../cache/demo/videos_pretrain   # the diverse synthetic corpus (no contacts)
   task: ../../cache/demo/videos_task           # pick-and-place demonstrations of the five objects
 synth:
-  pretrain: {task: pick-place, diverse: true, episodes: 10, seed: 100, resolution: [320, 180],
+  pretrain: {task: pick-place, diverse: true, episodes: 6, seed: 100, resolution: [320, 180],
              objects: [bottle, box, ball, towel, teddy]}
-  task: {task: pick-place, episodes: 10, seed: 0, resolution: [320, 180],
+  task: {task: pick-place, episodes: 5, seed: 0, resolution: [320, 180],
          objects: [bottle, box, ball, towel, teddy]}
 steps:
   # --- pretraining corpus: extraction without contacts, then pretrain
@@ -20,7 +20,7 @@ steps:
     inputs: {objects: depth_lift_pre, hand: hand_track_pre, source: ingest_pre}
   - id: pretrain
     stage: train
-    params: {stage: pretrain, steps: 300, batch_size: 32, warmup_steps: 50}
+    params: {stage: pretrain, steps: 200, batch_size: 32, warmup_steps: 20}
     inputs: {dataset: tokenize_pre}
     ref: demo/pretrain
   # --- task demonstrations: extraction, automatic contacts, fine-tuning with the contact channel
@@ -28,16 +28,19 @@ steps:
   - {id: segment, stage: segment}
   - {id: depth_lift, stage: depth_lift}
   - {id: hand_track, stage: hand_track}
+  # the human trajectories on the robot hand (offline IK; `dppipe retarget`), with a feasibility report
+  - {id: ik_retarget, stage: ik_retarget}
   # a person's reviewed labels (`dppipe annotate-contacts --serve`) replace the proposal where they exist
   - {id: contact_annotate, stage: contact_annotate, params: {mode: auto}, prefer_ref: "contacts/{episode}"}
   - {id: tokenize, stage: tokenize}
   - id: finetune
     stage: train
-    params: {stage: finetune, steps: 300, batch_size: 32, warmup_steps: 50}
+    params: {stage: finetune, steps: 200, batch_size: 32, warmup_steps: 20}
     inputs: {dataset: tokenize, init: pretrain}
     ref: demo/finetune
   # --- the robot in simulation, the paper's protocol at a small size
   - id: deploy
     stage: deploy
+    params: {cells: [0, 3], trials_per_cell: 1, timeout_s: 20, resolution: [320, 180], videos: 2}
     inputs: {policy: finetune}
     ref: demo/deploy
