@@ -84,7 +84,7 @@ def write_array(folder: Path, name: str, arr: np.ndarray, chunk_bytes: int, comp
             pad = np.zeros((rows, *arr.shape[1:]), arr.dtype)
             pad[: block.shape[0]] = block
             block = pad
-        data = codec.encode(block) if codec else block.tobytes()
+        data = codec.encode(block) if codec else memoryview(np.ascontiguousarray(block)).cast("B")
         with open(node / f"{i}{tail}", "wb") as f:
             f.write(data)
 
