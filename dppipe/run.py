@@ -8,6 +8,7 @@ recorded under `<store>/failures/` and the run ends with a non-zero exit code; a
 
 from __future__ import annotations
 
+import abc
 import contextlib
 import dataclasses
 import fcntl
@@ -321,11 +322,12 @@ def execute(task: Task, progress: Callable[[float, str], None] | None = None) ->
 # --- executors ---------------------------------------------------------------------------------------
 
 
-class Executor:
+class Executor(abc.ABC):
     """Runs tasks; yields (task, result) as they finish. A Ray executor implements the same method."""
 
+    @abc.abstractmethod
     def map(self, tasks: list[Task]) -> Iterator[tuple[Task, TaskResult]]:
-        raise NotImplementedError  # contract: InlineExecutor and ProcessExecutor implement it
+        """Run every task (in any order, in any process); yield each with its result as it ends."""
 
     def close(self) -> None:
         pass

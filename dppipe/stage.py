@@ -10,6 +10,7 @@ executor runs it, where the store is, or how many workers there are.
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 import hashlib
 import importlib
@@ -69,8 +70,8 @@ class Context:
     source: Any = None  # for source stages: the episode's discovered files (see stages/ingest.py)
 
 
-class Stage:
-    """Base class. Subclasses set the class attributes and implement `run`."""
+class Stage(abc.ABC):
+    """Base class. Subclasses set the class attributes and implement `outputs` and `run`."""
 
     name: ClassVar[str]
     version: ClassVar[str]
@@ -80,8 +81,9 @@ class Stage:
     doc: ClassVar[str] = ""
 
     # --- declared without running -------------------------------------------------------------------
+    @abc.abstractmethod
     def outputs(self, params: Frozen) -> dict[str, ArraySpec]:
-        raise NotImplementedError(f"stage '{self.name}' declares no outputs")  # contract: subclasses must
+        """The output schema for these params, declared without running."""
 
     def backend(self, params: Frozen) -> Backend | None:
         """The learned component this run uses (its weights' digest enters the key)."""
@@ -93,8 +95,9 @@ class Stage:
         return parse(self.Params, raw or {}, where or f"params of stage '{self.name}'")
 
     # --- the work -----------------------------------------------------------------------------------
+    @abc.abstractmethod
     def run(self, ctx: Context) -> Outputs:
-        raise NotImplementedError(f"stage '{self.name}' has no run()")  # contract: subclasses must
+        """Do the stage's work on one episode (or the set) and return its outputs."""
 
     # --- code fingerprint, for `status` ---------------------------------------------------------------
     @classmethod

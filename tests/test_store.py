@@ -110,18 +110,14 @@ def test_registry_refuses_duplicates_and_lists_stages():
     with pytest.raises(ConfigError, match="no stage named 'nope'; registered stages: .*ingest.*t_double"):
         get_stage("nope")
 
-    class Other(Stage):
+    class Other(tests.stagelib.TDouble):
         name = "t_double"
-        version = "1"
-        Params = tests.stagelib.DoubleParams
 
     with pytest.raises(ConfigError, match="a stage named 't_double' is already registered"):
         register(Other)
 
-    class Fresh(Stage):
+    class Fresh(tests.stagelib.TDouble):
         name = "t_fresh"
-        version = "1"
-        Params = tests.stagelib.DoubleParams
 
     register(Fresh)
     assert get_stage("t_fresh").name == "t_fresh"
