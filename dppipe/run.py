@@ -429,10 +429,11 @@ class Runner:
         store = self.store
         done: dict[tuple[str, str | None], str] = {}
         failed: set[tuple[str, str | None]] = set()
+        from rich.console import Console
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
         bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                       disable=not self.progress, transient=False)
+                       console=Console(stderr=True), disable=not self.progress, transient=False)
         with bar:
             for step_id, items in pl.by_step().items():
                 tasks: list[Task] = []
