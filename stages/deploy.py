@@ -6,6 +6,9 @@ targets through position-only damped-least-squares IK on the wrist and fingertip
 logits, through a sigmoid and a threshold, switch a per-finger closing offset that is ramped in so that
 force builds gradually; control at 20 Hz. Objects are perceived at every policy call from the
 simulation's own stereo pair and segmentation through the extraction's depth-lift code (128 points each).
+A joint-space policy (`train arch: joint-space`, the VITRA-style baseline) predicts joint angles from
+the joint state: its chunk drives the joints directly (clipped to their limits), without IK or force
+injection.
 
 Paper, "Evaluation": each object from each of the 4 start cells of a 2x2 grid, 6 trials per cell (24
 per object), a fixed container to the right, a 1-minute timeout per pick and place; single-attempt

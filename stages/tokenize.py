@@ -11,7 +11,10 @@ gathers those per frame from the extraction artifacts, once over the whole set:
   without one get empty slots (zero embeddings);
 - `contacts` (contact_annotate, optional): `contacts` (T, 5); episodes without labels are marked so the
   contact loss skips them;
-- `source` (ingest): the instruction (the sidecar's) and `T_world_from_cam`.
+- `source` (ingest): the instruction (the sidecar's) and `T_world_from_cam`;
+- `joints` (ik_retarget, optional): the demonstration retargeted onto the robot hand, `q` (T, J) and
+  `reachable`, stored as `joints` / `joints_valid` with per-joint statistics (`joint_mean`,
+  `joint_scale`) for the joint-space baseline (`train arch: joint-space`); every episode or none.
 
 Or, for pretraining, VITRA-1M annotation files (`vitra`: a folder of `.npy` episodes): the six keypoints
 from `joints_worldspace` [0, 4, 8, 12, 16, 20] where `kept_frames`, captions by frame range, extrinsics
@@ -90,6 +93,7 @@ class Tokenize(Stage):
         "hand": Slot(default="hand_track", many=True, optional=True, doc="hand keypoints (required without vitra)"),
         "contacts": Slot(default="contact_annotate", many=True, optional=True, doc="5-bit contacts per frame"),
         "source": Slot(default="ingest", many=True, optional=True, doc="instruction, T_world_from_cam (required without vitra)"),
+        "joints": Slot(default="ik_retarget", many=True, optional=True, doc="IK-retargeted robot joints (joint-space baseline)"),
     }
 
     def outputs(self, p: Params) -> dict[str, ArraySpec]:
@@ -108,6 +112,10 @@ class Tokenize(Stage):
             "is_val": ArraySpec("bool", ("E",), compress=False),
             "norm_mean": ArraySpec("float32", (3,), compress=False),
             "norm_scale": ArraySpec("float32", (1,), compress=False),
+            "joints": ArraySpec("float32", ("N", "J"), optional=True, doc="IK-retargeted actuated joints (rad), order in attrs joint_names"),
+            "joints_valid": ArraySpec("bool", ("N",), optional=True, doc="IK reached the frame (only these supervise joint-space)"),
+            "joint_mean": ArraySpec("float32", ("J",), optional=True, compress=False),
+            "joint_scale": ArraySpec("float32", ("J",), optional=True, compress=False),
         }
 
     def backend(self, p: Params) -> Backend:
@@ -131,6 +139,10 @@ class Tokenize(Stage):
         p: Params = ctx.params
         objects = _by_episode(ctx.inputs.get("objects"), "objects")
         contacts = _by_episode(ctx.inputs.get("contacts"), "contacts")
+        joints = _by_episode(ctx.inputs.get("joints"), "joints")
+        if p.vitra is not None and joints:
+            raise StageError("tokenize: the 'joints' slot (IK-retargeted demonstrations) is not read for VITRA "
+                             "annotations (params.vitra); leave it unconnected")
         if p.vitra is not None:
             episodes = []
             for f in _vitra_files(p.vitra):
@@ -146,19 +158,29 @@ class Tokenize(Stage):
             if not hands or not sources:
                 raise StageError("tokenize needs the 'hand' and 'source' slots (or params.vitra); "
                                  f"got {len(hands)} hand and {len(sources)} source artifacts")
-            episodes = [self._episode(name, hands[name], sources.get(name), objects.get(name), contacts.get(name))
-                        for name in sorted(hands)]
+            if joints and set(joints) != set(hands):
+                raise StageError(f"tokenize: the 'joints' slot has artifacts for {len(joints)} episodes, the hand slot "
+                                 f"for {len(hands)}; episodes without joints: {sorted(set(hands) - set(joints))[:5]}")
+            episodes = [self._episode(name, hands[name], sources.get(name), objects.get(name), contacts.get(name),
+                                      joints.get(name)) for name in sorted(hands)]
         if not episodes:
             raise StageError("tokenize found no episode with a hand trajectory")
         embed = language.hashed_embed if p.language == "hashed" else language.embed
         arrays, attrs = tokenize(episodes, embed=embed, val_fraction=p.val_fraction, seed=p.seed, progress=ctx.progress)
         attrs["language"] = p.language
+        if joints:
+            names = {tuple(a.attrs.get("joint_names") or ()) for a in joints.values()}
+            robots = {a.attrs.get("robot") for a in joints.values()}
+            if len(names) > 1 or len(robots) > 1:
+                raise StageError(f"tokenize: the 'joints' artifacts come from different robots {sorted(map(str, robots))} "
+                                 f"or joint orders ({len(names)} of them)")
+            attrs["joint_names"], attrs["robot"] = list(names.pop()), robots.pop()
         metrics = {k: attrs[k] for k in ("n_frames", "n_episodes", "n_val_episodes", "n_contact_frames")}
         metrics["n_texts"] = len(attrs["texts"])
         return Outputs(arrays=arrays, attrs=attrs, metrics=metrics)
 
     @staticmethod
-    def _episode(name, hand, source, objects, contacts):
+    def _episode(name, hand, source, objects, contacts, joints=None):
         from dppipe.policy.tokenize import EpisodeData
 
         if source is None:
@@ -187,4 +209,9 @@ class Tokenize(Stage):
             if c.shape[0] != T:
                 raise StageError(f"episode '{name}': {c.shape[0]} contact frames but {T} hand frames")
             ep.contacts = c
+        if joints is not None:
+            q = joints.array("q")
+            if q.shape[0] != T:
+                raise StageError(f"episode '{name}': {q.shape[0]} retargeted frames but {T} hand frames")
+            ep.joints, ep.joints_valid = q, joints.array("reachable")
         return ep

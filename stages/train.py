@@ -12,7 +12,9 @@ autocast on CUDA, fp32 on a CPU (recorded in the metrics as `precision`).
 
 Baselines and ablations under the same params: `arch: point-policy` (bidirectional, whole chunk from one
 readout token, no contact channel, from scratch), `arch: no-ar` (non-causal, parallel MLP head over H
-query tokens, keeps contacts and pretraining), no `init` input (`--from none`: no pretraining), and
+query tokens, keeps contacts and pretraining), `arch: joint-space` (the paper's VITRA-style baseline:
+dpp's transformer on the robot's joint angles, from a dataset tokenized with IK-retargeted `joints`; no
+contact channel; from scratch, or from a joint-space pretraining, never a keypoint one), no `init` input (`--from none`: no pretraining), and
 `contact: false` (fine-tuning without the contact channel).
 
 The artifact holds `policy.safetensors` (weights; the model config in its metadata), `policy.json`
@@ -40,8 +42,9 @@ SIZE_FIELDS = ("n_layer", "n_head", "n_embd", "pointnet_width", "horizon", "n_ob
 
 class Params(Frozen):
     stage: Literal["pretrain", "finetune"] = Field("pretrain", description="pretrain: no contacts; finetune: adds the contact channel.")
-    arch: Literal["dpp", "no-ar", "point-policy"] = Field(
-        "dpp", description="dpp: the autoregressive policy; no-ar: non-causal parallel head; point-policy: the baseline."
+    arch: Literal["dpp", "no-ar", "point-policy", "joint-space"] = Field(
+        "dpp", description="dpp: the autoregressive policy; no-ar: non-causal parallel head; point-policy: the baseline; "
+        "joint-space: dpp on IK-retargeted robot joints (needs a dataset tokenized with the joints slot)."
     )
     contact: bool = Field(
         True, description="finetune: add the contact channel (false: the without-contact ablation; point-policy has none)."
@@ -93,12 +96,18 @@ class Train(Stage):
         return {"history": ArraySpec("float32", ("S", 3), doc="step, L1, contact BCE (NaN without contacts) per log")}
 
     def run(self, ctx: Context) -> Outputs:
-        from dppipe.policy.dataset import REQUIRED
+        from dppipe.policy.dataset import JOINT_ARRAYS, REQUIRED
         from dppipe.policy.train import CONFIG, WEIGHTS, train
 
         p: Params = ctx.params
         ds = ctx.inputs["dataset"]
         arrays = {k: ds.array(k) for k in (*REQUIRED, "norm_mean", "norm_scale")}
+        if p.arch == "joint-space":
+            lack = [k for k in JOINT_ARRAYS if not ds.has(k)]
+            if lack:
+                raise StageError(f"arch 'joint-space': the dataset {ds.key} lacks {lack}; tokenize it with the "
+                                 "'joints' slot (ik_retarget artifacts of every episode)")
+            arrays.update({k: ds.array(k) for k in JOINT_ARRAYS})
         init_art = ctx.inputs.get("init")
         if init_art is not None and init_art.stage != "train":
             raise StageError(f"slot 'init' must be a train artifact, got a '{init_art.stage}' artifact")
@@ -107,7 +116,8 @@ class Train(Stage):
         kw = p.model_dump(exclude={"stage", "arch", *SIZE_FIELDS})
         language = ds.attrs.get("language", "minilm")
         res = train(arrays, work, stage=p.stage, arch=p.arch, init=init, sizes=p.sizes(), progress=ctx.progress,
-                    log_every=max(1, min(50, p.steps // 100)), language=language, **kw)
+                    log_every=max(1, min(50, p.steps // 100)), language=language,
+                    joint_names=ds.attrs.get("joint_names"), **kw)
         # move the results out of the resume folder (into the run's scratch) and drop it
         keep = Path(ctx.scratch or tempfile.mkdtemp(prefix="dppipe-train-"))
         files = {}
@@ -124,6 +134,8 @@ class Train(Stage):
                             np.asarray(h["bce"], np.float32)], axis=1).reshape(-1, 3)
         attrs = {"model": doc["model"], "normalisation": doc["normalisation"], "train": doc["train"],
                  "init": None if init_art is None else init_art.key, "weights": WEIGHTS, "language": language}
+        if p.arch == "joint-space":
+            attrs["joint_names"], attrs["robot"] = ds.attrs.get("joint_names"), ds.attrs.get("robot")
         return Outputs(arrays={"history": history}, attrs=attrs, files=files, metrics=res.metrics)
 
 

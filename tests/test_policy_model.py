@@ -34,7 +34,7 @@ def _model(arch="dpp", contact=False, n_obs=2, seed=0):
     return PointPolicy(PolicyConfig(arch=arch, use_contact=contact, n_obs=n_obs, **TINY)).eval()
 
 
-@pytest.mark.parametrize("arch", ARCHS)
+@pytest.mark.parametrize("arch", [a for a in ARCHS if a != "joint-space"])  # its own: test_joint_space.py
 def test_forward_shapes_and_loss(batch, arch):
     b, t = batch
     contact = arch != "point-policy"

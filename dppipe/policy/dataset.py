@@ -4,6 +4,10 @@ A sample is one frame t of one episode: the observation (instruction, the object
 at t, the hand at t-n+1 .. t) and the targets (the hand at t+1 .. t+H). Steps before the episode start
 repeat its first frame; steps after its end repeat its last (the hand holds still), as in
 diffusion_policy's replay buffer. Targets at frames the tracker did not see are masked out of the loss.
+
+`action="joints"` (the joint-space baseline) uses the IK-retargeted joint angles (`joints`, (N, A)) as the
+hand token and target instead of the keypoints, normalised per joint (`joint_mean`, `joint_scale`);
+frames IK could not reach (`joints_valid` false) are neither sample starts nor supervised targets.
 """
 
 from __future__ import annotations
@@ -18,6 +22,8 @@ from dppipe.policy.tokenize import episode_of_frame
 REQUIRED = ("keypoints", "hand_valid", "points", "obj_valid", "obj_text", "text", "text_emb",
             "T_world_from_cam", "contacts", "contact_valid", "episode_ends", "is_val")
 
+JOINT_ARRAYS = ("joints", "joints_valid", "joint_mean", "joint_scale")  # the joint-space baseline's
+
 
 class PolicyDataset:
     """Index of samples of one split, and a `batch(indices)` that gathers them as torch tensors.
@@ -27,10 +33,18 @@ class PolicyDataset:
     """
 
     def __init__(self, arrays: Mapping[str, np.ndarray], *, split: str = "train", n_obs: int = 1,
-                 horizon: int = 16, mean=None, scale=None):
+                 horizon: int = 16, mean=None, scale=None, action: str = "keypoints",
+                 joint_mean=None, joint_scale=None):
         missing = [k for k in REQUIRED if k not in arrays]
         if missing:
             raise ConfigError(f"tokenized dataset lacks arrays {missing}; it has {sorted(arrays)}")
+        if action not in ("keypoints", "joints"):
+            raise ConfigError(f"action '{action}' is not one of keypoints, joints")
+        if action == "joints":
+            lack = [k for k in JOINT_ARRAYS if k not in arrays]
+            if lack:
+                raise ConfigError(f"a joint-space dataset needs arrays {lack} (tokenize with the 'joints' slot, "
+                                  f"ik_retarget artifacts); it has {sorted(arrays)}")
         if split not in ("train", "val", "all"):
             raise ConfigError(f"split '{split}' is not one of train, val, all")
         self.a = {k: np.asarray(v) for k, v in arrays.items()}  # views, no copies
@@ -42,14 +56,27 @@ class PolicyDataset:
         ep = episode_of_frame(ends)
         self.ep_start, self.ep_end, self.ep = starts[ep], ends[ep], ep  # per frame
         is_val = np.asarray(arrays["is_val"], bool)[ep]
-        keep = np.asarray(arrays["hand_valid"], bool).copy()
+        self.action = action
+        self.target_valid = np.asarray(arrays["hand_valid"], bool)
+        if action == "joints":
+            self.target_valid = self.target_valid & np.asarray(arrays["joints_valid"], bool)
+        keep = self.target_valid.copy()
         if split == "train":
             keep &= ~is_val
         elif split == "val":
             keep &= is_val
         self.index = np.flatnonzero(keep)  # frames that start a sample
         # normalised copies, made once
-        self.kp = ((np.asarray(arrays["keypoints"], np.float32) - self.mean) / self.scale).reshape(-1, 18)
+        if action == "joints":
+            jm = np.asarray(arrays["joint_mean"] if joint_mean is None else joint_mean, np.float32).reshape(-1)
+            js = np.asarray(arrays["joint_scale"] if joint_scale is None else joint_scale, np.float32).reshape(-1)
+            q = np.asarray(arrays["joints"], np.float32)  # (N, A)
+            if q.shape[1:] != jm.shape:
+                raise ConfigError(f"joints have shape {q.shape}, the joint statistics {jm.shape}")
+            self.joint_mean, self.joint_scale = jm, js
+            self.kp = (q - jm) / js  # (N, A): the hand token is the joint state
+        else:
+            self.kp = ((np.asarray(arrays["keypoints"], np.float32) - self.mean) / self.scale).reshape(-1, 18)
         emb = np.asarray(arrays["text_emb"], np.float32)
         self.emb = np.concatenate([emb, np.zeros((1, emb.shape[1]), np.float32)])  # row -1 = zeros
         X = np.asarray(arrays["T_world_from_cam"], np.float32)
@@ -95,12 +122,12 @@ class PolicyDataset:
             "obj_pts": pts,
             "obj_valid": valid,
             "extr": self.extr[t],  # (B, 12)
-            "hand_obs": self.kp[hist],  # (B, n, 18)
+            "hand_obs": self.kp[hist],  # (B, n, 18) or (B, n, A)
             "contact_obs": contacts[hist].astype(np.float32),  # (B, n, 5)
         }
         targets = {
-            "hand_fut": self.kp[fut],  # (B, H, 18)
-            "fut_mask": a["hand_valid"][fut].astype(bool),  # (B, H)
+            "hand_fut": self.kp[fut],  # (B, H, 18) or (B, H, A)
+            "fut_mask": self.target_valid[fut],  # (B, H)
             "contact_fut": contacts[fut].astype(np.float32),  # (B, H, 5)
             "contact_mask": cvalid[fut].astype(bool),  # (B, H)
         }

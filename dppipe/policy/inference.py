@@ -6,6 +6,9 @@
     chunk.keypoints   # (H, 6, 3) metres, world frame
     chunk.contact_prob  # (H, 5) sigmoid of the contact logits, or None without a contact channel
 
+A joint-space policy takes `hand` as the robot's last n joint states (n, A) radians and returns
+`chunk.joints` (H, A) radians (`chunk.keypoints` is None); `runner.joint_names` is their order.
+
 The observation is normalised exactly as in training (the checkpoint's statistics) and embedded with the
 language backend the checkpoint was trained with (recorded in its metadata; MiniLM by default).
 """
@@ -24,15 +27,21 @@ from dppipe.errors import ConfigError
 
 @dataclasses.dataclass
 class Chunk:
-    keypoints: np.ndarray  # (H, 6, 3) metres
+    keypoints: np.ndarray | None  # (H, 6, 3) metres; None for a joint-space policy
     contact_prob: np.ndarray | None  # (H, 5)
+    joints: np.ndarray | None = None  # (H, A) radians, joint-space policies only
 
 
 class PolicyRunner:
-    def __init__(self, model, embed: Callable[[Sequence[str]], np.ndarray]):
+    def __init__(self, model, embed: Callable[[Sequence[str]], np.ndarray], joint_names: Sequence[str] | None = None):
         self.model = model.eval()
         self.embed = embed
         self.cfg = model.cfg
+        self.joint_names = None if joint_names is None else list(joint_names)
+
+    @property
+    def joint_space(self) -> bool:
+        return self.cfg.joint_space
 
     @classmethod
     def load(cls, path: str | Path, device: str = "cpu", embed=None) -> "PolicyRunner":
@@ -51,7 +60,7 @@ class PolicyRunner:
             embed = {"minilm": language.embed, "hashed": language.hashed_embed}.get(backend)
             if embed is None:
                 raise ConfigError(f"{file}: trained with language backend '{backend}', which this version lacks")
-        return cls(model, embed)
+        return cls(model, embed, extra.get("joint_names"))
 
     def batch(self, *, instruction: str, obj_names: Sequence[str], obj_points: np.ndarray | None,
               hand: np.ndarray, contacts: np.ndarray | None = None, T_world_from_cam: np.ndarray | None = None,
@@ -59,6 +68,7 @@ class PolicyRunner:
         """One observation -> a batch of one, as `PolicyDataset.batch` builds it.
 
         hand (n, 6, 3) or (6, 3): the last n_obs hand keypoints (oldest first; fewer repeat the oldest);
+        a joint-space policy: (n, A) or (A,), the last n_obs joint states (radians);
         contacts (n, 5) or (5,): the contact state at those steps (default zeros); obj_points (K, 128, 3)
         with K <= 4 (NaN-free where obj_valid)."""
         import torch
@@ -66,7 +76,16 @@ class PolicyRunner:
         cfg = self.cfg
         mean = self.model.norm_mean.cpu().numpy()
         scale = float(self.model.norm_scale.cpu().numpy()[0])
-        hand = np.asarray(hand, np.float32).reshape(-1, 6, 3)
+        A = cfg.action_dim
+        if cfg.joint_space:
+            hand = np.asarray(hand, np.float32)
+            if hand.shape[-1] != A:
+                raise ConfigError(f"a joint-space policy takes (n, {A}) joint states as the hand, got {hand.shape}")
+            hand = hand.reshape(-1, A)
+            hand_norm = lambda h: (h - self.model.act_mean.cpu().numpy()) / self.model.act_scale.cpu().numpy()
+        else:
+            hand = np.asarray(hand, np.float32).reshape(-1, 6, 3)
+            hand_norm = lambda h: (h - mean) / scale
         hand = np.concatenate([np.repeat(hand[:1], max(0, cfg.n_obs - len(hand)), 0), hand])[-cfg.n_obs:]
         c = np.zeros((len(hand), 5), np.float32) if contacts is None else np.asarray(contacts, np.float32).reshape(-1, 5)
         c = np.concatenate([np.repeat(c[:1], max(0, cfg.n_obs - len(c)), 0), c])[-cfg.n_obs:]
@@ -92,7 +111,7 @@ class PolicyRunner:
         extr[:, 3] = (extr[:, 3] - mean) / scale
         b = {
             "lang": emb[:1], "obj_sem": sem[None], "obj_pts": pts[None], "obj_valid": valid[None],
-            "extr": extr.reshape(1, 12), "hand_obs": ((hand - mean) / scale).reshape(1, cfg.n_obs, 18),
+            "extr": extr.reshape(1, 12), "hand_obs": hand_norm(hand).reshape(1, cfg.n_obs, A).astype(np.float32),
             "contact_obs": c[None],
         }
         device = self.model.norm_mean.device
@@ -102,7 +121,9 @@ class PolicyRunner:
         import torch
 
         out = self.model.generate(self.batch(**obs))
-        kp = self.model.denormalise_hand(out["hand"])[0].cpu().numpy()  # (H, 6, 3)
+        act = self.model.denormalise_hand(out["hand"])[0].cpu().numpy().astype(np.float32)  # (H, 6, 3) | (H, A)
         logits = out["contact_logits"]
         prob = None if logits is None else torch.sigmoid(logits)[0].cpu().numpy()
-        return Chunk(kp.astype(np.float32), prob)
+        if self.cfg.joint_space:
+            return Chunk(None, prob, joints=act)
+        return Chunk(act, prob)

@@ -20,10 +20,14 @@ future step, all decoded at once by an MLP head. It keeps the contact channel an
 arch "point-policy" (bidirectional, the Point Policy baseline): the hand enters as six keypoint tokens
 (each keypoint's last n positions, projected) after the prefix, all tokens attend to each other, and an
 MLP head reads each keypoint's whole chunk (H x 3) from its token. No contact channel.
+arch "joint-space" (causal, the paper's VITRA-style baseline): dpp's transformer, but the hand token and
+the action are the robot's `action_dim` actuated joint angles (the human demonstrations retargeted by
+IK) instead of the six keypoints. No contact channel; it cannot start from a keypoint checkpoint.
 
 Keypoints enter and leave the model normalised: (x - mean) / scale with a per-axis mean and one scalar
-scale, the same transform for hand and object points (they share the world frame). `stats` are stored
-as buffers, so a checkpoint maps normalised predictions back to metres on its own.
+scale, the same transform for hand and object points (they share the world frame). Joint angles
+(joint-space) have their own per-joint mean and scale (`act_mean`, `act_scale`). The statistics are
+stored as buffers, so a checkpoint maps normalised predictions back to metres (or radians) on its own.
 """
 
 from __future__ import annotations
@@ -37,14 +41,15 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-ARCHS = ("dpp", "no-ar", "point-policy")
+ARCHS = ("dpp", "no-ar", "point-policy", "joint-space")
+CAUSAL = ("dpp", "joint-space")
 HAND_DIM = 18  # 6 keypoints x 3
 CONTACT_DIM = 5  # thumb, index, middle, ring, pinky
 
 
 @dataclass
 class PolicyConfig:
-    arch: str = "dpp"  # dpp | no-ar | point-policy
+    arch: str = "dpp"  # dpp | no-ar | point-policy | joint-space
     n_layer: int = 4
     n_head: int = 4
     n_embd: int = 128
@@ -56,6 +61,7 @@ class PolicyConfig:
     pointnet_width: int = 128
     dropout: float = 0.0
     use_contact: bool = False  # the fine-tuning contact channel (input projector + output head)
+    action_dim: int = HAND_DIM  # per hand token: 18 (6 keypoints x 3), or the robot's joints (joint-space)
 
     def __post_init__(self):
         if self.arch not in ARCHS:
@@ -64,6 +70,12 @@ class PolicyConfig:
             raise ValueError(f"n_embd {self.n_embd} is not divisible by n_head {self.n_head}")
         if self.arch == "point-policy" and self.use_contact:
             raise ValueError("arch 'point-policy' has no contact channel (use_contact must be false)")
+        if self.arch == "joint-space" and self.use_contact:
+            raise ValueError("arch 'joint-space' has no contact channel (use_contact must be false)")
+        if self.arch != "joint-space" and self.action_dim != HAND_DIM:
+            raise ValueError(f"arch '{self.arch}' acts on the six keypoints: action_dim must be {HAND_DIM}, got {self.action_dim}")
+        if self.action_dim < 1:
+            raise ValueError(f"action_dim must be >= 1, got {self.action_dim}")
         if self.horizon < 1 or self.n_obs < 1:
             raise ValueError(f"horizon ({self.horizon}) and n_obs ({self.n_obs}) must be >= 1")
 
@@ -72,8 +84,16 @@ class PolicyConfig:
         return 2 + 2 * self.max_objects  # language, K x (semantic, geometry), extrinsics
 
     @property
+    def causal(self) -> bool:
+        return self.arch in CAUSAL
+
+    @property
+    def joint_space(self) -> bool:
+        return self.arch == "joint-space"
+
+    @property
     def block_size(self) -> int:
-        if self.arch == "dpp":
+        if self.causal:
             return self.n_prefix + self.n_obs + self.horizon - 1
         if self.arch == "no-ar":
             return self.n_prefix + self.n_obs + self.horizon
@@ -195,7 +215,8 @@ class PointPolicy(nn.Module):
     """All three archs. A batch is a dict of tensors (see `dppipe.policy.dataset` for how one is built):
 
     lang (B, 384), obj_sem (B, K, 384), obj_pts (B, K, 128, 3) normalised, obj_valid (B, K) bool,
-    extr (B, 12) = T_world_from_cam[:3, :4] with normalised translation, hand_obs (B, n, 18) normalised,
+    extr (B, 12) = T_world_from_cam[:3, :4] with normalised translation, hand_obs (B, n, A) normalised
+    (A = action_dim: 18 keypoint coordinates, or the joint angles of joint-space),
     contact_obs (B, n, 5) float {0, 1}.
     Targets: hand_fut (B, H, 18) normalised, fut_mask (B, H) bool, and for the contact loss
     contact_fut (B, H, 5) with contact_mask (B, H) bool.
@@ -212,13 +233,13 @@ class PointPolicy(nn.Module):
         if cfg.arch == "point-policy":
             self.kp_proj = nn.Linear(3 * cfg.n_obs, C)  # one token per keypoint: its last n positions
         else:
-            self.hand_proj = nn.Linear(HAND_DIM, C)  # hand projector 18 -> d
+            self.hand_proj = nn.Linear(cfg.action_dim, C)  # hand projector 18 (or n joints) -> d
         self.wpe = nn.Embedding(cfg.block_size, C)
         self.drop = nn.Dropout(cfg.dropout) if cfg.dropout > 0 else nn.Identity()
         self.h = nn.ModuleList([Block(cfg) for _ in range(cfg.n_layer)])
         self.ln_f = nn.LayerNorm(C)
-        if cfg.arch == "dpp":
-            self.action_head = _head(C, HAND_DIM)
+        if cfg.causal:
+            self.action_head = _head(C, cfg.action_dim)
         elif cfg.arch == "no-ar":
             self.queries = nn.Parameter(torch.zeros(cfg.horizon, C))
             self.action_head = _head(C, HAND_DIM)
@@ -233,6 +254,9 @@ class PointPolicy(nn.Module):
         # normalisation of keypoints and points: (x - mean) / scale, set from the dataset
         self.register_buffer("norm_mean", torch.zeros(3))
         self.register_buffer("norm_scale", torch.ones(1))
+        if cfg.joint_space:  # joint angles: (q - act_mean) / act_scale per joint
+            self.register_buffer("act_mean", torch.zeros(cfg.action_dim))
+            self.register_buffer("act_scale", torch.ones(cfg.action_dim))
         if cfg.use_contact:
             self.add_contact_channel()
 
@@ -322,13 +346,13 @@ class PointPolicy(nn.Module):
             out = {"hand": hand, "contact_logits": logits}
             return (out, None) if targets is None else (out, self.loss(out, targets))
         obs = self.embed_hand(batch["hand_obs"], batch.get("contact_obs"))  # (B, n, C)
-        if cfg.arch == "dpp":
+        if cfg.causal:
             if targets is not None:
                 fut_in = targets["hand_fut"][:, : H - 1]  # (B, H-1, 18): teacher forcing
                 c_in = targets.get("contact_fut")
                 c_in = None if c_in is None else c_in[:, : H - 1]
             else:
-                raise ValueError("arch 'dpp' needs targets for a teacher-forced pass; use generate() instead")
+                raise ValueError(f"arch '{cfg.arch}' needs targets for a teacher-forced pass; use generate() instead")
             tok = torch.cat([prefix, obs, self.embed_hand(fut_in, c_in)], dim=1)  # (B, P + n + H-1, C)
             h = self.backbone(tok, causal=True)[:, -H:]  # (B, H, C): outputs at hand_t .. hand_{t+H-1}
             hand_in = torch.cat([cur, fut_in], dim=1)  # (B, H, 18)
@@ -372,7 +396,7 @@ class PointPolicy(nn.Module):
         The baselines decode the chunk in one pass.
         """
         cfg = self.cfg
-        if cfg.arch != "dpp":
+        if not cfg.causal:
             return self.forward(batch)[0]
         H = cfg.horizon
         prefix = self.embed_prefix(batch)  # (B, P, C)
@@ -410,7 +434,15 @@ class PointPolicy(nn.Module):
         self.norm_mean.copy_(torch.tensor(np.asarray(mean, np.float32).reshape(3)))
         self.norm_scale.copy_(torch.tensor(np.asarray(scale, np.float32).reshape(1)))
 
+    def set_action_normalisation(self, mean, scale):
+        """Per-joint statistics of a joint-space policy."""
+        A = self.cfg.action_dim
+        self.act_mean.copy_(torch.tensor(np.asarray(mean, np.float32).reshape(A)))
+        self.act_scale.copy_(torch.tensor(np.asarray(scale, np.float32).reshape(A)))
+
     def denormalise_hand(self, hand):
-        """(..., 18) normalised -> (..., 6, 3) metres."""
+        """(..., 18) normalised -> (..., 6, 3) metres; joint-space: (..., A) normalised -> (..., A) radians."""
+        if self.cfg.joint_space:
+            return hand * self.act_scale + self.act_mean
         kp = hand.reshape(*hand.shape[:-1], 6, 3)
         return kp * self.norm_scale + self.norm_mean

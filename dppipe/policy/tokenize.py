@@ -17,6 +17,12 @@ What a tokenized dataset holds (N frames over E episodes, K = 4 object slots, U 
     is_val           (E,)      bool     the held-out episodes
     norm_mean (3,), norm_scale (1,) float32: keypoint statistics of the training episodes
 
+With joint angles (the joint-space baseline: the demonstrations retargeted by IK, every episode or none):
+
+    joints           (N, A)    float32  actuated joint angles (rad); non-finite frames filled like keypoints
+    joints_valid     (N,)      bool     IK reached the frame (only these are supervised)
+    joint_mean (A,), joint_scale (A,) float32: per-joint statistics of the training episodes
+
 Sources: `EpisodeData` built by the tokenize stage from extraction artifacts (depth_lift, hand_track,
 contact_annotate, ingest), or `load_vitra` for VITRA-1M annotation files.
 """
@@ -49,6 +55,8 @@ class EpisodeData:
     obj_names: Sequence[str] = ()
     T_world_from_cam: np.ndarray | None = None  # (T, 4, 4) or (4, 4); default identity
     contacts: np.ndarray | None = None  # (T, 5) uint8
+    joints: np.ndarray | None = None  # (T, A) robot joint angles retargeted by IK (joint-space baseline)
+    joints_valid: np.ndarray | None = None  # (T,) bool: IK reached the frame; default: finite joints
 
     @property
     def n_frames(self) -> int:
@@ -134,6 +142,13 @@ def tokenize(
     cols: dict[str, list[np.ndarray]] = {k: [] for k in (
         "keypoints", "hand_valid", "points", "obj_valid", "text", "T_world_from_cam", "contacts", "contact_valid")}
     obj_text, names, obj_names, ends, dropped = [], [], [], [], []
+    with_joints = [ep.joints is not None for ep in episodes]
+    if any(with_joints) and not all(with_joints):
+        lack = [ep.name for ep, j in zip(episodes, with_joints) if not j]
+        raise ConfigError(f"joint angles are given for some episodes but not for {lack[:5]} "
+                          f"({len(lack)} of {len(episodes)}); retarget every episode or none")
+    if any(with_joints):
+        cols["joints"], cols["joints_valid"] = [], []
     total = 0
     for i, ep in enumerate(episodes):
         where = f"episode '{ep.name}'"
@@ -149,6 +164,20 @@ def tokenize(
             continue
         cols["keypoints"].append(_fill_hand(kp, valid))
         cols["hand_valid"].append(valid)
+        if ep.joints is not None:
+            q = np.asarray(ep.joints, np.float32)
+            if q.ndim != 2 or q.shape[0] != T:
+                raise ConfigError(f"{where}: joints have shape {q.shape}, expected ({T}, n_joints)")
+            jvalid = np.isfinite(q).all(1)
+            if ep.joints_valid is not None:
+                jvalid &= np.asarray(ep.joints_valid, bool).reshape(T)
+            finite = np.isfinite(q).all(1)
+            if not finite.any():
+                raise ConfigError(f"{where}: no frame has finite joint angles")
+            t = np.arange(T)
+            q = np.stack([np.interp(t, np.flatnonzero(finite), q[finite, c]) for c in range(q.shape[1])], 1)
+            cols["joints"].append(q.astype(np.float32))
+            cols["joints_valid"].append(jvalid & valid)
 
         pts = np.zeros((T, MAX_OBJECTS, N_POINTS, 3), np.float32)
         ovalid = np.zeros((T, MAX_OBJECTS), bool)
@@ -197,6 +226,8 @@ def tokenize(
             f"no episode has a valid hand frame ({len(episodes)} given"
             + (f": {', '.join(dropped[:5])}" if dropped else "") + ")"
         )
+    if "joints" in cols and len({q.shape[1] for q in cols["joints"]}) > 1:
+        raise ConfigError(f"episodes have different joint counts {sorted({q.shape[1] for q in cols['joints']})}")
     arrays = {k: np.concatenate(v) for k, v in cols.items()}
     text_list = list(texts)
     emb = np.asarray(embed(text_list), np.float32).reshape(len(text_list), -1)
@@ -206,6 +237,8 @@ def tokenize(
     arrays["is_val"] = split_episodes(len(names), val_fraction, seed)
     mean, scale = normalisation(arrays)
     arrays["norm_mean"], arrays["norm_scale"] = mean, scale
+    if "joints" in arrays:
+        arrays["joint_mean"], arrays["joint_scale"] = joint_normalisation(arrays)
     attrs = {
         "episodes": names,
         "texts": text_list,
@@ -216,6 +249,8 @@ def tokenize(
         "n_val_episodes": int(arrays["is_val"].sum()),
         "n_contact_frames": int(arrays["contact_valid"].sum()),
     }
+    if "joints" in arrays:
+        attrs["n_joint_frames"] = int(arrays["joints_valid"].sum())
     return arrays, attrs
 
 
@@ -236,6 +271,18 @@ def normalisation(arrays: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray
     mean = kp.mean(0)
     scale = np.sqrt(((kp - mean) ** 2).mean())
     return mean.astype(np.float32), np.array([max(scale, 1e-3)], np.float32)
+
+
+def joint_normalisation(arrays: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Per-joint mean and standard deviation (at least 1e-3 rad) of the training episodes' reachable
+    frames; all reachable frames when none is held out (all frames when none is reachable)."""
+    ep = episode_of_frame(arrays["episode_ends"])
+    ok = arrays["joints_valid"]
+    use = ok & ~arrays["is_val"][ep]
+    if not use.any():
+        use = ok if ok.any() else np.ones_like(ok)
+    q = arrays["joints"][use].astype(np.float64)
+    return q.mean(0).astype(np.float32), np.maximum(q.std(0), 1e-3).astype(np.float32)
 
 
 # --- VITRA-1M -----------------------------------------------------------------------------------------

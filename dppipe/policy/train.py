@@ -40,7 +40,7 @@ STATE = "state.pt"
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     stage: str = "pretrain"  # pretrain | finetune
-    arch: str = "dpp"  # dpp | no-ar | point-policy
+    arch: str = "dpp"  # dpp | no-ar | point-policy | joint-space
     contact: bool = True  # fine-tuning adds the contact channel (false: the "without contact input" ablation)
     steps: int = 2000
     batch_size: int = 64
@@ -73,7 +73,7 @@ class TrainConfig:
 
     @property
     def use_contact(self) -> bool:
-        return self.stage == "finetune" and self.contact and self.arch != "point-policy"
+        return self.stage == "finetune" and self.contact and self.arch not in ("point-policy", "joint-space")
 
 
 @dataclasses.dataclass
@@ -170,8 +170,8 @@ def _dist_env():
 def evaluate(model, ds, *, n_samples: int = 512, batch_size: int = 128, device="cpu",
              use_contact_input: bool = True) -> dict[str, float]:
     """Held-out metrics on `ds`, over a fixed spread of at most `n_samples` samples:
-    val_l1_mm (the autoregressive rollout's mean absolute keypoint error, millimetres, per coordinate),
-    val_l1_tf (teacher-forced L1 in normalised units), and contact accuracy where labelled."""
+    val_l1_mm (the autoregressive rollout's mean absolute keypoint error, millimetres, per coordinate;
+    joint-space: val_l1_rad, the mean absolute joint-angle error in radians), val_l1_tf (teacher-forced L1 in normalised units), and contact accuracy where labelled."""
     import torch
 
     if len(ds) == 0:
@@ -187,11 +187,11 @@ def evaluate(model, ds, *, n_samples: int = 512, batch_size: int = 128, device="
             if not use_contact_input:
                 batch.pop("contact_obs", None)
             out = model.generate(batch)
-            pred = model.denormalise_hand(out["hand"])  # (B, H, 6, 3) metres
+            pred = model.denormalise_hand(out["hand"])  # (B, H, 6, 3) metres, or (B, H, A) radians
             gt = model.denormalise_hand(tgt["hand_fut"])
             m = tgt["fut_mask"].float()  # (B, H)
-            err = (pred - gt).abs().mean(dim=(-1, -2))  # (B, H)
-            err_sum += float((err * m).sum()) * 1000.0
+            err = (pred - gt).abs().flatten(2).mean(-1)  # (B, H)
+            err_sum += float((err * m).sum()) * (1.0 if model.cfg.joint_space else 1000.0)
             err_n += float(m.sum())
             _, loss = model(batch, tgt)
             tf_sum += float(loss["l1"]) * len(batch["lang"])
@@ -201,7 +201,8 @@ def evaluate(model, ds, *, n_samples: int = 512, batch_size: int = 128, device="
                 c_hit += float((hit * cm).sum())
                 c_n += float(cm.sum()) * 5
     model.train(was)
-    res = {"val_l1_mm": err_sum / max(err_n, 1.0), "val_l1_tf": tf_sum / len(idx)}
+    name = "val_l1_rad" if model.cfg.joint_space else "val_l1_mm"
+    res = {name: err_sum / max(err_n, 1.0), "val_l1_tf": tf_sum / len(idx)}
     if c_n:
         res["val_contact_acc"] = c_hit / c_n
     return res
@@ -210,9 +211,11 @@ def evaluate(model, ds, *, n_samples: int = 512, batch_size: int = 128, device="
 # --- the loop ----------------------------------------------------------------------------------------
 
 
-def build_model(tc: TrainConfig, sizes: Mapping[str, Any], init: str | Path | None, ds_stats):
+def build_model(tc: TrainConfig, sizes: Mapping[str, Any], init: str | Path | None, ds_stats, joint_stats=None):
     """The model to train: fresh (`init` None) or from a pretrained checkpoint, with the contact channel
-    added for fine-tuning. Returns (model, normalisation (mean, scale))."""
+    added for fine-tuning. Returns (model, normalisation (mean, scale)). A joint-space model takes its
+    action width and per-joint statistics from `joint_stats` (mean (A,), scale (A,)) when fresh, and
+    keeps its checkpoint's when fine-tuned (a keypoint checkpoint cannot seed it: other action space)."""
     from dppipe.policy.model import PointPolicy, PolicyConfig
 
     if init is not None:
@@ -229,11 +232,16 @@ def build_model(tc: TrainConfig, sizes: Mapping[str, Any], init: str | Path | No
         model.train()
         return model, (model.norm_mean.numpy().copy(), model.norm_scale.numpy().copy())
     try:
-        cfg = PolicyConfig(arch=tc.arch, use_contact=tc.use_contact, **dict(sizes))
+        extra = {} if joint_stats is None else {"action_dim": int(np.asarray(joint_stats[0]).size)}
+        cfg = PolicyConfig(arch=tc.arch, use_contact=tc.use_contact, **extra, **dict(sizes))
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"model sizes {dict(sizes)}: {exc}") from exc
     model = PointPolicy(cfg)
     model.set_normalisation(*ds_stats)
+    if cfg.joint_space:
+        if joint_stats is None:
+            raise ConfigError("arch 'joint-space' needs joint statistics (a dataset tokenized with the 'joints' slot)")
+        model.set_action_normalisation(*joint_stats)
     return model, ds_stats
 
 
@@ -248,6 +256,7 @@ def train(
     progress: Callable[[float, str], None] | None = None,
     stop_after: int | None = None,
     language: str = "minilm",
+    joint_names: list[str] | None = None,
     **train_kw,
 ) -> TrainResult:
     """Train a policy on a tokenized dataset (`arrays`, see dppipe.policy.tokenize) into `out_dir`.
@@ -258,6 +267,8 @@ def train(
     fields. A run resumes from `out_dir/state.pt` when one is there. `stop_after` ends the run after that
     many steps without the final save (what a kill leaves behind; for tests). `language` names the
     embedding backend of the dataset's texts; it is stored with the weights so inference embeds alike.
+    arch "joint-space" trains on the dataset's `joints` (IK-retargeted, see dppipe.policy.tokenize), from
+    scratch or from a joint-space checkpoint; `joint_names` (their order) is stored with the weights.
     """
     import torch
     import torch.distributed as dist
@@ -276,11 +287,21 @@ def train(
 
     torch.manual_seed(tc.seed)
     stats = (np.asarray(arrays["norm_mean"], np.float32), np.asarray(arrays["norm_scale"], np.float32))
-    model, (mean, scale) = build_model(tc, sizes, init, stats)
+    joint_stats = None
+    if tc.arch == "joint-space":
+        lack = [k for k in ("joints", "joints_valid", "joint_mean", "joint_scale") if k not in arrays]
+        if lack:
+            raise StageError(f"arch 'joint-space' trains on IK-retargeted joints; the tokenized dataset lacks {lack} "
+                             "(tokenize with the 'joints' slot fed by ik_retarget)")
+        joint_stats = (np.asarray(arrays["joint_mean"], np.float32), np.asarray(arrays["joint_scale"], np.float32))
+    model, (mean, scale) = build_model(tc, sizes, init, stats, joint_stats)
     model.to(device)
     cfg = model.cfg
-    train_ds = PolicyDataset(arrays, split="train", n_obs=cfg.n_obs, horizon=cfg.horizon, mean=mean, scale=scale)
-    val_ds = PolicyDataset(arrays, split="val", n_obs=cfg.n_obs, horizon=cfg.horizon, mean=mean, scale=scale)
+    ds_kw = dict(n_obs=cfg.n_obs, horizon=cfg.horizon, mean=mean, scale=scale)
+    if cfg.joint_space:
+        ds_kw.update(action="joints", joint_mean=model.act_mean.cpu().numpy(), joint_scale=model.act_scale.cpu().numpy())
+    train_ds = PolicyDataset(arrays, split="train", **ds_kw)
+    val_ds = PolicyDataset(arrays, split="val", **ds_kw)
     if len(train_ds) == 0:
         raise StageError("the tokenized dataset has no training sample (no valid hand frame outside the val split)")
     if cfg.use_contact:
@@ -397,15 +418,25 @@ def train(
         _plot(history, out / "loss.png")
         doc = {"model": cfg.to_dict(), "train": _jsonable(dataclasses.asdict(tc)),
                "init": None if init is None else str(init),
-               "normalisation": {"mean": [float(x) for x in np.ravel(mean)], "scale": float(np.ravel(scale)[0])},
+               "normalisation": _norm_doc(model, mean, scale),
                "metrics": metrics}
         doc["language"] = language
+        if cfg.joint_space:
+            doc["joint_names"] = None if joint_names is None else list(joint_names)
         save_policy(model, out / WEIGHTS, {"train": doc["train"], "normalisation": doc["normalisation"],
-                                           "language": language})
+                                           "language": language, "joint_names": doc.get("joint_names")})
         (out / CONFIG).write_text(json.dumps(doc, indent=2, sort_keys=True, default=str))
     if world > 1:
         dist.barrier()
     return TrainResult(out, out / WEIGHTS, doc, metrics, history)
+
+
+def _norm_doc(model, mean, scale) -> dict:
+    doc = {"mean": [float(x) for x in np.ravel(mean)], "scale": float(np.ravel(scale)[0])}
+    if model.cfg.joint_space:
+        doc["joint_mean"] = [float(x) for x in model.act_mean.cpu()]
+        doc["joint_scale"] = [float(x) for x in model.act_scale.cpu()]
+    return doc
 
 
 def _jsonable(d: dict) -> dict:

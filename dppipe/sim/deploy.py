@@ -20,6 +20,9 @@ The closed loop (paper, "Deployment"), once per policy call:
    the previous solution, in the robot model's frame), and contact-force injection adds the per-finger
    closing offsets ramped in while the predicted contact probability is over the threshold
    (`ForceInjector`). Policies without a contact head (Point Policy) get the same IK without offsets.
+   A joint-space policy (the VITRA-style baseline) sees the robot's joint state as its hand token and
+   predicts joint angles: its chunk is used directly as joint targets, clipped to the joint limits, with
+   no IK and no force injection (it has no contact head).
 5. Re-planning: a new chunk when the current one is used up (`control: replan`, the paper's), or every
    `replan_every` steps with temporal ensembling (`control: ensemble`, ACT's: every chunk that covers the
    moment votes, weights exp(-m * i) with i = 0 the oldest).
@@ -464,6 +467,12 @@ class _Robot:
             return self.inject.update_bits(bits, self.q)
         return self.q.copy()
 
+    def joint_targets(self, q: np.ndarray) -> np.ndarray:
+        """A joint-space policy's joint angles, clipped to the actuated joints' limits (no IK)."""
+        self.q = self.kin.clip(np.asarray(q, np.float64))
+        self._last_target = None
+        return self.q.copy()
+
     def after_step(self) -> np.ndarray:
         """The robot's keypoints after a control step; records how far they are from the step's target."""
         kp = self.env.keypoints()
@@ -485,12 +494,12 @@ def _target_fell(env) -> bool:
 
 
 class _Chunk:
-    """A predicted chunk and where it sits in time: frame j at t0 + (j + 1) / fps; frame -1 is the hand
-    at the observation."""
+    """A predicted chunk (keypoints (H, 6, 3), or joint angles (H, A) of a joint-space policy) and where it
+    sits in time: frame j at t0 + (j + 1) / fps; frame -1 is the hand at the observation."""
 
     def __init__(self, t0: float, fps: float, current: np.ndarray, kp: np.ndarray, prob: np.ndarray | None):
         self.t0, self.fps = t0, fps
-        self.kp = np.concatenate([current[None], kp])  # (H + 1, 6, 3)
+        self.kp = np.concatenate([current[None], kp])  # (H + 1, 6, 3) or (H + 1, A)
         self.prob = prob  # (H, 5) contact probabilities | None
         self.H = len(kp)
 
@@ -511,12 +520,22 @@ def run_trial(policy, env, cfg: DeployConfig = DeployConfig(), *, seed: int = 0,
     """One closed-loop trial of `policy` in `env` (freshly reset) until success, a drop or the timeout."""
     dt = 1.0 / CONTROL_HZ
     robot = _Robot(env, cfg, kin)
+    joint_space = bool(getattr(policy.cfg, "joint_space", False))
+    if joint_space:
+        names_q = getattr(policy, "joint_names", None)
+        if names_q is not None and list(names_q) != list(env.actuated_joints):
+            raise ConfigError(f"the joint-space policy acts on joints {list(names_q)}; this robot's are "
+                              f"{list(env.actuated_joints)}")
+        if policy.cfg.action_dim != len(env.actuated_joints):
+            raise ConfigError(f"the joint-space policy predicts {policy.cfg.action_dim} joints; this robot has "
+                              f"{len(env.actuated_joints)} ({list(env.actuated_joints)})")
     names = observed_objects(env, cfg.observe)
     perceive = Perception(env, cfg.perception, cfg.z_range_m, seed=seed, names=names)
     n_steps = int(round(cfg.timeout_s * CONTROL_HZ))
     every = cfg.replan_every or (1 if cfg.control == "ensemble" else None)
     hold = max(1, int(round(cfg.success_hold_s * CONTROL_HZ)))
-    hist_kp, hist_c = [env.keypoints()], [np.zeros(5, np.uint8)]  # per control step, at its start
+    # per control step, at its start: the hand token (keypoints, or the joint state of a joint-space policy)
+    hist_kp, hist_c = [env.qpos() if joint_space else env.keypoints()], [np.zeros(5, np.uint8)]
     chunks: list[_Chunk] = []
     frames = [] if record else None
     last_call, calls, ok_run, reason, step = -10**9, 0, 0, "timeout", 0
@@ -532,8 +551,8 @@ def run_trial(policy, env, cfg: DeployConfig = DeployConfig(), *, seed: int = 0,
             con = np.stack([hist_c[b] for b in back])
             chunk = policy.predict(instruction=env.instruction, obj_names=names, obj_points=pts, obj_valid=valid,
                                    hand=hand, contacts=con)
-            chunks.append(_Chunk(t, cfg.policy_fps, hist_kp[step], chunk.keypoints.astype(np.float64),
-                                 chunk.contact_prob))
+            act = chunk.joints if joint_space else chunk.keypoints
+            chunks.append(_Chunk(t, cfg.policy_fps, hist_kp[step], act.astype(np.float64), chunk.contact_prob))
             if cfg.control == "replan":
                 chunks = chunks[-1:]
             last_call, calls = step, calls + 1
@@ -547,9 +566,13 @@ def run_trial(policy, env, cfg: DeployConfig = DeployConfig(), *, seed: int = 0,
             chunks = live
         else:
             target, prob = live[-1].at(t + dt)
-        ctrl = robot.targets(target, bits=None if prob is None else prob > cfg.contact_threshold)
+        if joint_space:
+            ctrl = robot.joint_targets(target)
+        else:
+            ctrl = robot.targets(target, bits=None if prob is None else prob > cfg.contact_threshold)
         env.step(ctrl)
-        hist_kp.append(robot.after_step())
+        kp = robot.after_step()
+        hist_kp.append(env.qpos() if joint_space else kp)
         hist_c.append(robot.inject.grip.astype(np.uint8))
         if record:
             frames.append(env.render_stereo()[0])
