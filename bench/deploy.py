@@ -13,6 +13,10 @@ Figures (one JSON line each on stdout, fractions 0-1):
   with the contact channel; no-pretrain is dpp fine-tuned from scratch; point-policy is trained from
   scratch without contacts and deployed with IK and no closing offsets. The simulated counterpart of the
   paper's Tables 1 and 3, printed as a markdown table on stderr.
+- success_joint-space_<object>, success_joint-space_avg: the paper's VITRA-style baseline, the same
+  transformer on the robot's joint angles: the demonstrations' keypoints retargeted offline by IK (the
+  ik_retarget stage's solver and defaults), trained from scratch (no joint-space pretraining corpus here),
+  deployed with its chunks as joint targets (no IK, no force injection).
 
 Training data are the demonstrations' ground truth, not the extraction pipeline's output: keypoints and
 contacts as recorded, object points lifted from the ground-truth masks and depth maps with the
@@ -39,7 +43,21 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench.common import figure, note, parser  # noqa: E402
 
 OBJECTS = ("bottle", "box", "ball", "towel", "teddy")
-ARCHS = ("dpp", "no-ar", "point-policy", "no-pretrain")
+ARCHS = ("dpp", "no-ar", "point-policy", "no-pretrain", "joint-space")
+
+
+def with_joints(ep, kin, T_base_from_cam):
+    """`ep` with its keypoints retargeted onto the robot by the offline IK (ik_retarget's defaults)."""
+    import dataclasses
+
+    from dppipe.robot.ik import retarget
+    from dppipe.robot.kinematics import transform_points
+    from stages.ik_retarget import Params as IKParams
+
+    p = IKParams()
+    r = retarget(transform_points(T_base_from_cam, np.asarray(ep.keypoints, np.float64)), kin, solver=p.solver,
+                 config=p.ik_config())
+    return dataclasses.replace(ep, joints=r.q, joints_valid=r.reachable), float(r.reachable.mean())
 
 
 def lifted_episode(folder: Path, seed: int, targets_only: bool, contacts: bool):
@@ -89,7 +107,10 @@ def main() -> None:
     from dppipe.policy.train import load_policy, train
     from dppipe.policy.inference import PolicyRunner
     from dppipe.sim.deploy import DeployConfig, Protocol, evaluate, load_demo, replay_demo, results_table
+    from dppipe.robot.kinematics import RobotKinematics
+    from dppipe.sim import world as W
     from dppipe.sim.synth import synthesize
+    from stages.ik_retarget import DEFAULT_ROBOT, resolve_robot_path
 
     q = args.quick
     res = (160, 90)
@@ -140,7 +161,14 @@ def main() -> None:
 
     # --- training ----------------------------------------------------------------------------------------
     t0 = time.perf_counter()
-    ft_arrays, _ = tokenize([lifted_episode(d, 0, True, True) for d in demos], embed=L.embed, val_fraction=0.0)
+    ft_eps = [lifted_episode(d, 0, True, True) for d in demos]
+    ft_arrays, _ = tokenize(ft_eps, embed=L.embed, val_fraction=0.0)
+    kin = RobotKinematics.load(resolve_robot_path(DEFAULT_ROBOT))
+    T_base_from_cam = kin.T_base_from_camera(W.Camera().T_mj_from_cam())
+    retargeted = [with_joints(ep, kin, T_base_from_cam) for ep in ft_eps]
+    js_arrays, _ = tokenize([ep for ep, _ in retargeted], embed=L.embed, val_fraction=0.0)
+    reach = float(np.mean([f for _, f in retargeted]))
+    note(f"retargeted {len(ft_eps)} demonstrations by IK: {reach:.1%} of frames reachable")
     pre_arrays, _ = tokenize([lifted_episode(d, 0, False, False) for d in diverse], embed=L.embed, val_fraction=0.0)
     note(f"tokenized {len(demos)} + {len(diverse)} episodes in {time.perf_counter() - t0:.0f}s")
 
@@ -160,6 +188,8 @@ def main() -> None:
         "no-ar": fit("no-ar", ft_arrays, stage="finetune", arch="no-ar", init=pre_noar, steps=steps_ft),
         "point-policy": fit("point-policy", ft_arrays, stage="finetune", arch="point-policy", steps=steps_ft),
         "no-pretrain": fit("no-pretrain", ft_arrays, stage="finetune", arch="dpp", steps=steps_ft),
+        "joint-space": fit("joint-space", js_arrays, stage="finetune", arch="joint-space", steps=steps_ft,
+                           joint_names=list(kin.joint_names)),
     }
 
     # --- closed loop ---------------------------------------------------------------------------------
@@ -168,7 +198,8 @@ def main() -> None:
     rows = {}
     for arch, path in ckpts.items():
         t1 = time.perf_counter()
-        ev = evaluate(PolicyRunner(load_policy(path), L.embed), proto, cfg)
+        names = list(kin.joint_names) if arch == "joint-space" else None
+        ev = evaluate(PolicyRunner(load_policy(path), L.embed, joint_names=names), proto, cfg)
         wall = time.perf_counter() - t1
         counts = ev.counts()
         rows[arch] = counts
@@ -178,14 +209,18 @@ def main() -> None:
                       control=cfg.control, model=sizes, steps_pretrain=steps_pre if arch in ("dpp", "no-ar") else 0,
                       steps_finetune=steps_ft, batch_size=opt["batch_size"], lr=opt["lr"],
                       demos_finetune=len(demos), demos_pretrain=len(diverse) if arch in ("dpp", "no-ar") else 0,
-                      tracking_mm_median=float(np.nanmedian(ev.tracking_mm)), s_per_trial=round(wall / len(ev.success), 1))
+                      s_per_trial=round(wall / len(ev.success), 1))
+        if arch == "joint-space":  # no keypoint targets to track; the share of demonstration frames IK reached
+            common["ik_reachable_fraction"] = round(reach, 4)
+        else:
+            common["tracking_mm_median"] = float(np.nanmedian(ev.tracking_mm))
         for o in OBJECTS:
             k, n = counts[o]
             figure(f"success_{arch}_{o}", k / n, "fraction", "paper (real robot): dpp 0.958/0.75/0.708/0.875/0.792",
                    successes=k, **common)
         md, table = results_table({arch: counts}, OBJECTS)
         figure(f"success_{arch}_avg", table["rows"][0]["avg"]["rate"], "fraction",
-               "paper (real robot): dpp 0.817, no-ar 0.375, no-pretrain 0.675, point-policy 0.084", **common)
+               "paper (real robot): dpp 0.817, no-ar 0.375, no-pretrain 0.675, point-policy 0.084; VITRA (joint space): 0.042 on towel, 0.0 on the other four", **common)
     md, _ = results_table(rows, OBJECTS, title="Closed loop in simulation (synthesized human demonstrations)")
     note(md)
     note(f"bench/deploy.py done in {(time.perf_counter() - t_all) / 60:.1f} min; work folder {work}")
