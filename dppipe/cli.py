@@ -254,7 +254,7 @@ def tokenize_cmd(sources: SourcesArg = None, manifest: ManifestOpt = None, store
 def train_cmd(
     sources: SourcesArg = None,
     stage: Annotated[str, typer.Option("--stage", help="pretrain | finetune")] = "finetune",
-    arch: Annotated[Optional[str], typer.Option(help="dpp | no-ar | point-policy")] = None,
+    arch: Annotated[Optional[str], typer.Option(help="dpp | no-ar | point-policy | joint-space")] = None,
     from_: Annotated[Optional[str], typer.Option("--from", help="none, or the pretrain step/ref to start from")] = None,
     steps: Annotated[Optional[int], typer.Option(help="Optimiser steps.")] = None,
     manifest: ManifestOpt = None,
