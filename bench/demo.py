@@ -36,12 +36,16 @@ def main():
         t0 = time.perf_counter()
         second = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
         rerun = time.perf_counter() - t0
-        hit = '"counts": {"HIT":' in second.stdout
+        import json
+
+        last = [ln for ln in second.stdout.splitlines() if ln.startswith('{"demo_minutes"')]
+        counts = json.loads(last[-1])["counts"] if last else {}
+        hit = bool(counts) and set(counts) == {"HIT"}
         settings = dict(manifest="manifests/smoke/demo.yaml", quick=args.quick, workers=2,
                         pretrain_episodes=doc["synth"]["pretrain"]["episodes"],
                         task_episodes=doc["synth"]["task"]["episodes"], ok=first.returncode == 0)
         figure("demo_minutes", round(minutes, 2), "min", "< 30 min on this 2-core machine", **settings)
-        figure("demo_rerun_s", round(rerun, 2), "s", "seconds, all cache hits", all_hits=hit, **settings)
+        figure("demo_rerun_s", round(rerun, 2), "s", "seconds, all cache hits", all_hits=hit, counts=counts, **settings)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
