@@ -378,7 +378,9 @@ class Writer:
         try:
             if store.local:
                 (self.staging / MANIFEST).write_text(text)
-                Path(final).parent.mkdir(parents=True, exist_ok=True)
+                parent = os.path.dirname(final)
+                if not os.path.isdir(parent):
+                    os.makedirs(parent, exist_ok=True)
                 try:
                     os.rename(self.staging, final)
                 except OSError:
@@ -402,7 +404,8 @@ class Writer:
             self.committed = True
             return True
         finally:
-            self.abort()
+            if not self.committed or not store.local:
+                self.abort()
 
     def abort(self) -> None:
         shutil.rmtree(self.staging, ignore_errors=True)

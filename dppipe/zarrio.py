@@ -53,9 +53,20 @@ def array_meta(arr: np.ndarray, chunks: tuple[int, ...], compress: bool) -> dict
     }
 
 
+def _write(path, data: bytes | str) -> None:
+    """Create and write one file (a new one: staging folders are private to their writer)."""
+    view = memoryview(data.encode() if isinstance(data, str) else data).cast("B")
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    try:
+        while view:
+            view = view[os.write(fd, view):]
+    finally:
+        os.close(fd)
+
+
 def write_group(folder: Path) -> None:
     folder.mkdir(parents=True, exist_ok=True)
-    (folder / "zarr.json").write_text(GROUP_META)
+    _write(os.path.join(folder, "zarr.json"), GROUP_META)
 
 
 def write_array(folder: Path, name: str, arr: np.ndarray, chunk_bytes: int, compress: bool) -> None:
@@ -65,15 +76,15 @@ def write_array(folder: Path, name: str, arr: np.ndarray, chunk_bytes: int, comp
         raise TypeError(f"array '{name}': dtype {arr.dtype} is not stored (use one of {sorted(_DTYPES)})")
     if arr.dtype.byteorder == ">":
         arr = arr.astype(arr.dtype.newbyteorder("<"))
-    node = folder / name
-    node.mkdir(parents=True)
+    node = os.path.join(folder, name)
+    os.mkdir(node)
     codec = None
     if arr.ndim == 0:
         raise TypeError(f"array '{name}' is 0-d; keep scalars in attrs")
     row = max(1, math.prod(arr.shape[1:]) * arr.dtype.itemsize)
     rows = max(1, min(arr.shape[0], chunk_bytes // row)) if arr.shape[0] else 1
     chunks = (rows, *[max(1, s) for s in arr.shape[1:]])
-    (node / "zarr.json").write_text(json.dumps(array_meta(arr, chunks, compress)))
+    _write(os.path.join(node, "zarr.json"), json.dumps(array_meta(arr, chunks, compress)))
     if arr.size == 0:
         return
     codec = _blosc(arr.dtype) if compress else None
@@ -85,8 +96,7 @@ def write_array(folder: Path, name: str, arr: np.ndarray, chunk_bytes: int, comp
             pad[: block.shape[0]] = block
             block = pad
         data = codec.encode(block) if codec else memoryview(np.ascontiguousarray(block)).cast("B")
-        with open(node / f"{i}{tail}", "wb") as f:
-            f.write(data)
+        _write(os.path.join(node, f"{i}{tail}"), data)
 
 
 def read_array(get: Callable[[str], bytes | None], meta: dict) -> np.ndarray | None:
