@@ -255,7 +255,7 @@ def train_cmd(
     sources: SourcesArg = None,
     stage: Annotated[str, typer.Option("--stage", help="pretrain | finetune")] = "finetune",
     arch: Annotated[Optional[str], typer.Option(help="dpp | no-ar | point-policy | joint-space")] = None,
-    from_: Annotated[Optional[str], typer.Option("--from", help="none, or the pretrain step/ref to start from")] = None,
+    from_: Annotated[Optional[str], typer.Option("--from", help="none (from scratch), or the step to start from")] = None,
     steps: Annotated[Optional[int], typer.Option(help="Optimiser steps.")] = None,
     manifest: ManifestOpt = None,
     store: StoreOpt = "",
@@ -265,9 +265,10 @@ def train_cmd(
     if stage not in ("pretrain", "finetune"):
         raise DppipeError(f"--stage must be pretrain or finetune, got '{stage}'")
     pipe, base = _load(manifest)
-    if from_ == "none":
+    if from_ is not None:  # `none`: train from scratch; else the step whose checkpoint to start from
+        init = None if from_ == "none" else pipe.step(from_).step_id
         pipe = pipe.model_copy(update={"steps": [
-            s.model_copy(update={"inputs": {k: v for k, v in s.inputs.items() if k != "init"}}) if s.step_id == stage else s
+            s.model_copy(update={"inputs": {**s.inputs, "init": init}}) if s.step_id == stage else s
             for s in pipe.steps]})
     pipe = _override(pipe, [stage], {k: v for k, v in {"arch": arch, "steps": steps}.items() if v is not None})
     summary = _run_pipeline(_subpipeline(pipe, [stage]), base, store or None, sources, workers)

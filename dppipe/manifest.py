@@ -190,8 +190,9 @@ class Step(Frozen):
     stage: str = Field(description="A registered stage name.")
     id: str | None = Field(default=None, description="Step id; defaults to the stage name.")
     params: dict[str, Any] = Field(default_factory=dict, description="The stage's Params, validated.")
-    inputs: dict[str, str] = Field(
-        default_factory=dict, description="slot -> step id, overriding the slot's default upstream step."
+    inputs: dict[str, str | None] = Field(
+        default_factory=dict,
+        description="slot -> step id, overriding the slot's default upstream step; null leaves an optional slot empty.",
     )
     ref: str | None = Field(default=None, description="Name a ref to this step's output (set stages).")
     sources: str | None = Field(

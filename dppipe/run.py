@@ -148,6 +148,11 @@ def plan(
         slot_steps: dict[str, str | None] = {}
         for slot, decl in stage.slots.items():
             up = step.inputs.get(slot, decl.default)
+            if up is None:
+                if not decl.optional:
+                    raise ConfigError(f"step '{step.step_id}': slot '{slot}' of stage '{stage.name}' is not optional")
+                slot_steps[slot] = None
+                continue
             if up not in keys:
                 if decl.optional:
                     slot_steps[slot] = None

@@ -95,3 +95,22 @@ class TAfter(Stage):
 
     def run(self, ctx):
         return Outputs(arrays={"scaled": ctx.inputs["total"].array("total") * ctx.params.scale})
+
+
+class OptParams(Frozen):
+    pass
+
+
+@register
+class TOpt(Stage):
+    name = "t_opt"
+    version = "1"
+    Params = OptParams
+    mode = "set"
+    slots = {"maybe": Slot(default="t_sum", optional=True)}
+
+    def outputs(self, p):
+        return {"given": ArraySpec("bool", (1,))}
+
+    def run(self, ctx):
+        return Outputs(arrays={"given": np.array([ctx.inputs.get("maybe") is not None])})

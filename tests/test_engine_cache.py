@@ -190,3 +190,26 @@ def test_downstream_of_a_rekeyed_set_step_reads_what_it_produced(tmp_path):
     after = store.open("t_after", s.keys[("t_after", None)])
     assert after.spec.inputs["total"] == s.keys[("t_sum", None)]
     assert store.open("t_sum", s.keys[("t_sum", None)]).attrs["episodes"] == ["ep0", "ep2"]
+
+
+def test_null_input_leaves_an_optional_slot_empty(world):
+    """`inputs: {slot: null}` unbinds an optional slot from its default step (`train --from none`)."""
+    import yaml
+
+    from dppipe.errors import ConfigError
+
+    tmp_path, store, videos, _ = world
+    base = yaml.safe_load((tmp_path / "pipe.yaml").read_text())
+    for inputs, given in (({}, True), ({"maybe": None}, False)):
+        doc = dict(base, steps=base["steps"] + [{"stage": "t_opt", "inputs": inputs}])
+        (tmp_path / "opt.yaml").write_text(yaml.safe_dump(doc))
+        pipe, _ = load_pipeline(tmp_path / "opt.yaml")
+        s = Runner(store).run(plan(pipe, store, videos))
+        art = store.open("t_opt", s.keys[("t_opt", None)])
+        assert bool(art.array("given")[0]) is given
+        assert ("maybe" in art.spec.inputs) is given
+    doc = dict(base, steps=base["steps"] + [{"stage": "t_after", "inputs": {"total": None}}])
+    (tmp_path / "bad.yaml").write_text(yaml.safe_dump(doc))
+    pipe, _ = load_pipeline(tmp_path / "bad.yaml")
+    with pytest.raises(ConfigError, match="slot 'total' of stage 't_after' is not optional"):
+        plan(pipe, store, videos)
