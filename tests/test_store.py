@@ -229,3 +229,25 @@ def test_multi_chunk_arrays_roundtrip(tmp_path, monkeypatch):
     with store.writer(spec) as w:
         w.write_array("x", x)
     assert np.array_equal(store.open("t_double", spec.key).array("x"), x)
+
+
+def test_status_flags_code_changed_without_a_version_bump(tmp_path):
+    from dppipe.testing import make_episode
+    from tests.engine_fixtures import write_pipeline
+
+    make_episode(tmp_path / "v", "e0", n_frames=3, size=(32, 24))
+    pipe = write_pipeline(tmp_path / "p.yaml", sources=tmp_path / "v", t_double={"fail_on": ["e0"]})
+    store = str(tmp_path / "cache")
+    r = CliRunner().invoke(app, ["run", str(pipe), "--store", store])
+    assert r.exit_code == 1
+    r = CliRunner().invoke(app, ["status", "--store", store])
+    assert "1 failures" in r.output and "e0: told to fail" in r.output
+    # an artifact whose recorded code fingerprint differs from the stage's code today, same version
+    st = Store(store)
+    key = next(k for s, k in st.iter_keys("ingest"))
+    path = tmp_path / "cache" / "ingest" / key[:2] / key / "manifest.json"
+    doc = json.loads(path.read_text())
+    doc["code_fingerprint"] = "0" * 64
+    path.write_text(json.dumps(doc))
+    r = CliRunner().invoke(app, ["status", "--store", store])
+    assert "stage code that has changed since" in r.output and key[:12] in r.output
