@@ -62,6 +62,16 @@ def synth_success(n: int):
          note="physics identical to rendered synthesis; rendering skipped")
 
 
+def _fetched_model() -> str | None:
+    """The model `dppipe models fetch` built (`make test` / `make demo` build it), if there is one."""
+    try:
+        from dppipe.vision.models import hand_landmarker_model
+
+        return str(hand_landmarker_model()[0])
+    except Exception:
+        return None
+
+
 def synth_speed_and_detection(hand_model: str | None, n_detect: int):
     from dppipe.sim.synth import synthesize
 
@@ -131,7 +141,7 @@ def physics_and_render():
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="1 trial per cell, fewer episodes")
-    ap.add_argument("--hand-model", default=os.environ.get("DPPIPE_HAND_LANDMARKER"))
+    ap.add_argument("--hand-model", default=os.environ.get("DPPIPE_HAND_LANDMARKER") or _fetched_model())
     a = ap.parse_args()
     physics_and_render()
     oracle(1 if a.quick else 6)
