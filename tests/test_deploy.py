@@ -24,14 +24,6 @@ RES = (128, 72)
 TINY = dict(n_layer=1, n_head=2, n_embd=16, pointnet_width=16, horizon=4)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def tiny_model(arch="dpp", contact=True, seed=0):
     torch.manual_seed(seed)
     m = PointPolicy(PolicyConfig(arch=arch, use_contact=contact, **TINY))

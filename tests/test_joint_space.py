@@ -21,14 +21,6 @@ N_JOINTS = 13
 TINY = dict(n_layer=1, n_head=2, n_embd=32, pointnet_width=16, horizon=4)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _joints(ep, rng):
     """Smooth joint trajectories that follow the hand (a stand-in for IK output), a few unreachable."""
     T = ep.n_frames

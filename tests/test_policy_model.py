@@ -10,15 +10,6 @@ from dppipe.policy.synthetic import make_arrays
 
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Two torch threads on a shared 2-core machine spin against each other; tiny models want one."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 TINY = dict(n_layer=2, n_head=2, n_embd=32, pointnet_width=32)
 
 

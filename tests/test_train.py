@@ -17,15 +17,6 @@ from dppipe.policy.train import evaluate, load_policy, train
 
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Two torch threads on a shared 2-core machine spin against each other; tiny models want one."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 TINY = dict(n_layer=2, n_head=2, n_embd=32, pointnet_width=32, horizon=8)
 FAST = dict(batch_size=16, log_every=5, val_samples=32)
 
