@@ -60,13 +60,9 @@ def _stderr_console():
 
 
 def main() -> None:  # pragma: no cover - entry point
-    # native libraries (LiteRT under mediapipe, TensorFlow-style logging) stay quiet unless asked
-    os.environ.setdefault("GLOG_minloglevel", "2")
-    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-    os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+    from dppipe.runtime import set_defaults
+
+    set_defaults()
     try:
         app()
     except DppipeError as exc:

@@ -2,11 +2,9 @@ import os
 import sys
 from pathlib import Path
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
-os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
-os.environ.setdefault("GLOG_minloglevel", "2")
+from dppipe.runtime import set_defaults  # noqa: E402
+
+set_defaults()
 # one intra-op thread per test process (torch reads this when first imported): on two busy cores, two
 # torch threads spin against each other and tiny models gain nothing from more
 os.environ.setdefault("OMP_NUM_THREADS", "1")
