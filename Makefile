@@ -43,7 +43,12 @@ demo: venv
 test: venv
 	$(VENV)/bin/python -m pytest
 
-bench: venv
+BENCH_STAMP := $(VENV)/.bench-stamp
+$(BENCH_STAMP): pyproject.toml | $(STAMP)
+	$(VENV)/bin/python -m pip install -q -e '.[test,bench]'
+	@touch $@
+
+bench: venv $(BENCH_STAMP)
 	@for f in bench/*.py; do echo "# $$f" >&2; $(VENV)/bin/python $$f $(BENCH_ARGS) || exit 1; done
 
 clean-venv:
