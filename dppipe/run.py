@@ -351,12 +351,13 @@ class ProcessExecutor(Executor):
         import concurrent.futures as cf
         import multiprocessing as mp
 
+        from dppipe.runtime import threads_per_worker
         from dppipe.stage import registered_modules
 
         self.workers = workers
         self._pool = cf.ProcessPoolExecutor(
             max_workers=workers, mp_context=mp.get_context("spawn"),
-            initializer=_init_worker, initargs=(registered_modules(),),
+            initializer=_init_worker, initargs=(registered_modules(), threads_per_worker(workers)),
         )
 
     def map(self, tasks):
@@ -375,9 +376,13 @@ class ProcessExecutor(Executor):
         self._pool.shutdown(wait=True, cancel_futures=True)
 
 
-def _init_worker(modules: list[str]) -> None:
-    """Workers register the same stages as the parent (incl. plugins and test stages)."""
+def _init_worker(modules: list[str], threads: int = 1) -> None:
+    """Workers share the cores (a thread budget each) and register the parent's stages (incl. plugins)."""
     import importlib
+
+    from dppipe.runtime import limit_threads
+
+    limit_threads(threads)
 
     for mod in modules:
         importlib.import_module(mod)

@@ -144,3 +144,20 @@ def test_cli_error_is_one_line_and_exit_1(tmp_path):
     assert r.stderr.strip().splitlines() == [
         f"error: {bad}: unknown key 'steps.0.parms'; valid keys: id, inputs, params, prefer_ref, ref, sources, stage"
     ]
+
+
+def test_pool_workers_get_a_thread_budget_and_keep_user_settings(monkeypatch):
+    from dppipe.run import ProcessExecutor
+    from dppipe.runtime import limit_threads, threads_per_worker
+
+    monkeypatch.delenv("OPENCV_FOR_THREADS_NUM", raising=False)
+    monkeypatch.setenv("MKL_NUM_THREADS", "3")  # the user's own choice wins
+    ex = ProcessExecutor(2)
+    try:
+        got = {v: ex._pool.submit(os.getenv, v).result(timeout=60) for v in ("OPENCV_FOR_THREADS_NUM", "MKL_NUM_THREADS")}
+    finally:
+        ex.close()
+    assert got == {"OPENCV_FOR_THREADS_NUM": str(threads_per_worker(2)), "MKL_NUM_THREADS": "3"}
+    assert threads_per_worker(10_000) == 1
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    assert limit_threads(2)["OPENBLAS_NUM_THREADS"] == "2"
