@@ -5,6 +5,10 @@ in the MediaPipe/OpenPose order, are the origins of its segment bodies plus the 
 
     0 wrist; 1-4 thumb CMC, MCP, IP, tip; 5-8 index MCP, PIP, DIP, tip; ... 17-20 pinky.
 
+That is the definition users of MediaPipe/OpenPose/MANO keypoints expect: the wrist is the wrist joint
+centre at the base of the palm, and a tip is the end of the finger on the skin (as MANO's fingertip
+vertices 744/320/443/554/671), not a point inside the fingertip.
+
 The hand frame (body `hh_palm`): z from the wrist towards the middle finger, x out of the palm, y towards
 the thumb, the same convention as the robot hand's.
 """

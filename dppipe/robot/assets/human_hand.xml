@@ -5,10 +5,13 @@ Run `python -m dppipe.robot.assets.make_human_hand` (needs scikit-image, only he
 
 Kinematics: wrist (a free body welded to a mocap body), thumb CMC (flexion + abduction), MCP, IP;
 fingers MCP (flexion + abduction), PIP, DIP: 20 position-controlled joints, 21 keypoints (bodies'
-origins + tip sites, MediaPipe order). Adult proportions (palm 95 mm wrist->middle MCP, middle finger
-45/28/24 mm, from anthropometric hand surveys, e.g. Buchholz et al. 1992 segment-length ratios of a
-~190 mm hand) that differ from the robot hand's (index 32.1 + 45.3 mm, palm 106 mm): that difference
-is the embodiment gap.
+origins + tip sites, MediaPipe order). The keypoints follow the definition MediaPipe/OpenPose/MANO users
+expect: the wrist is the wrist joint centre at the base of the palm (the palm body's origin), and each
+tip site lies on the skin at the end of the finger, as MANO's fingertip vertices 744/320/443/554/671 do:
+the distal segment's length plus the radius of its rounded end (`tip_on_skin`). Adult proportions
+(palm 95 mm wrist->middle MCP, middle finger 45/28/24 mm, from anthropometric hand surveys, e.g.
+Buchholz et al. 1992 segment-length ratios of a ~190 mm hand) that differ from the robot hand's
+(index 32.1 + 45.3 mm, palm 106 mm): that difference is the embodiment gap.
 
 Skin: one mesh made once by marching cubes on a smooth-union signed distance field of the rest pose
 (capsule phalanges, a rounded-box palm, a thenar pad, a tapered forearm; the smooth union makes the
@@ -48,7 +51,7 @@ when rendering); they move objects (contype 2 / conaffinity 1, like the robot).
           <body name="hh_thumb3" pos="0 0 0.032">
             <joint name="hh_thumb_ip" class="hh_tflex" axis="1 0 0"/>
             <geom class="hh_col" fromto="0 0 0 0 0 0.018019999999999998" size="0.0088"/>
-            <site name="hh_thumb_tip" pos="0 0 0.024" size="0.003"/>
+            <site name="hh_thumb_tip" pos="0 0 0.03398" size="0.003"/>
           </body>
         </body>
       </body>
@@ -62,7 +65,7 @@ when rendering); they move objects (contype 2 / conaffinity 1, like the robot).
           <body name="hh_index3" pos="0 0 0.025">
             <joint name="hh_index_dip" class="hh_flex" axis="0 1 0"/>
             <geom class="hh_col" fromto="0 0 0 0 0 0.014048000000000001" size="0.0076"/>
-            <site name="hh_index_tip" pos="0 0 0.019000000000000003" size="0.003"/>
+            <site name="hh_index_tip" pos="0 0 0.027952" size="0.003"/>
           </body>
         </body>
       </body>
@@ -76,7 +79,7 @@ when rendering); they move objects (contype 2 / conaffinity 1, like the robot).
           <body name="hh_middle3" pos="0 0 0.028">
             <joint name="hh_middle_dip" class="hh_flex" axis="0 1 0"/>
             <geom class="hh_col" fromto="0 0 0 0 0 0.015732" size="0.0079"/>
-            <site name="hh_middle_tip" pos="0 0 0.020999999999999998" size="0.003"/>
+            <site name="hh_middle_tip" pos="0 0 0.030268" size="0.003"/>
           </body>
         </body>
       </body>
@@ -90,7 +93,7 @@ when rendering); they move objects (contype 2 / conaffinity 1, like the robot).
           <body name="hh_ring3" pos="0 0 0.027">
             <joint name="hh_ring_dip" class="hh_flex" axis="0 1 0"/>
             <geom class="hh_col" fromto="0 0 0 0 0 0.015205999999999997" size="0.0074"/>
-            <site name="hh_ring_tip" pos="0 0 0.019999999999999997" size="0.003"/>
+            <site name="hh_ring_tip" pos="0 0 0.028794" size="0.003"/>
           </body>
         </body>
       </body>
@@ -104,7 +107,7 @@ when rendering); they move objects (contype 2 / conaffinity 1, like the robot).
           <body name="hh_pinky3" pos="0 0 0.02">
             <joint name="hh_pinky_dip" class="hh_flex" axis="0 1 0"/>
             <geom class="hh_col" fromto="0 0 0 0 0 0.012995999999999999" size="0.0065"/>
-            <site name="hh_pinky_tip" pos="0 0 0.017" size="0.003"/>
+            <site name="hh_pinky_tip" pos="0 0 0.025004" size="0.003"/>
           </body>
         </body>
       </body>

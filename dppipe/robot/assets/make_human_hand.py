@@ -4,10 +4,13 @@ Run `python -m dppipe.robot.assets.make_human_hand` (needs scikit-image, only he
 
 Kinematics: wrist (a free body welded to a mocap body), thumb CMC (flexion + abduction), MCP, IP;
 fingers MCP (flexion + abduction), PIP, DIP: 20 position-controlled joints, 21 keypoints (bodies'
-origins + tip sites, MediaPipe order). Adult proportions (palm 95 mm wrist->middle MCP, middle finger
-45/28/24 mm, from anthropometric hand surveys, e.g. Buchholz et al. 1992 segment-length ratios of a
-~190 mm hand) that differ from the robot hand's (index 32.1 + 45.3 mm, palm 106 mm): that difference
-is the embodiment gap.
+origins + tip sites, MediaPipe order). The keypoints follow the definition MediaPipe/OpenPose/MANO users
+expect: the wrist is the wrist joint centre at the base of the palm (the palm body's origin), and each
+tip site lies on the skin at the end of the finger, as MANO's fingertip vertices 744/320/443/554/671 do:
+the distal segment's length plus the radius of its rounded end (`tip_on_skin`). Adult proportions
+(palm 95 mm wrist->middle MCP, middle finger 45/28/24 mm, from anthropometric hand surveys, e.g.
+Buchholz et al. 1992 segment-length ratios of a ~190 mm hand) that differ from the robot hand's
+(index 32.1 + 45.3 mm, palm 106 mm): that difference is the embodiment gap.
 
 Skin: one mesh made once by marching cubes on a smooth-union signed distance field of the rest pose
 (capsule phalanges, a rounded-box palm, a thenar pad, a tapered forearm; the smooth union makes the
@@ -161,6 +164,14 @@ def bone_weights(V: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray]]:
 # ---- MJCF ---------------------------------------------------------------------------------------------
 
 
+def tip_on_skin(length: float, r_end: float) -> float:
+    """Distance from the distal joint to the fingertip on the skin along the segment's axis: the skin's
+    distal segment is a round cone ending in a cap of radius `r_end` centred `length` from the joint, so
+    its end is `length + r_end` out (the marching-cubes mesh, Taubin-smoothed and rendered with
+    inflate 0.0005, ends within 0.5 mm of that)."""
+    return float(length + r_end)
+
+
 def _finger_xml(name, segs, indent) -> tuple[str, list[str]]:
     (mcp, splay, lens, r) = FINGERS[name]
     d = np.array([0.0, np.sin(splay), np.cos(splay)])
@@ -177,7 +188,7 @@ def _finger_xml(name, segs, indent) -> tuple[str, list[str]]:
         f'{indent}    <body name="hh_{name}3" pos="0 0 {lens[1]}">\n'
         f'{indent}      <joint name="{joints[3]}" class="hh_flex" axis="0 1 0"/>\n'
         f'{indent}      <geom class="hh_col" fromto="0 0 0 0 0 {lens[2] - segs[2][3]}" size="{segs[2][2]:.4f}"/>\n'
-        f'{indent}      <site name="hh_{name}_tip" pos="0 0 {lens[2] - 0.002}" size="0.003"/>\n'
+        f'{indent}      <site name="hh_{name}_tip" pos="0 0 {tip_on_skin(lens[2], segs[2][3]):.6g}" size="0.003"/>\n'
         f"{indent}    </body>\n{indent}  </body>\n{indent}</body>\n"
     )
     return xml, joints
@@ -198,7 +209,7 @@ def _thumb_xml(segs, indent) -> tuple[str, list[str]]:
         f'{indent}    <body name="hh_thumb3" pos="0 0 {L[1]}">\n'
         f'{indent}      <joint name="{joints[3]}" class="hh_tflex" axis="1 0 0"/>\n'
         f'{indent}      <geom class="hh_col" fromto="0 0 0 0 0 {L[2] - segs[2][3]}" size="{segs[2][2]:.4f}"/>\n'
-        f'{indent}      <site name="hh_thumb_tip" pos="0 0 {L[2] - 0.002}" size="0.003"/>\n'
+        f'{indent}      <site name="hh_thumb_tip" pos="0 0 {tip_on_skin(L[2], segs[2][3]):.6g}" size="0.003"/>\n'
         f"{indent}    </body>\n{indent}  </body>\n{indent}</body>\n"
     )
     return xml, joints
