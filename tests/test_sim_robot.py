@@ -84,3 +84,42 @@ def test_fingertip_sites_at_fingertips(robot):
     # and the tips are where the public dimensions put them: index tip 32.1 + 45.3 mm past its MCP
     mcp = data.xpos[model.body("index_proximal").id]
     assert np.linalg.norm(data.site("index_tip").xpos - mcp) == pytest.approx(0.0321 + 0.0453 - 0.003, abs=1e-4)
+
+
+def test_arm_tracks_a_target_moving_at_demonstration_speed():
+    """A grasp-centre target circling at 0.4 m/s (IK per 20 Hz control step): the arm stays within a few mm
+    of it at the end of each control period, and settles on it when it stops."""
+    import os
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from dppipe.sim.control import ArmIK, hand_rotation
+    from dppipe.sim.env import RobotEnv
+
+    env = RobotEnv("pick-place", "ball", cell=0, seed=0, resolution=(32, 18))
+    ik = ArmIK(env.model, env.robot.arm_joints, rest=env.robot.rest_posture)
+    arm = [env.actuated_joints.index(j) for j in env.robot.arm_joints]
+    ctrl = env.rest_ctrl()
+    R = hand_rotation([0, 0, -1.0], [0, 1, 0])
+    site = env.model.site("grasp_center").id
+    centre, r, speed = np.array([0.05, 0.03, 0.15]), 0.08, 0.4
+
+    def path(th):
+        return centre + r * np.array([np.cos(th), np.sin(th), 0.3 * np.sin(2 * th)])
+
+    for _ in range(30):  # go to the start
+        ctrl[arm], _ = ik.solve(env.data.qpos, path(0.0), R, q0=ctrl[arm], iters=30)
+        env.step(ctrl)
+    th, gaps = 0.0, []
+    for k in range(1, 60):
+        th += speed / r * min(1.0, k / 10) / 20  # speed up over 0.5 s, then 0.4 m/s
+        target = path(th)
+        ctrl[arm], _ = ik.solve(env.data.qpos, target, R, q0=ctrl[arm], iters=15)
+        env.step(ctrl)
+        gaps.append(np.linalg.norm(env.data.site_xpos[site] - target))
+    gaps = np.array(gaps[10:]) * 1e3
+    assert np.isfinite(env.data.qpos).all()
+    assert np.median(gaps) < 3.0 and gaps.max() < 8.0, (np.median(gaps), gaps.max())
+    for _ in range(10):
+        env.step(ctrl)
+    assert np.linalg.norm(env.data.site_xpos[site] - target) * 1e3 < 3.0
+    assert np.abs(env.data.qvel).max() < 0.05

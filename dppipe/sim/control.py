@@ -85,3 +85,41 @@ class ArmIK:
             if err < 1e-4 and (R is None or np.linalg.norm(er) < 1e-3):
                 break
         return q, err
+
+
+class ServoInterpolator:
+    """Turns 20 Hz joint position targets into a smooth servo reference, as a robot's motor controller does.
+
+    The policy (or the oracle) sends one target per control period. Held as a step (zero-order hold), a
+    target moving at demonstration speed leaves the arm behind by a lag of `(kv + damping) / kp` seconds
+    (about 90 ms for the shoulder servos: 30-40 mm at 0.4 m/s), because the position servo's damping
+    acts on the absolute joint velocity. The real OpenArm's motors run an impedance loop with a velocity
+    reference (tau = kp (q* - q) + kd (qd* - qd)); this does the same with MuJoCo's position actuator:
+    over the period the reference moves linearly from the previous target to the new one (first-order
+    hold, so the new target is reached at the end of the period), and the position command is shifted
+    by `(kv + damping) / kp * qd*`, which turns `kp (c - q) - kv qd - b qd` into
+    `kp (q* - q) + (kv + b) (qd* - qd)`. A target that does not move gives exactly the old behaviour.
+    """
+
+    def __init__(self, model, actuators: np.ndarray, joints: list[str]):
+        self.model = model
+        self.act = np.asarray(actuators)
+        kp = model.actuator_gainprm[self.act, 0]
+        kv = -model.actuator_biasprm[self.act, 2]
+        b = np.array([model.dof_damping[model.jnt_dofadr[model.joint(j).id]] for j in joints])
+        self.lead = (kv + b) / kp  # seconds of velocity feedforward
+        self.lo, self.hi = model.actuator_ctrlrange[self.act].T
+        self.target: np.ndarray | None = None
+
+    def reset(self, target: np.ndarray) -> None:
+        self.target = np.clip(np.asarray(target, np.float64), self.lo, self.hi)
+
+    def commands(self, target: np.ndarray, n: int, dt: float):
+        """The n per-physics-step position commands that carry the reference to `target` in n steps of dt."""
+        new = np.clip(np.asarray(target, np.float64), self.lo, self.hi)
+        old = new if self.target is None else self.target
+        self.target = new
+        vel = (new - old) / (n * dt)
+        shift = self.lead * vel
+        for k in range(1, n + 1):
+            yield np.clip(old + (new - old) * (k / n) + shift, self.lo, self.hi)

@@ -4,7 +4,11 @@
     obs = env.reset()                     # dict: qpos (13,), keypoints (6, 3), time
     env.step(ctrl)                        # ctrl: (13,) position targets in `env.actuated_joints` order
                                           #   (arm j1..j7, then the 6 hand joints), held for one
-                                          #   control period (1/20 s = 25 physics steps of 2 ms)
+                                          #   control period (1/20 s = 25 physics steps of 2 ms);
+                                          #   the servo reference ramps from the previous target to
+                                          #   this one over the period with velocity feedforward
+                                          #   (control.ServoInterpolator), so moving targets are
+                                          #   tracked without the position servo's lag
     env.qpos()                            # (13,) current actuated joint angles, same order
     env.keypoints()                       # (6, 3) wrist + 5 fingertip sites, camera (= world) frame
     left, right = env.render_stereo()     # (H, W, 3) uint8 each
@@ -70,6 +74,9 @@ class RobotEnv:
         self._act = np.array([m.actuator(self.robot.actuators[j]).id for j in self.actuated_joints])
         self._sites = np.array([m.site(s).id for s in self.robot.keypoint_sites])
         self.n_substeps = int(round(1.0 / CONTROL_HZ / m.opt.timestep))
+        from dppipe.sim.control import ServoInterpolator
+
+        self.servo = ServoInterpolator(m, self._act, self.actuated_joints)
         self._renderer = None
         self._geoms = W.object_geoms(m, self.object_names)
         self.reset()
@@ -83,6 +90,7 @@ class RobotEnv:
         for c in self.robot.couplings:
             d.qpos[m.jnt_qposadr[m.joint(c.joint).id]] = c.ratio * rest[self.actuated_joints.index(c.source)] + c.offset
         d.ctrl[self._act] = rest
+        self.servo.reset(rest)
         mj.mj_forward(m, d)
         for _ in range(100):  # let objects settle on the table
             mj.mj_step(m, d)
@@ -100,10 +108,11 @@ class RobotEnv:
             from dppipe.errors import ConfigError
 
             raise ConfigError(f"ctrl must have shape ({len(self._act)},) in order {self.actuated_joints}, got {ctrl.shape}")
-        lo, hi = self.model.actuator_ctrlrange[self._act].T
-        self.data.ctrl[self._act] = np.clip(ctrl, lo, hi)
-        for _ in range(self.n_substeps if n_substeps is None else n_substeps):
-            self.mj.mj_step(self.model, self.data)
+        n = self.n_substeps if n_substeps is None else n_substeps
+        m, d = self.model, self.data
+        for c in self.servo.commands(ctrl, n, m.opt.timestep):
+            d.ctrl[self._act] = c
+            self.mj.mj_step(m, d)
         return self.obs()
 
     def qpos(self) -> np.ndarray:

@@ -68,6 +68,14 @@ def _finger_dir(env, obj: str, axis: str, base_xy: np.ndarray) -> np.ndarray:
     return np.array([best[0], best[1], 0.0])
 
 
+def _slerp(R0: np.ndarray, R1: np.ndarray, s: float) -> np.ndarray:
+    """The rotation a fraction `s` of the way from R0 to R1 (about their relative rotation's axis)."""
+    from scipy.spatial.transform import Rotation
+
+    rel = Rotation.from_matrix(R1 @ R0.T).as_rotvec()
+    return Rotation.from_rotvec(s * rel).as_matrix() @ R0
+
+
 class Oracle:
     def __init__(self, env, rng: np.random.Generator | None = None):
         self.env = env
@@ -86,16 +94,20 @@ class Oracle:
         self.env.step(ctrl)
 
     def move(self, pos, R, duration: float, hand=None):
-        """Min-jerk from the current grasp-centre position to `pos`, hand joints interpolated too."""
+        """Min-jerk from the current grasp-centre pose to (`pos`, `R`), hand joints interpolated too.
+
+        The hand's rotation turns along the same min-jerk profile (about one axis), so a change of wrist
+        orientation never reaches the servos as a step."""
         env = self.env
         n = max(1, int(round(duration * 20)))
-        p0, _ = self.ik.fk(self.q_arm, env.data.qpos)
+        p0, R0 = self.ik.fk(self.q_arm, env.data.qpos)
         h0 = np.array(self.hand)
         h1 = h0 if hand is None else np.asarray(hand, float)
         for k in range(1, n + 1):
             s = min_jerk(np.array(k / n))
             target = p0 + s * (np.asarray(pos) - p0)
-            self.q_arm, _ = self.ik.solve(env.data.qpos, target, R, q0=self.q_arm, iters=15)
+            Rk = R if R is None else _slerp(R0, R, float(s))
+            self.q_arm, _ = self.ik.solve(env.data.qpos, target, Rk, q0=self.q_arm, iters=15)
             self.hand = h0 + s * (h1 - h0)
             self._send(self.q_arm, self.hand)
 

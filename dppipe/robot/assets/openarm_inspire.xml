@@ -179,13 +179,13 @@
     <joint name="couple_thumb_distal" joint1="thumb_distal" joint2="thumb_bend" polycoef="0 0.8 0 0 0" solref="0.004 1" solimp="0.95 0.99 0.001 0.5 2"/>
   </equality>
   <actuator>
-    <position name="act_j1" joint="j1" kp="400" kv="33.33" ctrlrange="-1.3963 3.4907" forcerange="-40 40"/>
-    <position name="act_j2" joint="j2" kp="400" kv="33.33" ctrlrange="-0.17453 3.3161" forcerange="-40 40"/>
-    <position name="act_j3" joint="j3" kp="250" kv="20.83" ctrlrange="-1.5708 1.5708" forcerange="-27 27"/>
-    <position name="act_j4" joint="j4" kp="250" kv="20.83" ctrlrange="0 2.4435" forcerange="-27 27"/>
-    <position name="act_j5" joint="j5" kp="60" kv="5" ctrlrange="-1.5708 1.5708" forcerange="-7 7"/>
-    <position name="act_j6" joint="j6" kp="60" kv="5" ctrlrange="-0.7854 0.7854" forcerange="-7 7"/>
-    <position name="act_j7" joint="j7" kp="60" kv="5" ctrlrange="-1.5708 1.5708" forcerange="-7 7"/>
+    <position name="act_j1" joint="j1" kp="800" kv="47.06" ctrlrange="-1.3963 3.4907" forcerange="-40 40"/>
+    <position name="act_j2" joint="j2" kp="800" kv="47.06" ctrlrange="-0.17453 3.3161" forcerange="-40 40"/>
+    <position name="act_j3" joint="j3" kp="500" kv="29.41" ctrlrange="-1.5708 1.5708" forcerange="-27 27"/>
+    <position name="act_j4" joint="j4" kp="500" kv="29.41" ctrlrange="0 2.4435" forcerange="-27 27"/>
+    <position name="act_j5" joint="j5" kp="120" kv="7.059" ctrlrange="-1.5708 1.5708" forcerange="-7 7"/>
+    <position name="act_j6" joint="j6" kp="120" kv="7.059" ctrlrange="-0.7854 0.7854" forcerange="-7 7"/>
+    <position name="act_j7" joint="j7" kp="120" kv="7.059" ctrlrange="-1.5708 1.5708" forcerange="-7 7"/>
     <position name="act_thumb_yaw" joint="thumb_yaw" kp="6.0" kv="0.15" ctrlrange="0 1.31" forcerange="-0.600 0.600"/>
     <position name="act_thumb_bend" joint="thumb_bend" kp="10.0" kv="0.25" ctrlrange="0 0.60" forcerange="-1.352 1.352"/>
     <position name="act_index" joint="index_mcp" kp="5.0" kv="0.125" ctrlrange="0 1.47" forcerange="-0.542 0.542"/>
