@@ -85,7 +85,17 @@ class Params(Frozen):
     hand: Literal["auto", "right", "left"] = Field(
         "auto", description="Which hand to follow: auto (the most prominent; handedness from geometry), or only detections of that hand."
     )
-    num_hands: int = Field(2, ge=1, le=4, description="mediapipe: hands detected per frame (one of them is followed).")
+    num_hands: int | None = Field(
+        None, ge=1, le=4,
+        description="mediapipe: hands detected per frame (one of them is followed). Default: 1 with hand 'auto' "
+        "(MediaPipe then tracks the hand without running its palm detector on every frame: half the cost), "
+        "2 with hand 'left'/'right' (both hands are needed to choose one).",
+    )
+    tip_refine: bool = Field(
+        True,
+        description="mediapipe: move each fingertip landmark along its finger to where the skin ends in the image "
+        "(MediaPipe's tip sits inside the fingertip; the keypoint convention, as MANO's fingertip vertices, is on the skin).",
+    )
     both_views: bool = Field(
         True, description="Stereo: fit only frames where both views found the hand (one view cannot fix the depth)."
     )
@@ -109,13 +119,19 @@ class Params(Frozen):
         description="Acceleration scale in metres per frame squared (0.0025: hand_video wrist-depth jitter 3.1x lower than raw; 0.004: 2.7x).",
     )
     w_prior: float = Field(1.0, ge=0, description="Weight of the soft joint limits.")
-    iterations: int = Field(25, ge=1, le=200, description="Levenberg-Marquardt iterations at most.")
+    iterations: int = Field(
+        8, ge=1, le=200,
+        description="Levenberg-Marquardt iterations at most (8: the same six-keypoint error as 25 on synthesized demos, a third of the cost).",
+    )
     max_norm_error: float = Field(
         0.35, gt=0, description="A frame whose RMS reprojection error exceeds this fraction of its palm length is invalid."
     )
     fill_gaps: int = Field(
         0, ge=0, description="Interpolate runs of at most this many invalid frames (0 = never); filled frames are flagged."
     )
+
+    def hands_per_frame(self) -> int:
+        return self.num_hands if self.num_hands is not None else (1 if self.hand == "auto" else 2)
 
     @model_validator(mode="after")
     def _check(self):
@@ -229,10 +245,13 @@ class HandTrack(Stage):
         def frames(view):
             return ((i, fr) for i, fr in src.frames(view) if i not in bad)
 
-        left = H.detect_video(frames("left"), T, src.fps, model_path, p.num_hands, prog(0), "left")
+        nh = p.hands_per_frame()
+        left = H.detect_video(frames("left"), T, src.fps, model_path, nh, prog(0), "left", p.tip_refine)
         for cs in left:
             for c in cs:
                 c.uv = H.undistort_px(c.uv, src.K, dist)
+                if c.uv_detector is not None:
+                    c.uv_detector = H.undistort_px(c.uv_detector, src.K, dist)
         right = K_r = T_rl = None
         depth_xyz = None
         if stereo:
@@ -244,7 +263,7 @@ class HandTrack(Stage):
             except (TypeError, ValueError) as exc:
                 raise StageError(f"episode {ctx.episode}: stereo calibration unusable (baseline?): {exc}") from exc
             K_r = src.K_right
-            right = H.detect_video(frames("right"), T, src.fps, model_path, p.num_hands, prog(1), "right")
+            right = H.detect_video(frames("right"), T, src.fps, model_path, nh, prog(1), "right", p.tip_refine)
             rdist = st.right_intrinsics.distortion if st.right_intrinsics is not None else dist
             for cs in right:
                 for c in cs:
@@ -254,7 +273,8 @@ class HandTrack(Stage):
             depth_xyz = np.full((T, 21, 3), np.nan)
             for i, d in src.depth_frames():
                 if i < T and track[i] is not None and i not in bad:
-                    depth_xyz[i] = H.lift_depth(track[i].uv, d, src.K)
+                    c = track[i]  # depth at the detector's tips, inside the fingers, not at the skin's edge
+                    depth_xyz[i] = H.lift_depth(c.uv if c.uv_detector is None else c.uv_detector, d, src.K)
 
         res = H.track_from_candidates(
             left, src.K, right, K_r, T_rl, depth_xyz=depth_xyz, side=p.hand, model=p.hand_model,

@@ -385,7 +385,7 @@ class FitWeights:
     smooth: float = 1.0
     sigma_accel_m: float = 0.0025
     prior: float = 1.0
-    iterations: int = 25
+    iterations: int = 8
     """Levenberg-Marquardt iterations at most (each solves for all frames at once)."""
     max_norm_error: float = 0.35
     """A frame whose RMS reprojection error exceeds this fraction of its palm length in pixels is invalid."""
@@ -434,6 +434,18 @@ def _kabsch(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     D = np.diag([1.0, 1.0, d])
     R = Vt.T @ D @ U.T
     return R, cb - R @ ca
+
+
+def _kabsch_batch(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Rotations (N, 3, 3) minimising |R A + t - B_n| for one point set A (M, 3) and many B (N, M, 3)."""
+    a = A - A.mean(0)
+    b = B - B.mean(1, keepdims=True)
+    H = np.einsum("mi,nmj->nij", a, b)
+    U, _, Vt = np.linalg.svd(H)
+    V = np.swapaxes(Vt, 1, 2)
+    d = np.sign(np.linalg.det(V @ np.swapaxes(U, 1, 2)))
+    V[:, :, 2] *= d[:, None]
+    return V @ np.swapaxes(U, 1, 2)
 
 
 def place_relative(rel: np.ndarray, uv: np.ndarray, K: np.ndarray, scale: float = 1.0) -> np.ndarray:
@@ -647,16 +659,17 @@ class _LM:
             c = self.w.smooth**0.5 / self.w.sigma_accel_m
             rs = (J0[t] - 2 * J0[t + 1] + J0[t + 2]) * c  # (K, 63)
             A = [G[t] * c, G[t + 1] * (-2 * c), G[t + 2] * c]  # (K, P, 63) each
+            # the triples' first frames `t` are distinct, so indexed += adds each block once
             for i in range(3):
-                np.add.at(g, t + i, (A[i] @ rs[:, :, None])[..., 0])
+                g[t + i] += (A[i] @ rs[:, :, None])[..., 0]
                 for j in range(i, 3):
                     B = A[i] @ A[j].transpose(0, 2, 1)
                     if i == j:
-                        np.add.at(D, t + i, B)
+                        D[t + i] += B
                     elif j - i == 1:
-                        np.add.at(O1, t + i, B)
+                        O1[t + i] += B
                     else:
-                        np.add.at(O2, t, B)
+                        O2[t] += B
         return g, D, O1, O2
 
     def _solve(self, g, D, O1, O2, lam: float) -> np.ndarray | None:
@@ -751,17 +764,15 @@ def fit_sequence(
     ok_init = np.isfinite(init).all(axis=(1, 2)) & det
     if not ok_init.any():
         raise ValueError("no detected frame has a 3D estimate to start the fit from")
-    rot0 = np.zeros((idx.size, 3))
-    tr0 = np.zeros((idx.size, 3))
-    pose0 = np.zeros((idx.size, model.n_pose))
     src_frames = np.flatnonzero(ok_init)
     palm = list((0,) + PALM)
-    for n, t in enumerate(idx):
-        s = t if ok_init[t] else src_frames[np.argmin(np.abs(src_frames - t))]
-        R, tr = _kabsch(rest[palm], init[s][palm])
-        rot0[n], tr0[n] = matrix_to_axis_angle(R), init[s][0]
-        local = (R.T @ (init[s] - init[s][0]).T).T @ S  # back into right-hand local coords
-        pose0[n] = model.init_pose(local[None])[0]
+    # each detected frame starts from its own 3D estimate, or the nearest frame's; all frames at once
+    near = src_frames[np.abs(src_frames[None, :] - idx[:, None]).argmin(1)]
+    src = init[np.where(ok_init[idx], idx, near)]  # (N, 21, 3)
+    R0 = _kabsch_batch(rest[palm], src[:, palm])
+    tr0 = src[:, 0].copy()
+    local = np.einsum("nji,nkj->nki", R0, src - src[:, :1]) @ S  # back into right-hand local coords
+    pose0 = model.init_pose(local)
 
     P = 6 + model.n_pose
     N = idx.size
@@ -770,7 +781,7 @@ def fit_sequence(
     if N >= 3:
         consec = np.diff(idx) == 1
         trip = np.flatnonzero(consec[:-1] & consec[1:])  # (a, a+1, a+2) consecutive detected frames
-    state = _FitState(Rm=_rotvec_to_matrix(rot0), tr=tr0.copy(), pose=pose0.copy())
+    state = _FitState(Rm=R0, tr=tr0, pose=np.array(pose0, dtype=np.float64))
     solver = _LM(model, S, data, trip, weights, P)
     with _single_threaded():
         solver.solve(state, progress)

@@ -38,6 +38,7 @@ class Candidate:
     world: np.ndarray  # (21, 3) metres, detector's camera-aligned frame around the hand centre
     score: float
     label: str  # MediaPipe's 'Left' / 'Right'
+    uv_detector: np.ndarray | None = None  # (21, 2) the detector's own pixels where `uv` was refined
 
 
 class HandLandmarker:
@@ -61,7 +62,9 @@ class HandLandmarker:
         self._lm = vision.HandLandmarker.create_from_options(opts)
         self._last_ms = -1
 
-    def detect(self, rgb: np.ndarray, t_ms: int) -> list[Candidate]:
+    def detect(self, rgb: np.ndarray, t_ms: int, refine: bool = False) -> list[Candidate]:
+        """Hands in one RGB frame at time `t_ms`; `refine` moves the fingertips to the end of the finger
+        on the skin (`refine_tips`)."""
         import mediapipe as mp
 
         t_ms = max(int(t_ms), self._last_ms + 1)  # VIDEO mode needs strictly increasing timestamps
@@ -72,8 +75,11 @@ class HandLandmarker:
         out = []
         for lms, wlms, cats in zip(res.hand_landmarks, res.hand_world_landmarks, res.handedness):
             uv = np.array([[p.x * w, p.y * h] for p in lms], dtype=np.float64)
+            raw = None
+            if refine:
+                raw, uv = uv, refine_tips(rgb, uv)[0]
             world = np.array([[p.x, p.y, p.z] for p in wlms], dtype=np.float64)
-            out.append(Candidate(uv, world, float(cats[0].score), cats[0].category_name))
+            out.append(Candidate(uv, world, float(cats[0].score), cats[0].category_name, raw))
         return out
 
     def close(self) -> None:
@@ -93,20 +99,93 @@ def detect_video(
     n_frames: int,
     fps: float,
     model_path: str | Path,
-    num_hands: int = 2,
+    num_hands: int = 1,
     progress: Progress | None = None,
     what: str = "left",
+    refine_tips: bool = True,
 ) -> list[list[Candidate]]:
-    """Candidates per frame index (frames missing from the iterator, e.g. undecodable, get none)."""
+    """Candidates per frame index (frames missing from the iterator, e.g. undecodable, get none).
+
+    In VIDEO mode MediaPipe runs its palm detector only while it tracks fewer than `num_hands` hands:
+    with one hand in view, `num_hands=2` runs the detector on every frame (twice the cost of
+    `num_hands=1`, which tracks the hand from frame to frame with the landmark model alone)."""
     out: list[list[Candidate]] = [[] for _ in range(n_frames)]
     with HandLandmarker(model_path, num_hands=num_hands) as lm:
         for i, rgb in frames:
             if i >= n_frames:
                 break
-            out[i] = lm.detect(rgb, round(i * 1000.0 / fps))
+            out[i] = lm.detect(rgb, round(i * 1000.0 / fps), refine=refine_tips)
             if progress and i % 10 == 0:
                 progress(i / max(n_frames, 1), f"hand landmarks ({what} view)")
     return out
+
+
+# --- fingertips on the skin --------------------------------------------------------------------------
+
+TIPS = (4, 8, 12, 16, 20)
+
+
+def _bilinear(img: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """(H, W, C) image sampled at (N, 2) float pixel positions -> (N, C) float32; positions are clamped."""
+    h, w = img.shape[:2]
+    x = np.clip(pts[:, 0], 0, w - 1.001)
+    y = np.clip(pts[:, 1], 0, h - 1.001)
+    x0, y0 = x.astype(int), y.astype(int)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    def px(yy, xx):
+        return img[yy, xx].astype(np.float32)  # only the sampled pixels, not the whole image
+
+    top = px(y0, x0) * (1 - fx) + px(y0, x0 + 1) * fx
+    bot = px(y0 + 1, x0) * (1 - fx) + px(y0 + 1, x0 + 1) * fx
+    return top * (1 - fy) + bot * fy
+
+
+def refine_tips(rgb: np.ndarray, uv: np.ndarray, max_ext: float = 0.6, min_px: float = 4.0,
+                delta_e: float = 14.0, step: float = 0.5) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Move each fingertip landmark to the end of the finger on the skin, in the image.
+
+    The detector's tip landmark sits inside the fingertip (on rendered hands 9-12 mm short of the end of
+    the skin), whereas the tip keypoint of MANO (fingertip vertices 744/320/443/554/671) and OpenPose is
+    on the skin at the end of the finger. From the tip we march outwards along the distal segment's image
+    direction (previous joint -> tip) until the colour leaves the finger's own colour (CIE Lab distance
+    above `delta_e` from the median colour sampled along that segment, for two samples in a row): that
+    is where the skin ends. A tip is left as it is when the segment is shorter than `min_px` in the image
+    (the finger points at the camera, its silhouette end is not its tip), when the tip itself does not
+    look like the finger, or when no end is found within `max_ext` times the segment's image length
+    (the finger ends in front of skin or something of its colour).
+
+    Returns the refined (21, 2) landmarks and the extension per tip in pixels (5,), 0 where unchanged.
+    """
+    import cv2
+
+    out = uv.copy()
+    nt = len(TIPS)
+    ext = np.zeros(nt)
+    h, w = rgb.shape[:2]
+    tips, bases = uv[list(TIPS)], uv[[t - 1 for t in TIPS]]
+    seg = tips - bases  # (5, 2)
+    L = np.linalg.norm(seg, axis=-1)
+    ok = np.isfinite(L) & (L >= min_px)
+    if not ok.any():
+        return out, ext
+    d = np.where(ok[:, None], seg / np.maximum(L, 1e-9)[:, None], 0.0)
+    n_ref, n_out = 6, int(np.ceil(max_ext * float(L[ok].max()) / step)) + 2
+    s = np.arange(n_out) * step  # (S,) distance from the tip, px
+    ref = np.nan_to_num(bases[:, None] + seg[:, None] * np.linspace(0.35, 0.9, n_ref)[None, :, None])
+    march = np.nan_to_num(tips[:, None] + d[:, None] * s[None, :, None])  # (5, S, 2)
+    P = np.concatenate([ref, march], axis=1).reshape(-1, 2)
+    col = (_bilinear(rgb, P) * (1 / 255)).astype(np.float32)
+    lab = cv2.cvtColor(col[None], cv2.COLOR_RGB2Lab)[0].reshape(nt, n_ref + n_out, 3)
+    dist = np.linalg.norm(lab[:, n_ref:] - np.median(lab[:, :n_ref], axis=1)[:, None], axis=-1)  # (5, S)
+    inside = (march[..., 0] >= 0) & (march[..., 0] <= w - 1) & (march[..., 1] >= 0) & (march[..., 1] <= h - 1)
+    off = dist > delta_e
+    stop = off[:, :-1] & off[:, 1:] & inside[:, 1:]  # (5, S-1): two samples in a row off the finger's colour
+    first = np.where(stop.any(1), stop.argmax(1), n_out)
+    e = np.maximum(s[np.minimum(first, n_out - 1)] - 0.5 * step, 0.0)
+    good = ok & ~off[:, 0] & (first < n_out) & (e <= max_ext * np.where(ok, L, 0))
+    ext[good] = e[good]
+    out[[TIPS[k] for k in np.flatnonzero(good)]] = tips[good] + d[good] * e[good, None]
+    return out, ext
 
 
 # --- choosing one hand per frame ---------------------------------------------------------------------
