@@ -11,8 +11,16 @@ Figures (one JSON line each on stdout):
   and the same trajectories in the same run; omitted, with a note, if dex_retargeting is not installed;
 - ik_residual_median_mm, ik_residual_p95_mm: the worst site's residual per frame (MuJoCo solver) on
   reachable targets: FK of random smooth joint trajectories inside the limits (goal <= 1 mm median).
+- ik_feasible_fraction: the share of a synthesized human demonstration's frames (`dppipe.sim.synth`,
+  pick-and-place of the five objects over the four start cells, ground-truth keypoints, physics only)
+  that the robot reaches with every site within the ik_retarget stage's reach tolerance (1 cm), through
+  that stage's solver and defaults. Its settings split the misses by cause: `arm_reachable_fraction`
+  (the wrist alone reachable: the rest is outside the arm's workspace) and `free_hand_feasible_fraction`
+  (a robot hand floating free, no arm, fitted to the same six keypoints by least squares: the bound the
+  hand's shape alone sets); and the fractions at 2 and 3 cm.
+- ik_arm_reachable_fraction: the first of those as its own figure.
 
-    python bench/ik.py [--quick]
+    python bench/ik.py [--quick] [--only feasibility]
 """
 
 from __future__ import annotations
@@ -124,11 +132,134 @@ def dex_optimizer(kin):
     return opt
 
 
+# --- feasibility of human demonstrations -------------------------------------------------------------
+
+
+def human_keypoints(n: int, seed: int = 0) -> list[tuple[str, np.ndarray]]:
+    """(name, (T, 6, 3) camera-frame keypoints) of n synthesized pick-and-place demonstrations (no rendering)."""
+    from dppipe.sim.synth import plan_episode, run_plan
+
+    out = []
+    for i in range(n):
+        plan = plan_episode(i, "pick-place", ["bottle", "box", "ball", "towel", "teddy"], seed, False)
+        demo, rec, _ = run_plan(plan, (64, 36), render=False, seed=seed)
+        demo.close()
+        out.append((plan.name, np.asarray(rec["joints"], np.float64)[:, [0, 4, 8, 12, 16, 20]]))
+    return out
+
+
+def free_hand_residuals(kin, targets: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """(T, 6) residuals of the robot hand floating free (wrist pose + hand joints, no arm) fitted to targets
+    (T, 6, 3) robot frame by bounded least squares, each frame started from the arm's solution q (T, n_act)
+    (so the bound is never worse than what the arm achieved)."""
+    import mujoco
+    from scipy.optimize import least_squares
+    from scipy.spatial.transform import Rotation
+
+    from dppipe.robot.kinematics import transform_points
+
+    hand = [kin.joint_names.index(j) for j in kin.robot.hand_joints]
+    body = int(kin.model.site_bodyid[kin.site_ids[0]])  # the wrist site's body carries the hand
+    data = mujoco.MjData(kin.model)
+
+    def body_pose(u):
+        data.qpos[:] = kin.qpos(u)
+        mujoco.mj_kinematics(kin.model, data)
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = data.xmat[body].reshape(3, 3), data.xpos[body]
+        return T
+
+    T0inv = np.linalg.inv(body_pose(kin.rest))
+
+    def local(uh):  # the six sites in the hand body's frame for hand joints uh
+        u = kin.rest.copy()
+        u[hand] = uh
+        return transform_points(T0inv, kin.fk(u))
+
+    lo = np.r_[np.full(6, -np.inf), kin.lower[hand]]
+    hi = np.r_[np.full(6, np.inf), kin.upper[hand]]
+    out = np.full((len(targets), 6), np.nan)
+    for t, (x, u) in enumerate(zip(targets, q)):
+        ok = np.isfinite(x).all(axis=1)
+        if not ok.any():
+            continue
+        Tb = body_pose(u)
+        z0 = np.r_[Rotation.from_matrix(Tb[:3, :3]).as_rotvec(), Tb[:3, 3], np.clip(u[hand], kin.lower[hand], kin.upper[hand])]
+
+        def f(z, x=x, ok=ok):
+            R = Rotation.from_rotvec(z[:3]).as_matrix()
+            return ((local(z[6:]) @ R.T + z[3:6]) - x)[ok].ravel()
+
+        z = least_squares(f, z0, bounds=(lo, hi), xtol=1e-10, ftol=1e-10).x
+        out[t, ok] = np.linalg.norm(f(z).reshape(-1, 3), axis=1)
+    return out
+
+
+def feasibility_figures(quick: bool) -> None:
+    from dppipe.robot.ik import retarget
+    from dppipe.robot.kinematics import RobotKinematics, transform_points
+    from dppipe.sim.world import Camera
+    from stages.ik_retarget import Params
+
+    if not REAL_ROBOT.exists():
+        note("the openarm_inspire robot is not in this checkout: ik_feasible_fraction omitted")
+        return
+    p = Params()
+    kin = RobotKinematics.load(REAL_ROBOT)
+    T_base_from_cam = kin.T_base_from_camera(Camera().T_mj_from_cam())
+    n, stride = (5, 6) if quick else (20, 3)
+    t0 = time.perf_counter()
+    demos = human_keypoints(n)
+    note(f"synthesized {n} human demonstrations (physics only) in {time.perf_counter() - t0:.0f}s")
+    tol = p.reach_tolerance_m
+    res, arm, free, per_demo = [], [], [], {}
+    for name, kp_cam in demos:
+        kp = transform_points(T_base_from_cam, kp_cam)
+        r = retarget(kp, kin, solver=p.solver, config=p.ik_config())
+        res.append(r.residuals)
+        arm.append(r.arm_reachable)
+        fr = free_hand_residuals(kin, kp[::stride], r.q[::stride].astype(np.float64))
+        free.append(fr)
+        per_demo[name] = {"feasible": round(r.feasibility["reachable_fraction"], 3),
+                          "arm_reachable": round(r.feasibility["arm_reachable_fraction"], 3),
+                          "free_hand": round(float(np.mean(np.nanmax(fr, axis=1) <= tol)), 3)}
+        note(f"{name}: {per_demo[name]}")
+    R, A, F = np.concatenate(res), np.concatenate(arm), np.concatenate(free)
+    worst = np.nanmax(R, axis=1)
+    feasible = float(np.mean(worst <= tol))
+    settings = {
+        "demos": n, "frames": len(R), "source": "dppipe.sim.synth pick-and-place, ground-truth keypoints, seed 0",
+        "solver": p.solver, "reach_tolerance_mm": tol * 1e3,
+        "feasible_fraction_at_20mm": round(float(np.mean(worst <= 0.02)), 4),
+        "feasible_fraction_at_30mm": round(float(np.mean(worst <= 0.03)), 4),
+        "arm_reachable_fraction": round(float(A.mean()), 4),
+        "free_hand_feasible_fraction": round(float(np.mean(np.nanmax(F, axis=1) <= tol)), 4),
+        "free_hand_feasible_fraction_at_20mm": round(float(np.mean(np.nanmax(F, axis=1) <= 0.02)), 4),
+        "free_hand_frame_stride": stride,
+        "site_median_mm": dict(zip(["wrist", "thumb", "index", "middle", "ring", "pinky"],
+                                   [round(float(v) * 1e3, 1) for v in np.nanmedian(R, axis=0)])),
+        "free_hand_site_median_mm": dict(zip(["wrist", "thumb", "index", "middle", "ring", "pinky"],
+                                             [round(float(v) * 1e3, 1) for v in np.nanmedian(F, axis=0)])),
+        "per_demo": per_demo, "load_average_1min_at_start": round(os.getloadavg()[0], 2),
+    }
+    figure("ik_feasible_fraction", round(feasible, 4), "fraction",
+           "the share of human frames the robot reaches within 1 cm (the paper names infeasible targets as its first limitation)",
+           **settings)
+    figure("ik_arm_reachable_fraction", round(float(A.mean()), 4), "fraction",
+           "the share of human frames whose wrist the arm reaches within 1 cm", demos=n, frames=len(R),
+           reach_tolerance_mm=tol * 1e3)
+
+
 # --- the figures -------------------------------------------------------------------------------------
 
 
 def main() -> None:
-    args = parser(__doc__).parse_args()
+    ap = parser(__doc__)
+    ap.add_argument("--only", choices=["feasibility"], help="run one part only")
+    args = ap.parse_args()
+    if args.only == "feasibility":
+        feasibility_figures(args.quick)
+        return
     import torch
 
     from dppipe.robot.ik import MujocoIK, TorchIK
@@ -223,6 +354,7 @@ def main() -> None:
     figure("ik_residual_median_mm", round(float(np.median(res_mm)), 5), "mm", "<= 1 mm", solver="mujoco", **common)
     figure("ik_residual_p95_mm", round(float(np.percentile(res_mm, 95)), 5), "mm", "small", solver="mujoco",
            max_mm=round(float(res_mm.max()), 4), **common)
+    feasibility_figures(args.quick)
 
 
 if __name__ == "__main__":

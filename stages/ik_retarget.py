@@ -7,7 +7,8 @@ sites of the robot model". This stage does that offline for one episode's hand t
 to frame and a null-space pull toward the manifest's rest posture. Human hands are not robot hands:
 the paper names infeasible targets as its first limitation, so every frame gets its six residuals and
 a reachable bit, and the artifact's attrs carry a feasibility report (the unreachable stretches, by
-how much).
+how much, and why: `arm_reachable` is False where even the wrist alone is out of the arm's workspace;
+an unreachable frame whose wrist the arm can reach is the hand's shape, the embodiment gap).
 
 Frames: hand_track's keypoints are in the pipeline's world, the static camera's OpenCV frame. With
 `keypoint_frame: sim_camera` they are mapped into the robot model's frame through the camera's pose in
@@ -97,7 +98,7 @@ def robot_digest(path: str) -> str:
 @register
 class IkRetarget(Stage):
     name = "ik_retarget"
-    version = "1"
+    version = "2"
     Params = Params
     mode = "episode"
     slots = {"hand": Slot(default="hand_track", doc="keypoints (T, 6, 3) in the world (camera) frame")}
@@ -108,6 +109,7 @@ class IkRetarget(Stage):
             "q": ArraySpec("float32", ("T", "J"), doc="actuated joints (rad), order in attrs joint_names"),
             "residuals": ArraySpec("float32", ("T", 6), doc="per-site distance to target (m); NaN where no target"),
             "reachable": ArraySpec("bool", ("T",), doc="all valid sites within reach_tolerance_m"),
+            "arm_reachable": ArraySpec("bool", ("T",), doc="the wrist alone within reach_tolerance_m (the arm's workspace)"),
         }
 
     def backend(self, p):
@@ -136,7 +138,8 @@ class IkRetarget(Stage):
         out = retarget(kp, kin, solver=p.solver, config=p.ik_config(), progress=ctx.progress)
         rep = out.feasibility
         return Outputs(
-            arrays={"q": out.q, "residuals": out.residuals, "reachable": out.reachable},
+            arrays={"q": out.q, "residuals": out.residuals, "reachable": out.reachable,
+                    "arm_reachable": out.arm_reachable},
             attrs={
                 "joint_names": out.joint_names,
                 "robot": kin.robot.name,
@@ -145,6 +148,7 @@ class IkRetarget(Stage):
             },
             metrics={
                 "reachable_fraction": rep["reachable_fraction"],
+                "arm_reachable_fraction": rep["arm_reachable_fraction"],
                 "residual_median_mm": rep["residual_median_mm"],
                 "residual_p95_mm": rep["residual_p95_mm"],
             },

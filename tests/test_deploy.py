@@ -137,6 +137,26 @@ def test_perception_modes_agree():
     assert chamfer_mm(clouds["stereo"][0][0], clouds["depth"][0][0]) < 20.0
 
 
+def test_camera_frame_keypoints_map_onto_the_robot_model():
+    """The frames deploy chains: the sim's camera-frame keypoints, through T_base_from_cam, are the robot
+    model's FK of its joint state (no frame error between perception, the policy and the IK)."""
+    from dppipe.robot.kinematics import RobotKinematics, transform_points
+    from dppipe.sim.deploy import _Robot
+
+    env = RobotEnv("pick-place", "ball", cell=2, seed=4, resolution=RES)
+    u = env.rest_ctrl()
+    u[3] -= 0.4  # bend the elbow, curl the index
+    u[env.actuated_joints.index("index_mcp")] = 0.6
+    for _ in range(40):
+        env.step(u)
+    robot = _Robot(env, DeployConfig(resolution=RES))
+    kin = RobotKinematics.from_manifest(env.robot, env.robot.model_path())
+    np.testing.assert_allclose(transform_points(robot.T_base_from_cam, env.keypoints()), kin.fk(env.qpos()), atol=2e-3)
+    # and the IK of those keypoints from rest lands on them
+    q = robot.ik.solve(transform_points(robot.T_base_from_cam, env.keypoints()), kin.rest)
+    assert robot.ik.last_residual.max() < 1e-3
+
+
 # --- open-loop replay ----------------------------------------------------------------------------------
 
 

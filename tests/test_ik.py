@@ -152,6 +152,13 @@ def test_unreachable_target_is_reported(kin):
     assert [(s["start"], s["stop"]) for s in segs] == [(8, 12), (15, 16)]
     assert segs[0]["max_mm"] > 500 and 10 < segs[1]["max_mm"] < 150
     assert out.feasibility["n_reachable"] == 15
+    # the cause: the wrist alone cannot get 1.5 m up (the arm), but it can where only a finger is too short
+    assert [s["cause"] for s in segs] == ["arm", "hand"]
+    assert out.arm_reachable.tolist() == [t not in (8, 9, 10, 11) for t in range(20)]
+    rep = out.feasibility
+    assert rep["n_out_of_arm_reach"] == 4 and rep["n_hand_shape_limited"] == 1
+    assert rep["arm_reachable_fraction"] == pytest.approx(16 / 20)
+    assert rep["reachable_fraction_at_mm"]["10"] == pytest.approx(15 / 20)
     assert np.all(out.q >= kin.lower - 1e-6) and np.all(out.q <= kin.upper + 1e-6)
 
 
@@ -199,6 +206,13 @@ def test_feasibility_report_numbers():
     rep = feasibility_report(res, 0.01)
     assert rep["n_frames"] == 3 and rep["n_with_targets"] == 2 and rep["n_reachable"] == 1
     assert rep["unreachable_segments"] == [{"start": 1, "stop": 2, "max_mm": 20.0, "worst_site": 0}]
+    assert rep["reachable_fraction_at_mm"] == {"10": 0.5, "20": 1.0, "30": 1.0}
+    assert "arm_reachable_fraction" not in rep
+    rep = feasibility_report(res, 0.01, arm_reachable=np.array([True, False, False]))
+    assert rep["unreachable_segments"][0]["cause"] == "arm"
+    assert rep["arm_reachable_fraction"] == 0.5 and rep["n_out_of_arm_reach"] == 1 and rep["n_hand_shape_limited"] == 0
+    with pytest.raises(ConfigError, match=r"arm_reachable has shape \(2,\), expected \(3,\)"):
+        feasibility_report(res, 0.01, arm_reachable=np.ones(2, bool))
 
 
 def test_errors_name_what_exists(tmp_path):

@@ -25,7 +25,15 @@ Both solvers run exactly this iteration and stopping logic, so they agree to rou
 - `MujocoIK` (MuJoCo `mj_jacSite`, batch 1): the online loop, `solve(targets (6, 3), q_init) -> q`.
 - `TorchIK` (pytorch-kinematics, batched): `solve(targets (B, 6, 3), q_init (B, n)) -> (q, residual)`.
 - `retarget(keypoints (T, 6, 3), robot, solver=...)`: a whole trajectory, warm-started frame to frame,
-  with per-frame residuals and a feasibility report (which frames the robot cannot reach, by how much).
+  with per-frame residuals and a feasibility report (which frames the robot cannot reach, by how much,
+  and why: for each unreachable frame the wrist is solved alone, which tells a target outside the arm's
+  workspace from a hand shape the robot hand cannot take).
+
+Human keypoints are read directly as robot targets (the paper: "a trajectory predicted from human data
+is directly interpretable as a robot target"; no scaling, no retargeting model). Where the robot hand's
+geometry differs from the human's (on the simulated robot: fingers 17 mm apart with no abduction, a
+2-DoF thumb), no configuration matches all six keypoints and the least-squares solution spreads the
+error over the sites; that is the embodiment gap, reported, not hidden by a looser tolerance.
 
 A target site given as NaN (an invalid keypoint) is dropped from that frame's problem; a frame with
 no valid site holds the previous solution and reports NaN residuals.
@@ -78,7 +86,16 @@ class IKConfig(Frozen):
         8, ge=0, description="Random restarts for a cold start (a trajectory's first frame) or a lost track."
     )
     recover: bool = Field(
-        True, description="retarget: when a warm-started frame misses reach_tolerance, retry it with restarts."
+        True, description="retarget: retry a warm-started frame with restarts when it looks like a lost track: it "
+        "misses reach_tolerance, and by more than lost_m or by reach_tolerance more than the last frame that "
+        "missed by less than lost_m."
+    )
+    lost_m: float = Field(
+        0.05, gt=0, description="recover: a miss beyond this is always retried (and does not become the reference)."
+    )
+    diagnose: bool = Field(
+        True, description="retarget: for each unreachable frame, solve the wrist alone to tell the arm's reach "
+        "(the wrist cannot get there) from the hand's shape (it can, the fingertips cannot)."
     )
     seed: int = Field(0, description="Seed of the restart configurations.")
 
@@ -333,16 +350,31 @@ class RetargetResult:
     reachable: np.ndarray  # (T,) bool
     joint_names: list[str]
     feasibility: dict[str, Any]
+    arm_reachable: np.ndarray | None = None  # (T,) bool: the wrist alone is within reach_tolerance (diagnose)
 
 
-def feasibility_report(residuals: np.ndarray, reach_tolerance_m: float) -> dict[str, Any]:
-    """Which frames the robot cannot reach, and by how much (residuals (T, 6) metres, NaN = no target)."""
+REPORT_TOLERANCES_MM = (10, 20, 30)
+
+
+def feasibility_report(residuals: np.ndarray, reach_tolerance_m: float,
+                       arm_reachable: np.ndarray | None = None) -> dict[str, Any]:
+    """Which frames the robot cannot reach, and by how much (residuals (T, 6) metres, NaN = no target).
+
+    With `arm_reachable` (T,) (the wrist alone reaches its target, from `retarget(diagnose=True)`), every
+    unreachable frame gets a cause: `arm` (the wrist cannot get there: the arm's workspace, where the
+    robot stands) or `hand` (it can, but the fingertips cannot match the human hand's shape: the
+    embodiment gap), and the report counts both."""
     res = np.asarray(residuals, dtype=np.float64)
     T = len(res)
     has = np.isfinite(res).any(axis=1)
     worst = np.where(has, np.nanmax(np.where(np.isfinite(res), res, -np.inf), axis=1), np.nan) if T else res[:, 0]
     reach = has & (worst <= reach_tolerance_m)
     bad = has & ~reach
+    arm = None if arm_reachable is None else np.asarray(arm_reachable, bool)
+    if arm is not None:
+        if arm.shape != (T,):
+            raise ConfigError(f"feasibility_report: arm_reachable has shape {arm.shape}, expected ({T},)")
+        arm = arm | ~has
     segments = []
     t = 0
     while t < T:
@@ -351,14 +383,15 @@ def feasibility_report(residuals: np.ndarray, reach_tolerance_m: float) -> dict[
             while t < T and bad[t]:
                 t += 1
             seg = res[s:t]
-            segments.append(
-                {
-                    "start": int(s),
-                    "stop": int(t),
-                    "max_mm": round(float(np.nanmax(seg)) * 1e3, 3),
-                    "worst_site": int(np.nanargmax(np.nanmax(np.where(np.isfinite(seg), seg, -np.inf), axis=0))),
-                }
-            )
+            entry = {
+                "start": int(s),
+                "stop": int(t),
+                "max_mm": round(float(np.nanmax(seg)) * 1e3, 3),
+                "worst_site": int(np.nanargmax(np.nanmax(np.where(np.isfinite(seg), seg, -np.inf), axis=0))),
+            }
+            if arm is not None:
+                entry["cause"] = "arm" if not arm[s:t].all() else "hand"
+            segments.append(entry)
         else:
             t += 1
     flat = res[np.isfinite(res)]
@@ -371,18 +404,33 @@ def feasibility_report(residuals: np.ndarray, reach_tolerance_m: float) -> dict[
             if len(col)
             else None
         )
-    return {
+    rep = {
         "n_frames": int(T),
         "n_with_targets": int(has.sum()),
         "n_reachable": int(reach.sum()),
         "reachable_fraction": float(reach.sum() / has.sum()) if has.any() else 0.0,
         "reach_tolerance_mm": reach_tolerance_m * 1e3,
+        "reachable_fraction_at_mm": {
+            str(mm): float((has & (worst <= mm * 1e-3)).sum() / has.sum()) if has.any() else 0.0
+            for mm in REPORT_TOLERANCES_MM
+        },
         "residual_median_mm": round(float(np.median(flat)) * 1e3, 3) if len(flat) else None,
         "residual_p95_mm": round(float(np.percentile(flat, 95)) * 1e3, 3) if len(flat) else None,
         "residual_max_mm": round(float(flat.max()) * 1e3, 3) if len(flat) else None,
         "per_site": per_site,
         "unreachable_segments": segments,
     }
+    if arm is not None:
+        out_arm = has & ~arm
+        n = max(int(has.sum()), 1)
+        rep.update(
+            {
+                "arm_reachable_fraction": float((has & arm).sum() / n) if has.any() else 0.0,
+                "n_out_of_arm_reach": int(out_arm.sum()),
+                "n_hand_shape_limited": int((bad & arm).sum()),
+            }
+        )
+    return rep
 
 
 def _residual(ik: "MujocoIK | TorchIK", target: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -422,6 +470,52 @@ def _cold_start(ik: "MujocoIK | TorchIK", target: np.ndarray, cfg: IKConfig, war
     return ik.solve(target, q[best])
 
 
+class _Track:
+    """When to retry a warm-started frame with restarts. A human hand that the robot hand cannot match
+    misses every frame by about the same amount (the embodiment gap): restarting there costs ten solves a
+    frame and finds the same branch. A lost track shows as a jump over the reference (the last frame
+    that missed by less than `lost_m`), or as a miss beyond `lost_m`."""
+
+    def __init__(self, cfg: IKConfig, n: int = 1):
+        self.cfg, self.ref = cfg, np.zeros(n)
+
+    def lost(self, worst: np.ndarray, rows=slice(None)) -> np.ndarray:
+        c = self.cfg
+        worst = np.asarray(worst, np.float64)
+        return c.recover & (worst > c.reach_tolerance_m) & ((worst > c.lost_m) | (worst > self.ref[rows] + c.reach_tolerance_m))
+
+    def update(self, worst: np.ndarray, rows=slice(None)) -> None:
+        worst = np.asarray(worst, np.float64)
+        self.ref[rows] = np.where(worst <= self.cfg.lost_m, worst, self.ref[rows])
+
+
+def _arm_reach(kin: RobotKinematics, kp: np.ndarray, q: np.ndarray, frames: np.ndarray, cfg: IKConfig) -> np.ndarray:
+    """(T,) bool: False where the wrist alone, solved from the frame's solution (then from restarts), still
+    misses `reach_tolerance_m`: that frame lies outside the arm's workspace. True elsewhere (also where
+    the frame was not checked or has no wrist keypoint). Frame by frame on the MuJoCo solver (the same
+    iteration as the torch one; from a nearby start it needs a few iterations, and it is the fast one at
+    batch 1, which restarts are)."""
+    arm = np.ones(len(kp), bool)
+    idx = np.flatnonzero(frames & np.isfinite(kp[:, 0]).all(axis=1))
+    if not len(idx):
+        return arm
+    # a yes/no at reach_tolerance needs no 10-micron solution and no rest pull (which would walk the whole
+    # free posture, hand included, to rest)
+    quick = cfg.model_copy(update={"rest_weight": 0.0, "tolerance_m": cfg.reach_tolerance_m / 10,
+                                   "iterations": 30, "polish_iterations": 30})
+    ik = MujocoIK(kin, quick)
+    wrist = np.full((len(idx), N_SITES, 3), np.nan)
+    wrist[:, 0] = kp[idx, 0]  # the fingertips dropped: NaN targets leave the problem
+    r = np.empty(len(idx))
+    for k, t in enumerate(idx):
+        ik.solve(wrist[k], q[t])
+        r[k] = ik.last_residual[0]
+    for k in np.flatnonzero(r > cfg.reach_tolerance_m):
+        r[k] = _residual(ik, wrist[k], _cold_start(ik, wrist[k], quick, warm=q[idx[k]]))[0]
+    arm[idx] = r <= cfg.reach_tolerance_m
+    return arm
+
+
 def retarget(
     keypoints: np.ndarray,
     robot: RobotKinematics | str | Path,
@@ -453,12 +547,15 @@ def retarget(
     q = np.zeros((T, n))
     res = np.full((T, N_SITES), np.nan)
     if T == 0:
-        return RetargetResult(q.astype(np.float32), res.astype(np.float32), np.zeros(0, bool), kin.joint_names,
-                              feasibility_report(res, cfg.reach_tolerance_m))
+        none = np.zeros(0, bool)
+        return RetargetResult(q.astype(np.float32), res.astype(np.float32), none, kin.joint_names,
+                              feasibility_report(res, cfg.reach_tolerance_m, none if cfg.diagnose else None),
+                              none if cfg.diagnose else None)
     has = np.isfinite(kp).all(axis=2).any(axis=1)  # (T,) any valid site
 
     if solver == "mujoco":
         prev = None if q_init is None else kin.clip(np.asarray(q_init, dtype=np.float64))
+        track = _Track(cfg)
         for t in range(T):
             if not has[t]:
                 q[t] = kin.rest if prev is None else prev
@@ -469,19 +566,23 @@ def retarget(
             else:
                 q[t] = ik.solve(kp[t], prev)
                 res[t] = ik.last_residual
-                if cfg.recover and np.nanmax(res[t]) > cfg.reach_tolerance_m:
+                if track.lost(np.nanmax(res[t]))[0]:
                     q[t] = _cold_start(ik, kp[t], cfg, warm=prev)
                     res[t] = _residual(ik, kp[t], q[t])
+            track.update(np.nanmax(res[t]))
             prev = q[t]
             if progress is not None and (t % 50 == 0 or t == T - 1):
                 progress((t + 1) / T, f"ik frame {t + 1}/{T}")
         if has.any() and q_init is None:  # frames before the first target hold its solution
             q[: int(np.argmax(has))] = q[int(np.argmax(has))]
     else:
+        # restarts are one target set at a time, where the MuJoCo solver is the fast one (the same iteration)
+        one = MujocoIK(kin, cfg)
         n_chunks = max(1, min(T, chunks if chunks is not None else -(-T // 16)))
         bounds = np.linspace(0, T, n_chunks + 1).round().astype(int)
         starts, length = bounds[:-1], int(np.max(np.diff(bounds)))
         prev = np.zeros((n_chunks, n))
+        track = _Track(cfg, n_chunks)
         seeded = np.zeros(n_chunks, bool)
         if q_init is not None:
             prev[0], seeded[0] = kin.clip(np.asarray(q_init, dtype=np.float64)), True
@@ -494,15 +595,15 @@ def retarget(
             for c in np.flatnonzero(live & ~seeded):
                 t = t_idx[c]
                 if has[t]:
-                    prev[c], seeded[c] = _cold_start(ik, kp[t], cfg, warm=last_start), True
+                    prev[c], seeded[c] = _cold_start(one, kp[t], cfg, warm=last_start), True
                     last_start = prev[c].copy()
             rows = np.flatnonzero(live & seeded & has[np.minimum(t_idx, T - 1)])
             if len(rows):
                 qs, rs = ik.solve(kp[t_idx[rows]], prev[rows])
-                if cfg.recover:
-                    for r in np.flatnonzero(np.nanmax(rs, axis=1) > cfg.reach_tolerance_m):
-                        qs[r] = _cold_start(ik, kp[t_idx[rows[r]]], cfg, warm=prev[rows[r]])
-                        rs[r] = _residual(ik, kp[t_idx[rows[r]]], qs[r])
+                for r in np.flatnonzero(track.lost(np.nanmax(rs, axis=1), rows)):
+                    qs[r] = _cold_start(one, kp[t_idx[rows[r]]], cfg, warm=prev[rows[r]])
+                    rs[r] = _residual(one, kp[t_idx[rows[r]]], qs[r])
+                track.update(np.nanmax(rs, axis=1), rows)
                 prev[rows] = qs
                 res[t_idx[rows]] = rs
             for c in np.flatnonzero(live):
@@ -514,9 +615,10 @@ def retarget(
             valid_t = [t for t in range(bounds[c], bounds[c + 1]) if has[t]]
             if valid_t:
                 q[bounds[c] : valid_t[0]] = q[valid_t[0]]
-    report = feasibility_report(res, cfg.reach_tolerance_m)
     worst = np.nanmax(np.where(np.isfinite(res), res, -np.inf), axis=1)
     reachable = has & (worst <= cfg.reach_tolerance_m)
     if not np.isfinite(q).all():
         raise StageError("retarget: the IK produced non-finite joint values")
-    return RetargetResult(q.astype(np.float32), res.astype(np.float32), reachable, list(kin.joint_names), report)
+    arm = _arm_reach(kin, kp, q, has & ~reachable, cfg) if cfg.diagnose else None
+    report = feasibility_report(res, cfg.reach_tolerance_m, arm)
+    return RetargetResult(q.astype(np.float32), res.astype(np.float32), reachable, list(kin.joint_names), report, arm)
