@@ -79,6 +79,10 @@ class TrackerConfig:
     exclude_skin: bool = True  # skin-coloured pixels are never the object, unless the object is skin-coloured
     min_similarity: float = 0.6  # re-acquisition: colour-histogram similarity a candidate needs
     min_template_score: float = 0.6  # re-acquisition by appearance: normalised correlation needed
+    keep_colour: float = 0.5  # P(object | colour) of the pixels a refinement may not drop en masse
+    max_drop: tuple[float, float] = (0.15, 0.5)  # a drop of them between these shares of the warped mask is
+    # GrabCut's mistake; a larger one is the object changing or leaving, left to the acceptance tests
+    same_gray: int = 12  # a pixel whose gray level moved by at most this along the flow was not covered
 
 
 # --- colour model ------------------------------------------------------------------------------------
@@ -247,6 +251,7 @@ class _Track:
         self.lost_for = 0
         self.skipped = 0  # corrupt frames since the last accepted mask
         self.last_box = None
+        self._moved = None  # (last frame warped by the mask's motion, this frame), gray, while following
 
     # first frame ----------------------------------------------------------------------------------
     def init(self, rgb: np.ndarray, gray: np.ndarray, prompt: PromptSpec) -> tuple[np.ndarray, float] | None:
@@ -310,6 +315,7 @@ class _Track:
     def step(self, rgb: np.ndarray, gray: np.ndarray) -> tuple[np.ndarray, float] | None:
         if self.mask is None or self.colour is None:
             return None
+        self._moved = None
         cand = self._follow(rgb, gray) if self.lost_for == 0 else None
         if cand is None:  # flow failed, or the object was lost: look for it by colour near its last place
             cand = self._search(rgb, gray)
@@ -364,6 +370,7 @@ class _Track:
         if M is None:
             return None
         warped = cv2.warpAffine(mask.astype(np.uint8), M, (w, h), flags=cv2.INTER_NEAREST)
+        self._moved = (cv2.warpAffine(prev, M, (w, h), flags=cv2.INTER_LINEAR), gray)
         return warped.astype(bool)
 
     def _refine(self, rgb: np.ndarray, guess: np.ndarray) -> tuple[np.ndarray, float] | None:
@@ -388,6 +395,16 @@ class _Track:
             gc[skin] = cv2.GC_BGD
         fg = _grabcut(rgb[y0:y1, x0:x1], gc, self.cfg.grabcut_iters_track, self.cfg.grabcut_max_px)
         fg &= post > 0.2  # GrabCut's own model can keep background the colour model rules out
+        # and its 5-component GMMs can drop at once a face that shares the table's colours (a box's shaded
+        # side), which then never comes back: when a large part of the warped mask that the object's colour
+        # model favours is dropped, it stays
+        dropped = _erode(g, 1) & (post > self.cfg.keep_colour) & ~fg
+        nd, ng = np.count_nonzero(dropped), np.count_nonzero(g)
+        if self._moved is not None and self.cfg.max_drop[0] * ng < nd <= self.cfg.max_drop[1] * ng:
+            # ... unless something came over them (the hand): those pixels changed since the last frame
+            before, now = self._moved
+            same = np.abs(before[y0:y1, x0:x1].astype(np.int16) - now[y0:y1, x0:x1]) <= self.cfg.same_gray
+            fg |= dropped & same
         if skin is not None:
             fg &= ~skin
         fg = _keep_components(fg, _erode(g, 2))
@@ -407,6 +424,7 @@ class _Track:
         return full, score
 
     def _follow(self, rgb, gray):
+        self._moved = None
         warped = self._warp(gray)
         if warped is None or not warped.any():
             return None
