@@ -18,9 +18,12 @@ Figures (one JSON line each):
 - `vitra_kp6_2d_error_px`: median pixel distance between our six keypoints and VITRA's labels, both
   projected with VITRA's intrinsics scaled by 1/3 onto the 480x368 clip; `vitra_detection_rate`.
 - `fps_mediapipe_<res>` for 640x360 and 1280x720 stereo: stereo frames per second of hand tracking
-  (detection in both views, matching, triangulation and the fit; decoding excluded), from the
-  process's CPU time (this machine's cores are shared; wall-clock fps is in the settings). The frames
-  are the real hand video resized, the right view a shifted copy.
+  with the stage's defaults (detection in both views with fingertip refinement, matching,
+  triangulation and the fit; decoding excluded), from the process's CPU time (this machine's cores
+  are shared; wall-clock fps is in the settings). The frames are the real hand video resized, the
+  right view a shifted copy. `fps_mediapipe_lite_<res>` the same with the lite landmark model, when
+  `dppipe models fetch` built it. `hand_fit_ms_per_frame`: the fit's share (640x360), ms CPU per
+  stereo frame.
 - `extract_realtime_factor`: video seconds per wall second of the extraction pipeline (ingest,
   segment, depth-lift, hand-track: what `dppipe extract` runs) via `dppipe run --workers 2` on the
   synthesized 640x360 stereo demonstrations, from a cold store. Wall time, so it depends on how busy the
@@ -146,7 +149,7 @@ def demo_figures(demos: list[Path], task: Path, store_dir: Path):
 
     store = Store(store_dir)
     errs, det, val, n = [], 0, 0, 0
-    depths = []
+    depths, confs = [], []
     for ep in discover(demos[0].parent):
         if demos[0].parent / ep.name not in demos:
             continue
@@ -160,6 +163,7 @@ def demo_figures(demos: list[Path], task: Path, store_dir: Path):
         T = min(len(gt_kp), len(kp))
         e = np.linalg.norm(kp[:T] - gt_kp[:T], axis=-1)[valid[:T]]  # (N, 6)
         errs.append(e)
+        confs.append(art.array("confidence")[:T][valid[:T]])
         depths.append(gt_kp[:T, 0, 2])
         det += art.manifest.metrics["detection_rate"] * T
         val += valid[:T].sum()
@@ -171,7 +175,14 @@ def demo_figures(demos: list[Path], task: Path, store_dir: Path):
     z = np.concatenate(depths)
     s = {"episodes": len(demos), "frames": n, "hand_valid_rate": val / n, "wrist_depth_m": [float(z.min()), float(z.max())],
          "resolution": "640x360 stereo", "backend": "mediapipe + skeleton fit",
-         "median_mm_per_keypoint": np.median(per_kp, 0).round(1).tolist() if len(per_kp) else None}  # fmt: skip
+         "median_mm_per_keypoint": np.median(per_kp, 0).round(1).tolist() if len(per_kp) else None,
+         "p90_mm_per_keypoint": np.percentile(per_kp, 90, 0).round(1).tolist() if len(per_kp) else None}  # fmt: skip
+    conf = np.concatenate(confs) if confs else np.zeros(0)
+    for q in (0.2, 0.4):  # what the per-frame confidence buys: the error over the frames at or above q
+        m = conf >= q
+        if m.any():
+            s[f"conf_ge_{q}"] = {"share": round(float(m.mean()), 3), "median_mm": round(float(np.median(per_kp[m])), 2),
+                                 "p90_mm": round(float(np.percentile(per_kp[m], 90)), 2)}  # fmt: skip
     figure("kp6_error_median_mm", float(np.median(e)) if e.size else float("nan"), "mm", "<= 10 at 0.3-0.8 m", **s)
     figure("kp6_error_p90_mm", float(np.percentile(e, 90)) if e.size else float("nan"), "mm", "reference", **s)
     figure("hand_detection_rate", det / n, "fraction", "reference", **s)
@@ -181,12 +192,17 @@ def speed_figures(task: Path, quick: bool):
     import cv2
 
     from dppipe.vision import hands as H
+    from stages.hand_track import Params
 
     if not HAND_MP4.exists():
         note(f"hands bench: {HAND_MP4} absent; fps figures skipped")
         return
-    n = 20 if quick else 60
+    n = 30 if quick else 90
     frames, fps = read_frames(HAND_MP4, n)
+    p = Params()  # the stage's defaults: one tracked hand, fingertips refined, the stereo fit's weights
+    nh, weights = p.hands_per_frame(), p.weights(stereo=True)
+    lite = task.with_name("hand_landmarker_lite.task")
+    variants = [("mediapipe", task)] + ([("mediapipe_lite", lite)] if lite.is_file() else [])
     for w, h in ((640, 360), (1280, 720)):
         left = [cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in frames]
         d = int(0.03 * w)
@@ -194,15 +210,21 @@ def speed_figures(task: Path, quick: bool):
         K = np.array([[0.9 * w, 0, w / 2], [0, 0.9 * w, h / 2], [0, 0, 1.0]])
         T_rl = np.eye(4)
         T_rl[0, 3] = -0.06
-        H.detect_video(enumerate(left[:3]), 3, fps, task)  # warm-up
-        c0, w0 = time.process_time(), time.perf_counter()
-        cl = H.detect_video(enumerate(left), n, fps, task)
-        cr = H.detect_video(enumerate(right), n, fps, task)
-        c1 = time.process_time()
-        H.track_from_candidates(cl, K, cr, K, T_rl)
-        c2, w2 = time.process_time(), time.perf_counter()
-        figure(f"fps_mediapipe_{w}x{h}", n / (c2 - c0), "stereo frames/s (CPU time)", "reference",
-               frames=n, wall_fps=n / (w2 - w0), detect_fps_cpu=n / (c1 - c0), fit_fps_cpu=n / max(c2 - c1, 1e-9))  # fmt: skip
+        for name, model in variants:
+            H.detect_video(enumerate(left[:3]), 3, fps, model, nh)  # warm-up
+            c0, w0 = time.process_time(), time.perf_counter()
+            cl = H.detect_video(enumerate(left), n, fps, model, nh, refine_tips=p.tip_refine)
+            cr = H.detect_video(enumerate(right), n, fps, model, nh, refine_tips=p.tip_refine)
+            c1 = time.process_time()
+            H.track_from_candidates(cl, K, cr, K, T_rl, weights=weights)
+            c2, w2 = time.process_time(), time.perf_counter()
+            s = dict(frames=n, num_hands=nh, tip_refine=p.tip_refine, fit_iterations=weights.iterations,
+                     wall_fps=n / (w2 - w0), detect_ms_per_stereo_frame=(c1 - c0) / n * 1000,
+                     fit_ms_per_stereo_frame=(c2 - c1) / n * 1000)  # fmt: skip
+            figure(f"fps_{name}_{w}x{h}", n / (c2 - c0), "stereo frames/s (CPU time)", "reference", **s)
+            if name == "mediapipe" and (w, h) == (640, 360):
+                figure("hand_fit_ms_per_frame", (c2 - c1) / n * 1000, "ms CPU per stereo frame",
+                       "small against 66 ms (15 stereo frames/s per worker for all of extraction)", **s)  # fmt: skip
 
 
 def realtime_figure(demos: list[Path], models: Path, store_dir: Path):

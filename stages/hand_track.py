@@ -119,9 +119,11 @@ class Params(Frozen):
         description="Acceleration scale in metres per frame squared (0.0025: hand_video wrist-depth jitter 3.1x lower than raw; 0.004: 2.7x).",
     )
     w_prior: float = Field(1.0, ge=0, description="Weight of the soft joint limits.")
-    iterations: int = Field(
-        8, ge=1, le=200,
-        description="Levenberg-Marquardt iterations at most (8: the same six-keypoint error as 25 on synthesized demos, a third of the cost).",
+    iterations: int | None = Field(
+        None, ge=1, le=200,
+        description="Levenberg-Marquardt iterations at most. Default: 8 with stereo (the same six-keypoint error as 25 on "
+        "synthesized demos, a third of the cost), 25 otherwise (mono depth converges more slowly: hand_video wrist-depth "
+        "jitter 4.5 mm after 8, 3.3 mm after 25).",
     )
     max_norm_error: float = Field(
         0.35, gt=0, description="A frame whose RMS reprojection error exceeds this fraction of its palm length is invalid."
@@ -147,7 +149,8 @@ class Params(Frozen):
         return FitWeights(
             reproj=self.w_reproj, sigma_px=self.sigma_px, depth=self.w_depth, sigma_depth_m=self.sigma_depth_m,
             bone_dir=self.w_bone_dir_stereo if stereo else self.w_bone_dir, sigma_dir=self.sigma_dir, smooth=self.w_smooth,
-            sigma_accel_m=self.sigma_accel_m, prior=self.w_prior, iterations=self.iterations,
+            sigma_accel_m=self.sigma_accel_m, prior=self.w_prior,
+            iterations=self.iterations if self.iterations is not None else (8 if stereo else 25),
             max_norm_error=self.max_norm_error,
         )  # fmt: skip
 

@@ -20,7 +20,7 @@ def fake_wheel(path, members):
 WHEEL_MEMBERS = {
     "mediapipe/modules/palm_detection/palm_detection_full.tflite": b"palm-model-bytes",
     "mediapipe/modules/hand_landmark/hand_landmark_full.tflite": b"landmark-model-bytes",
-    "mediapipe/modules/hand_landmark/hand_landmark_lite.tflite": b"not-this-one",
+    "mediapipe/modules/hand_landmark/hand_landmark_lite.tflite": b"lite-landmark-bytes",
 }
 
 
@@ -43,6 +43,12 @@ def test_fetch_writes_the_task_and_records_its_digest(tmp_path):
     assert index == info
     path, digest = M.hand_landmarker_model(tmp_path / "models")
     assert path == task and digest == index["hand_landmarker"]["sha256"]
+    # the lite variant: the same palm detector, the lite landmark model
+    lite = tmp_path / "models" / "hand_landmarker_lite.task"
+    with zipfile.ZipFile(lite) as z:
+        assert z.read("hand_detector.tflite") == b"palm-model-bytes"
+        assert z.read("hand_landmarks_detector.tflite") == b"lite-landmark-bytes"
+    assert M.hand_landmarker_model(lite)[1] == index["hand_landmarker_lite"]["sha256"]
 
 
 def test_a_wheel_without_the_models_is_refused_by_name(tmp_path):

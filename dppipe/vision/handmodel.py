@@ -385,8 +385,10 @@ class FitWeights:
     smooth: float = 1.0
     sigma_accel_m: float = 0.0025
     prior: float = 1.0
-    iterations: int = 8
-    """Levenberg-Marquardt iterations at most (each solves for all frames at once)."""
+    iterations: int = 25
+    """Levenberg-Marquardt iterations at most (each solves for all frames at once). With stereo 8 give the
+    same six-keypoint error as 25 on synthesized demos; on mono video the depth, fixed only by the
+    shape's scale, converges more slowly (hand_video wrist-depth jitter 4.5 mm after 8, 3.3 after 25)."""
     max_norm_error: float = 0.35
     """A frame whose RMS reprojection error exceeds this fraction of its palm length in pixels is invalid."""
 

@@ -6,7 +6,9 @@ does is 0.10.21: it carries `mediapipe/modules/palm_detection/palm_detection_ful
 those two, named `hand_detector.tflite` and `hand_landmarks_detector.tflite`. `fetch_models` downloads
 that wheel with pip (never installing it), takes the two files out and writes the `.task` with fixed
 zip timestamps, so the same wheel always gives the same bytes and the same digest. The digest is
-recorded in `models.json` next to it and enters the hand-track key.
+recorded in `models.json` next to it and enters the hand-track key. It also writes
+`hand_landmarker_lite.task` (the wheel's lite landmark model with the same palm detector), which the
+hand-track stage uses with `model: hand_landmarker_lite.task`.
 
 The folder is `./models` unless `$DPPIPE_MODELS` names another.
 """
@@ -30,10 +32,18 @@ MEDIAPIPE_WHEEL_VERSION = "0.10.21"
 HAND_TASK_NAME = "hand_landmarker.task"
 INDEX_NAME = "models.json"
 
+HAND_LITE_TASK_NAME = "hand_landmarker_lite.task"
+
 # member of the wheel -> name inside the .task zip
 _HAND_MEMBERS = {
     "mediapipe/modules/palm_detection/palm_detection_full.tflite": "hand_detector.tflite",
     "mediapipe/modules/hand_landmark/hand_landmark_full.tflite": "hand_landmarks_detector.tflite",
+}
+# the lite landmark model with the same (full) palm detector: the wheel's palm_detection_lite.tflite has
+# no input normalisation metadata, which the Tasks API needs
+_HAND_LITE_MEMBERS = {
+    "mediapipe/modules/palm_detection/palm_detection_full.tflite": "hand_detector.tflite",
+    "mediapipe/modules/hand_landmark/hand_landmark_lite.tflite": "hand_landmarks_detector.tflite",
 }
 _ZIP_TIME = (1980, 1, 1, 0, 0, 0)  # fixed, so the .task bytes depend only on the model bytes
 
@@ -47,8 +57,10 @@ def _sha256(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def build_hand_task(wheel: str | Path) -> bytes:
-    """The HandLandmarker `.task` bytes built from a mediapipe wheel file (a zip)."""
+def build_hand_task(wheel: str | Path, lite: bool = False) -> bytes:
+    """The HandLandmarker `.task` bytes built from a mediapipe wheel file (a zip); `lite` takes the
+    lite landmark model (about a third less CPU per frame, noisier landmarks)."""
+    members_map = _HAND_LITE_MEMBERS if lite else _HAND_MEMBERS
     wheel = Path(wheel)
     try:
         zf = zipfile.ZipFile(wheel)
@@ -56,7 +68,7 @@ def build_hand_task(wheel: str | Path) -> bytes:
         raise ConfigError(f"{wheel}: not a readable wheel (zip): {exc}") from exc
     with zf:
         names = set(zf.namelist())
-        missing = [m for m in _HAND_MEMBERS if m not in names]
+        missing = [m for m in members_map if m not in names]
         if missing:
             raise ConfigError(
                 f"{wheel}: lacks {missing}; only mediapipe wheels up to {MEDIAPIPE_WHEEL_VERSION} ship the hand "
@@ -64,7 +76,7 @@ def build_hand_task(wheel: str | Path) -> bytes:
             )
         out = io.BytesIO()
         with zipfile.ZipFile(out, "w", compression=zipfile.ZIP_STORED) as task:
-            for member, inner in _HAND_MEMBERS.items():
+            for member, inner in members_map.items():
                 info = zipfile.ZipInfo(inner, date_time=_ZIP_TIME)
                 info.external_attr = 0o644 << 16
                 task.writestr(info, zf.read(member))
@@ -106,24 +118,24 @@ def fetch_models(
     dest.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="dppipe-wheel-") as tmp:
         whl = Path(wheel) if wheel is not None else download_wheel(tmp, progress)
-        task = build_hand_task(whl)
+        tasks = {"hand_landmarker": (HAND_TASK_NAME, build_hand_task(whl))}
+        try:
+            tasks["hand_landmarker_lite"] = (HAND_LITE_TASK_NAME, build_hand_task(whl, lite=True))
+        except ConfigError:
+            pass  # a wheel without the lite landmark model: only the full task
         source = f"{whl.name} (PyPI mediapipe=={MEDIAPIPE_WHEEL_VERSION})"
-    with zipfile.ZipFile(io.BytesIO(task)) as zf:
-        members = {n: _sha256(zf.read(n)) for n in zf.namelist()}
-    target = dest / HAND_TASK_NAME
-    tmp_path = target.with_suffix(".task.part")
-    tmp_path.write_bytes(task)
-    tmp_path.replace(target)
     index = read_index(dest, missing_ok=True)
-    index["hand_landmarker"] = {
-        "file": HAND_TASK_NAME,
-        "sha256": _sha256(task),
-        "source": source,
-        "members": members,
-    }
+    for key, (name, task) in tasks.items():
+        with zipfile.ZipFile(io.BytesIO(task)) as zf:
+            members = {n: _sha256(zf.read(n)) for n in zf.namelist()}
+        target = dest / name
+        tmp_path = target.with_suffix(".task.part")
+        tmp_path.write_bytes(task)
+        tmp_path.replace(target)
+        index[key] = {"file": name, "sha256": _sha256(task), "source": source, "members": members}
+        if progress:
+            progress(f"wrote {target} (sha256 {index[key]['sha256'][:12]})")
     (dest / INDEX_NAME).write_text(json.dumps(index, indent=2, sort_keys=True) + "\n")
-    if progress:
-        progress(f"wrote {target} (sha256 {index['hand_landmarker']['sha256'][:12]})")
     return index
 
 
