@@ -1,22 +1,33 @@
 """Contact benchmarks: proposal agreement with ground-truth contacts, and the annotator's load time.
 
 Figures (one JSON line each on stdout):
-- contact_f1, contact_f1_<finger>: frame-level F1 of the automatic proposals (stage defaults) against
-  ground-truth contacts (goal >= 0.9 on synthesized pick-and-place);
+- contact_f1, contact_f1_<finger>: frame-level F1 of the automatic proposals against the synthesizer's
+  ground-truth contacts (goal >= 0.9 on synthesized pick-and-place). The proposals are what
+  `dppipe annotate-contacts --auto` makes: the pick-and-place manifest's extraction steps (ingest,
+  segment, depth_lift, hand_track) and contact_annotate with its defaults, run through the engine on
+  synthesized stereo videos of all five objects, so extraction's errors are in the figure;
 - contact_onset_error_frames (and contact_offset_error_frames): mean |start| (|stop|) difference between
-  each true contact and the proposed one overlapping it most;
+  each true contact and the proposed one overlapping it most (same proposals);
+- contact_f1_gt_inputs: the same proposal function and parameters given the ground-truth hand keypoints
+  and the target's points lifted from its ground-truth mask and depth the way depth_lift samples them
+  (extraction without its own errors): contact_f1 minus this is what extraction costs, this minus 1 what
+  the proposal algorithm misses. Its settings also give F1 with only the hand or only the points
+  extracted;
 - annotator_load_s: from opening the annotator page on a 10 s 640x360 episode until its first frame,
   overlay and timeline are drawn, in headless Chromium (goal < 1 s); annotator_all_frames_s: until every
   frame of it has loaded.
 
-Ground truth: the simulated world's synthesizer (`dppipe.sim.synth.synthesize`: pick-and-place of the
-five objects, MuJoCo's contacts between each distal phalanx and the target). The proposals see the
-ground-truth hand keypoints and the target's points lifted from its ground-truth mask and depth the way
-depth_lift samples them, i.e. extraction without its own errors; `settings` adds F1 with 5 mm of
-keypoint noise. Without the synthesizer (or with --fixture) a synthetic pick-and-place trajectory
-fixture defined below stands in (said on stderr and in `settings`).
+Ground truth: `dppipe.sim.synth.synthesize` (pick-and-place of the five objects in turn, MuJoCo's
+contacts between each distal phalanx and the target). The reported figure uses seed 0 (the default);
+the proposal parameters were chosen on seed 100 episodes (`--seed 100`), never on seed 0. Without the
+synthesizer (or with --fixture) a synthetic pick-and-place trajectory fixture defined below stands in
+for contact_f1 (said on stderr and in `settings`).
 
-    python bench/contacts.py [--quick] [--no-browser] [--synth-dir DIR] [--fixture]
+    python bench/contacts.py [--quick] [--no-browser] [--episodes N] [--seed S] [--synth-dir DIR]
+                             [--store DIR] [--workers J] [--fixture]
+
+--synth-dir and --store keep the synthesized videos and the extraction's store for a rerun (both are
+temporary otherwise); a store made before the extraction code changed holds the old results.
 """
 
 from __future__ import annotations
@@ -172,36 +183,76 @@ def _lift(mask: np.ndarray, depth_m: np.ndarray, K: np.ndarray, rng) -> np.ndarr
     return sample_points(cam, cfg, rng)
 
 
-def synth_episodes(n: int, seed: int, resolution: tuple[int, int], folder: Path | None):
-    """Synthesized pick-and-place demonstrations -> per episode (keypoints, points, points_valid,
-    hand_valid, truth): the ground-truth hand, and the target's points lifted from its ground-truth mask
-    and depth (extraction with perfect masks and depth)."""
+def proposal_kwargs(p) -> dict:
+    """The contact_annotate Params that `propose_contacts` takes."""
+    from stages.contact_annotate import PROPOSAL_PARAMS
+
+    return {k: getattr(p, k) for k in PROPOSAL_PARAMS}
+
+
+def synthesized(n: int, seed: int, resolution: tuple[int, int], folder: Path) -> list[Path]:
+    """n pick-and-place demonstrations (the five objects in turn) in `folder`, reused if already there."""
     from dppipe.sim.synth import synthesize
 
     os.environ.setdefault("MUJOCO_GL", "egl")
-    tmp = None
-    if folder is None:
-        tmp = tempfile.TemporaryDirectory(prefix="dppipe-bench-contacts-")
-        folder = Path(tmp.name)
-    folder = Path(folder)
     want = {"task": "pick-place", "objects": list(SYNTH_OBJECTS), "episodes": n, "seed": seed, "diverse": False,
             "resolution": list(resolution)}
     meta = folder / "synth.json"
     if meta.exists() and json.loads(meta.read_text()) == want:
-        dirs = sorted(p.parent for p in folder.glob("*/ground_truth.zarr"))
-    else:
-        t0 = time.perf_counter()
-        dirs = synthesize(folder, objects=list(SYNTH_OBJECTS), episodes=n, seed=seed, resolution=resolution,
-                          progress=lambda i, k, name: print(f"bench/contacts: synthesized {name} ({i}/{k})", file=sys.stderr))
-        print(f"bench/contacts: synthesized {n} episodes in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
-    out = load_synthesized(dirs, seed)
-    if tmp is not None:
-        tmp.cleanup()
-    return out
+        return sorted(p.parent for p in folder.glob("*/ground_truth.zarr"))
+    t0 = time.perf_counter()
+    dirs = synthesize(folder, objects=list(SYNTH_OBJECTS), episodes=n, seed=seed, resolution=resolution,
+                      progress=lambda i, k, name: print(f"bench/contacts: synthesized {name} ({i}/{k})", file=sys.stderr))
+    print(f"bench/contacts: synthesized {n} episodes in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+    return dirs
+
+
+def extract_and_propose(folder: Path, store_dir: Path, workers: int = 1, contact_params: dict | None = None):
+    """Run the pick-and-place manifest's steps up to contact_annotate on the episodes in `folder`
+    through the engine (what `dppipe annotate-contacts --auto` runs) -> (store, {episode: {step: key}})."""
+    from dppipe.manifest import load_pipeline
+    from dppipe.run import Runner, make_executor, plan
+    from dppipe.store import Store
+
+    os.environ.setdefault("DPPIPE_MODELS", str(ROOT / "models"))  # the HandLandmarker `dppipe models fetch` built
+    pipe, _ = load_pipeline(ROOT / "manifests" / "pick_place.yaml")
+    want = ("ingest", "segment", "depth_lift", "hand_track", "contact_annotate")
+    steps = [s for s in pipe.steps if s.step_id in want]
+    if contact_params:
+        steps = [s.model_copy(update={"params": {**s.params, **contact_params}}) if s.step_id == "contact_annotate" else s
+                 for s in steps]
+    pipe = pipe.model_copy(update={"steps": steps, "synth": {}})
+    store = Store(store_dir)
+    pl = plan(pipe, store, {"task": Path(folder)})
+    t0 = time.perf_counter()
+    ex = make_executor(workers)
+    try:
+        summary = Runner(store, ex).run(pl)
+    finally:
+        ex.close()
+    for e in summary.failed:
+        print(f"bench/contacts: {e.step} failed on {e.episode}: {e.reason}", file=sys.stderr)
+    ran = summary.counts().get("RUN", 0)
+    print(f"bench/contacts: extraction + proposals: {ran} ran, {summary.counts().get('HIT', 0)} cached, "
+          f"{time.perf_counter() - t0:.0f} s", file=sys.stderr)
+    keys: dict[str, dict[str, str]] = {}
+    for (step, ep), key in summary.keys.items():
+        if ep:
+            keys.setdefault(ep, {})[step] = key
+    return store, keys
+
+
+def extracted_inputs(store, keys: dict[str, str]):
+    """The extracted (keypoints, target points, points valid, hand valid) of one episode's artifacts."""
+    hand, obj = store.open("hand_track", keys["hand_track"]), store.open("depth_lift", keys["depth_lift"])
+    j = 0  # the target comes first in `names`
+    return (hand.array("keypoints"), obj.array("points")[:, j], obj.array("valid")[:, j],
+            hand.array("valid") if hand.has("valid") else None)
 
 
 def load_synthesized(dirs, seed: int = 0):
-    """Synthesized episode folders -> per episode (keypoints, points, points_valid, hand_valid, truth)."""
+    """Synthesized episode folders -> per episode (keypoints, points, points_valid, hand_valid, truth): the
+    ground-truth hand, and the target's points lifted from its ground-truth mask and depth."""
     import zarr
 
     from dppipe.io.sidecar import Sidecar
@@ -228,8 +279,94 @@ def load_synthesized(dirs, seed: int = 0):
     return out
 
 
-def ground_truth_episodes(n: int, seed: int, quick: bool, folder: Path | None, use_fixture: bool):
-    """(origin, episodes): the synthesizer's when it is there, else the fixture above."""
+def _f1_of(preds, truths) -> dict:
+    return C.f1_scores(np.concatenate(preds), np.concatenate(truths))
+
+
+def _settings_params(p) -> dict:
+    return proposal_kwargs(p)
+
+
+def bench_f1_synth(n: int, seed: int, quick: bool, synth_dir: Path | None, store_dir: Path | None, workers: int) -> None:
+    from stages.contact_annotate import Params
+
+    p = Params()
+    kw = proposal_kwargs(p)
+    res = (320, 180) if quick else (640, 360)
+    with tempfile.TemporaryDirectory(prefix="dppipe-bench-contacts-") as tmp:
+        synth_dir = Path(synth_dir or Path(tmp) / "videos")
+        store_dir = Path(store_dir or Path(tmp) / "store")
+        dirs = synthesized(n, seed, res, synth_dir)
+        store, keys = extract_and_propose(synth_dir, store_dir, workers)
+        gt = load_synthesized(dirs, seed)
+        names, truths, preds, gt_preds, mixed_hand, mixed_pts, per_episode = [], [], [], [], [], [], {}
+        for d, (kp_gt, pts_gt, pv_gt, hv_gt, truth) in zip(dirs, gt):
+            k = keys.get(d.name, {})
+            if "contact_annotate" not in k:
+                print(f"bench/contacts: no proposal for {d.name} (extraction failed); it counts as no contact", file=sys.stderr)
+                pred = np.zeros_like(truth)
+                kp_x = pts_x = None
+            else:
+                pred = np.asarray(store.open("contact_annotate", k["contact_annotate"]).array("contacts"))
+                kp_x, pts_x, pv_x, hv_x = extracted_inputs(store, k)
+            g_pred, _ = C.propose_contacts(kp_gt, pts_gt, pv_gt, hv_gt, **kw)
+            names.append(d.name)
+            truths.append(truth)
+            preds.append(pred)
+            gt_preds.append(g_pred)
+            if kp_x is not None:  # one side extracted, the other ground truth
+                mixed_hand.append(C.propose_contacts(kp_x, pts_gt, pv_gt, hv_x, **kw)[0])
+                mixed_pts.append(C.propose_contacts(kp_gt, pts_x, pv_x, hv_gt, **kw)[0])
+            else:
+                mixed_hand.append(np.zeros_like(truth))
+                mixed_pts.append(np.zeros_like(truth))
+            per_episode[d.name] = {"extracted": round(C.f1_scores(pred, truth)["all"], 3),
+                                   "gt_inputs": round(C.f1_scores(g_pred, truth)["all"], 3)}
+    truth = np.concatenate(truths)
+    pred = np.concatenate(preds)
+    f1 = C.f1_scores(pred, truth)
+    f1_gt = _f1_of(gt_preds, truths)
+    edges = C.edge_errors(pred, truth)  # episodes are concatenated; truth is 0 at their ends, so runs never merge
+    base = {"ground_truth": f"dppipe.sim.synth pick-place {res[0]}x{res[1]}, seed {seed}, objects {', '.join(SYNTH_OBJECTS)} in turn",
+            "episodes": len(names), "frames": int(truth.shape[0]), "seed": seed,
+            "tuned_on": "seed 100 episodes (not these)", "params": _settings_params(p),
+            "true_contact_fraction": round(float(truth.mean()), 4), "load_average": round(os.getloadavg()[0], 2)}
+    settings = {**base, "inputs": "extracted: manifests/pick_place.yaml ingest, segment, depth_lift, hand_track, "
+                "contact_annotate (defaults) through the engine", "per_episode_f1": per_episode,
+                "f1_extracted_hand_gt_points": round(_f1_of(mixed_hand, truths)["all"], 4),
+                "f1_gt_hand_extracted_points": round(_f1_of(mixed_pts, truths)["all"], 4)}
+    emit("contact_f1", round(f1["all"], 4), "fraction", ">= 0.9 on synthesized pick-and-place", settings)
+    for name in C.FINGERS:
+        emit(f"contact_f1_{name}", round(f1[name], 4), "fraction", ">= 0.9", settings)
+    es = {**settings, "matched": edges["matched"], "missed": edges["missed"], "true_contacts": edges["true_contacts"]}
+    emit("contact_onset_error_frames", round(edges["onset_mean"], 3), "frames", "small (a few frames)", es)
+    emit("contact_offset_error_frames", round(edges["offset_mean"], 3), "frames", "small (a few frames)", es)
+    gs = {**base, "inputs": "ground-truth hand keypoints; target points lifted from ground-truth masks and depth",
+          "per_finger": {k: round(v, 4) for k, v in f1_gt.items() if k != "all"},
+          "onset_error_frames": round(C.edge_errors(np.concatenate(gt_preds), truth)["onset_mean"], 3)}
+    emit("contact_f1_gt_inputs", round(f1_gt["all"], 4), "fraction", "(the proposal algorithm alone; no goal)", gs)
+
+
+def bench_f1_fixture(n: int, seed: int) -> None:
+    from stages.contact_annotate import Params
+
+    p = Params()
+    names = list(OBJECTS)
+    eps = [fixture_episode(seed + i, names[i % len(names)]) for i in range(n)]
+    truth = np.concatenate([e[4] for e in eps])
+    pred = np.concatenate([C.propose_contacts(kp, pts, pv, hv, **proposal_kwargs(p))[0] for kp, pts, pv, hv, _ in eps])
+    f1 = C.f1_scores(pred, truth)
+    edges = C.edge_errors(pred, truth)
+    settings = {"ground_truth": "fixture (bench/contacts.py): trajectories, not extraction", "episodes": n, "seed": seed,
+                "frames": int(truth.shape[0]), "params": _settings_params(p)}
+    emit("contact_f1", round(f1["all"], 4), "fraction", ">= 0.9 on synthesized pick-and-place", settings)
+    for name in C.FINGERS:
+        emit(f"contact_f1_{name}", round(f1[name], 4), "fraction", ">= 0.9", settings)
+    emit("contact_onset_error_frames", round(edges["onset_mean"], 3), "frames", "small (a few frames)", settings)
+
+
+def bench_f1(n: int, seed: int, quick: bool, synth_dir: Path | None, store_dir: Path | None, workers: int,
+             use_fixture: bool) -> None:
     if not use_fixture:
         try:
             from dppipe.sim import synth
@@ -238,51 +375,10 @@ def ground_truth_episodes(n: int, seed: int, quick: bool, folder: Path | None, u
         except ImportError:
             have = False
         if have:
-            res = (320, 180) if quick else (640, 360)
-            return f"dppipe.sim.synth {res[0]}x{res[1]}, ground-truth hand, points lifted from ground-truth masks and depth", \
-                synth_episodes(n, seed, res, folder)
+            return bench_f1_synth(n, seed, quick, synth_dir, store_dir, workers)
         print("bench/contacts: dppipe.sim.synth.synthesize is not there; using the synthetic pick-and-place "
               "fixture in bench/contacts.py", file=sys.stderr)
-    names = list(OBJECTS)
-    return "fixture (bench/contacts.py)", [fixture_episode(seed + i, names[i % len(names)]) for i in range(n)]
-
-
-def _propose(eps, p, noise_m: float = 0.0, seed: int = 0):
-    rng = np.random.default_rng(seed)
-    preds = []
-    for kp, pts, pv, hv, _ in eps:
-        kp = kp + rng.normal(scale=noise_m, size=kp.shape).astype(np.float32) if noise_m else kp
-        c, _ = C.propose_contacts(kp, pts, pv, hv, on_m=p.on_m, off_m=p.off_m, k=p.k, min_on_frames=p.min_on_frames,
-                                  min_off_frames=p.min_off_frames, max_gap_frames=p.max_gap_frames,
-                                  max_hidden_frames=p.max_hidden_frames, occluded_below=p.occluded_below,
-                                  template=p.template, back=p.back)
-        preds.append(c)
-    return np.concatenate(preds)
-
-
-def bench_f1(n: int, seed: int, quick: bool, folder: Path | None, use_fixture: bool) -> None:
-    from stages.contact_annotate import Params
-
-    p = Params()
-    origin, eps = ground_truth_episodes(n, seed, quick, folder, use_fixture)
-    truth = np.concatenate([e[4] for e in eps])
-    t0 = time.perf_counter()
-    pred = _propose(eps, p)
-    secs = time.perf_counter() - t0
-    f1 = C.f1_scores(pred, truth)
-    noisy = C.f1_scores(_propose(eps, p, noise_m=0.005, seed=seed), truth)["all"]
-    edges = C.edge_errors(pred, truth)  # episodes are concatenated; truth is 0 at their ends, so runs never merge
-    settings = {"ground_truth": origin, "episodes": len(eps), "frames": int(pred.shape[0]), "seed": seed,
-                "params": {k: getattr(p, k) for k in ("on_m", "off_m", "k", "min_on_frames", "min_off_frames",
-                                                      "max_gap_frames", "max_hidden_frames", "occluded_below", "template", "back")},
-                "true_contact_fraction": round(float(truth.mean()), 4), "propose_s": round(secs, 3),
-                "f1_with_5mm_keypoint_noise": round(noisy, 4)}
-    emit("contact_f1", round(f1["all"], 4), "fraction", ">= 0.9 on synthesized pick-and-place", settings)
-    for name in C.FINGERS:
-        emit(f"contact_f1_{name}", round(f1[name], 4), "fraction", ">= 0.9", settings)
-    es = {**settings, "matched": edges["matched"], "missed": edges["missed"], "true_contacts": edges["true_contacts"]}
-    emit("contact_onset_error_frames", round(edges["onset_mean"], 3), "frames", "small (a few frames)", es)
-    emit("contact_offset_error_frames", round(edges["offset_mean"], 3), "frames", "small (a few frames)", es)
+    bench_f1_fixture(n, seed)
 
 
 # --- annotator load time -----------------------------------------------------------------------------------
@@ -373,12 +469,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer episodes and one browser run")
     ap.add_argument("--no-browser", action="store_true", help="skip annotator_load_s")
-    ap.add_argument("--episodes", type=int, default=None, help="episodes (default 5 quick, 10 full)")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--episodes", type=int, default=None, help="episodes, the five objects in turn (default 5 quick, 10 full)")
+    ap.add_argument("--seed", type=int, default=0, help="synthesis seed (0: the reported figure; 100: the tuning set)")
     ap.add_argument("--synth-dir", type=Path, default=None, help="keep (and reuse) the synthesized episodes here")
+    ap.add_argument("--store", type=Path, default=None, help="keep (and reuse) the extraction's store here")
+    ap.add_argument("--workers", "-j", type=int, default=1, help="extraction worker processes")
     ap.add_argument("--fixture", action="store_true", help="use the trajectory fixture, not the synthesizer")
     a = ap.parse_args()
-    bench_f1(a.episodes or (5 if a.quick else 10), a.seed, a.quick, a.synth_dir, a.fixture)
+    bench_f1(a.episodes or (5 if a.quick else 10), a.seed, a.quick, a.synth_dir, a.store, a.workers, a.fixture)
     if not a.no_browser:
         bench_load(a.quick)
 

@@ -6,21 +6,22 @@ artifact's `names`). The paper has a person label these (about 10 s per demonstr
 can be inferred from fingertip-object proximity; `propose_contacts` does that inference and the
 annotator (dppipe.annotate) lets a person correct it.
 
-The proposal, per frame and fingertip:
+The proposal:
 
-1. distance: the mean distance from the fingertip keypoint to its k nearest target points, so one
-   stray point from a noisy mask cannot make a contact on its own; depth-lifted points cover only the
-   side the camera sees and the hand hides the part it touches, so the object as first seen is
-   carried along by registering it to each frame (`track_template`) and a mirrored back side is added
-   (`complete_back`), or fingertips on the hidden parts would never touch it;
-2. hysteresis: contact starts when that distance falls below `on_m` and ends only when it rises
-   above `off_m` (>= on_m), so a fingertip hovering at the threshold does not flicker;
-3. gaps and occlusion: frames without the hand hold the previous state for at most `max_gap_frames`,
-   frames with the hand but without the target (a holding hand hides what it holds) for at most
-   `max_hidden_frames`; in frames where the target is only partly seen its points miss the part under
-   the fingers, so a contact then ends only once the fingertip is an object diameter further away;
-4. durations: off-gaps shorter than `min_off_frames` between two contacts are filled, then contacts
-   shorter than `min_on_frames` are dropped.
+1. the object: depth-lifted points cover only the side the camera sees and the hand hides the part it
+   touches, so the object as first seen is carried along by registering it to each frame
+   (`track_template`); where it is neither tracked nor well seen (a holding hand hides what it holds)
+   it is put where it must be, at rest or carried with the hand (`follow_hand`); a mirrored back side
+   is added (`complete_back`), or fingertips on the hidden parts would never touch it;
+2. distance: per frame and fingertip, the mean distance to its k nearest object points, so one stray
+   point from a noisy mask cannot make a contact on its own;
+3. grasps (the default, `grasp_contacts`): a grasp is where three fingertips are near the object or
+   the object moves (only a hand moves it); a finger touches through a grasp if its median distance
+   over the grasp is small. Fingertip keypoints are worst exactly while they touch (the hand hides
+   them), so one decision per finger and grasp is steadier than one per frame;
+4. or frame by frame (`grasp: false`, for well-tracked hands): hysteresis (contact starts below
+   `on_m`, ends above `off_m`), gaps without the hand or the object held for a while (`hysteresis`),
+   short contacts and breaks removed (`enforce_durations`).
 
 Intervals are half-open frame ranges `[start, stop)` per finger. Files: JSON
 (`{"format": "dppipe.contacts/1", "episodes": {NAME: {"n_frames": T, "intervals": {finger: [[s, e]]}}}}`)
@@ -209,6 +210,95 @@ def track_template(
     return out, ok
 
 
+def hand_reference(keypoints: np.ndarray, hand_valid: np.ndarray | None = None) -> np.ndarray:
+    """(T, 6, 3) keypoints -> (T, 3): a point that moves with the hand (the mean of its tracked
+    keypoints), interpolated linearly over frames where the hand is lost (held at the ends); NaN
+    everywhere if the hand is never seen."""
+    kp = np.asarray(keypoints, dtype=np.float64)
+    T = kp.shape[0]
+    ok = np.isfinite(kp).all(-1)  # (T, 6)
+    good = ok.all(1) if hand_valid is None else ok.all(1) & np.asarray(hand_valid, bool)
+    ref = np.full((T, 3), np.nan)
+    if not good.any():
+        return ref
+    ref[good] = kp[good].mean(1)
+    idx = np.flatnonzero(good)
+    for a in range(3):
+        ref[:, a] = np.interp(np.arange(T), idx, ref[idx, a])
+    return ref
+
+
+def follow_hand(points: np.ndarray, seen: np.ndarray, hand_ref: np.ndarray, moved_m: float = 0.02) -> np.ndarray:
+    """Fill frames where the object is not seen with where it must be: at rest, or carried by the hand.
+
+    A holding hand often hides what it holds, from the grasp through the lift. An object does not move
+    by itself: over a run of unseen frames it either stays where it was last seen, or the hand carried
+    it (rigidly, translation only) for part of the run. If it reappears less than `moved_m` from where it
+    was, it rested (the earlier view fills the first half of the run, the later one the second).
+    Otherwise one of three stories explains the move, and the one whose seams fit best is taken:
+    grasped during the run (at rest, then carried from the frame where the hand, brought back from the
+    later view, reaches the earlier position), released during the run (the mirror image), or carried
+    throughout. A run at the start or the end of the episode keeps the view next to it.
+
+    points: (T, N, 3) NaN where invalid; seen: (T,) frames whose points to trust; hand_ref: (T, 3)
+    (`hand_reference`). Returns a copy with the unseen frames filled (left NaN where nothing is known).
+    """
+    pts = np.asarray(points, dtype=np.float64).copy()
+    seen = np.asarray(seen, bool)
+    h = np.asarray(hand_ref, dtype=np.float64)
+    T = pts.shape[0]
+    if not seen.any():
+        return pts
+    have_hand = np.isfinite(h).all()
+    for s, e in _runs(~seen):
+        a, b = s - 1, e  # the last frame seen before the run, the first after it
+        if a < 0:
+            pts[s:e] = pts[b]
+            continue
+        if b >= T:
+            pts[s:e] = pts[a]
+            continue
+        PA, PB = pts[a], pts[b]
+        cA, cB = np.nanmean(PA, 0), np.nanmean(PB, 0)
+        mid = (s + e) // 2
+        if np.linalg.norm(cB - cA) < moved_m or not have_hand:
+            pts[s:mid], pts[mid:e] = PA, PB
+            continue
+        hh = h[s:e]  # (n, 3)
+        # grasped in the run: carried back from b, the object meets its resting place at frame g
+        eg = np.linalg.norm(cB + hh - h[b] - cA, axis=1)
+        # released in the run: carried on from a, it meets where it comes to rest at frame r
+        er = np.linalg.norm(cA + hh - h[a] - cB, axis=1)
+        # carried throughout: the hand's move explains the object's
+        ec = float(np.linalg.norm((cB - cA) - (h[b] - h[a])))
+        g, r = int(np.argmin(eg)), int(np.argmin(er))
+        best = min((float(eg[g]), "grasp"), (float(er[r]), "release"), (ec, "carry"))[1]
+        for i, t in enumerate(range(s, e)):
+            if best == "grasp":
+                pts[t] = PA if i < g else PB + (h[t] - h[b])
+            elif best == "release":
+                pts[t] = PA + (h[t] - h[a]) if i < r else PB
+            else:
+                pts[t] = PA + (h[t] - h[a]) if t < mid else PB + (h[t] - h[b])
+    return pts
+
+
+def carried_runs(centres: np.ndarray, window: int = 5, moved_m: float = 0.015, min_frames: int = 10) -> list[tuple[int, int]]:
+    """Half-open frame runs in which the object moves: it cannot move by itself, so a hand carries it.
+
+    centres: (T, 3) the object's centre per frame, NaN where unknown. A frame counts as moving when the
+    centre `window` frames later is more than `moved_m` from the one `window` frames earlier (so depth
+    noise of a few millimetres per frame does not count); runs shorter than `min_frames` are dropped.
+    """
+    c = np.asarray(centres, dtype=np.float64)
+    T = c.shape[0]
+    moving = np.zeros(T, bool)
+    if T > 2 * window:
+        step = np.linalg.norm(c[2 * window :] - c[: T - 2 * window], axis=1)
+        moving[window : T - window] = np.nan_to_num(step, nan=0.0) > moved_m
+    return [(s, e) for s, e in _runs(moving) if e - s >= min_frames]
+
+
 def hysteresis(
     distance: np.ndarray,
     on_m: float,
@@ -278,12 +368,64 @@ def enforce_durations(labels: np.ndarray, min_on_frames: int = 1, min_off_frames
     return lab
 
 
+def grasp_contacts(
+    distance: np.ndarray,
+    carried: list[tuple[int, int]],
+    on_m: float,
+    off_m: float,
+    finger_m: float,
+    max_gap_frames: int = 5,
+    hidden: np.ndarray | None = None,
+    max_hidden_frames: int = 0,
+    gap_frames: int = 10,
+    min_frames: int = 10,
+    fingers: int = 1,
+) -> np.ndarray:
+    """Contacts per grasp rather than per frame, for fingertips tracked too poorly to judge frame by frame.
+
+    A hand closing on an object hides its own fingertips, so their keypoints are worst exactly while
+    they touch (on synthesized pick-and-place, extracted fingertips are 3-8 cm off during grasps and
+    about 1 cm off elsewhere); the hand as a whole is tracked better than any one fingertip. A grasp is
+    a run of frames in which `fingers` fingertips are near the object (hysteresis with `on_m` /
+    `off_m` on the `fingers`-th smallest of the five distances: one fingertip brushing past is no
+    grasp), or the object moves (`carried` runs: only a hand moves it); breaks shorter than
+    `gap_frames` are closed and grasps shorter than `min_frames` dropped. Each finger then touches
+    through the whole grasp if its median distance over the grasp is below `finger_m`.
+
+    distance: (T, F) NaN where unknown. Returns (T, F) bool.
+    """
+    d = np.asarray(distance, dtype=np.float64)
+    T, F = d.shape
+    srt = np.sort(np.where(np.isfinite(d), d, np.inf), axis=1)[:, min(fingers, F) - 1]
+    nearest = np.where(np.isfinite(srt), srt, np.nan)  # the fingers-th nearest fingertip's distance
+    phase = hysteresis(nearest[:, None], on_m, off_m, max_gap_frames=max_gap_frames, hidden=hidden,
+                       max_hidden_frames=max_hidden_frames)[:, 0]
+    for s, e in carried:
+        phase[s:e] = True
+    phase = enforce_durations(phase[:, None], min_on_frames=min_frames, min_off_frames=gap_frames)[:, 0]
+    out = np.zeros((T, F), bool)
+    for s, e in _runs(phase):
+        for f in range(F):
+            x = d[s:e, f][np.isfinite(d[s:e, f])]
+            if len(x) and float(np.median(x)) < finger_m:
+                out[s:e, f] = True
+    return out
+
+
 def propose_contacts(
     keypoints: np.ndarray,
     points: np.ndarray,
     points_valid: np.ndarray | None = None,
     hand_valid: np.ndarray | None = None,
     *,
+    grasp: bool = True,
+    grasp_on_m: float = 0.02,
+    grasp_off_m: float = 0.06,
+    grasp_fingers: int = 3,
+    finger_m: float = 0.1,
+    grasp_gap_frames: int = 20,
+    grasp_min_frames: int = 10,
+    carry_moved_m: float = 0.015,
     on_m: float = 0.03,
     off_m: float = 0.04,
     k: int = 4,
@@ -292,19 +434,30 @@ def propose_contacts(
     max_gap_frames: int = 5,
     max_hidden_frames: int = 90,
     occluded_below: float = 0.5,
+    occluded_hold: bool = True,
     template: bool = True,
+    follow: bool = True,
+    moved_m: float = 0.02,
     back: bool = True,
     camera: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Contact proposals for one episode and one target object.
 
-    `template`: add the object as first seen, registered to each frame (`track_template`), so that the
-    parts the hand hides still count. `back`: then complete the unseen back side (`complete_back`, with
-    camera centres `camera`).
-    A frame whose visible object size (the geometric mean of its half-extents) is below `occluded_below`
-    times the episode's usual size (90th percentile) counts as occluded: a contact then ends only once
-    the fingertip is an object diameter further away than `off_m`. Frames without the object but with
-    the hand hold the state for up to `max_hidden_frames`.
+    The object: its points where valid; `template`: plus the object as first seen, registered to each
+    frame (`track_template`), so that the parts the hand hides still count; `follow`: frames where it
+    is neither tracked nor well seen (visible size, the geometric mean of its half-extents, below
+    `occluded_below` times the episode's usual size) get it where it must be, at rest or carried by the
+    hand (`follow_hand`, with `moved_m`); `back`: then the unseen back side (`complete_back`, with
+    camera centres `camera`). Distances: the mean over the `k` nearest points, per fingertip.
+
+    `grasp` (the default): contacts per grasp (`grasp_contacts`): a grasp is where the
+    `grasp_fingers`-th nearest fingertip is within `grasp_on_m` (until it is beyond `grasp_off_m`) or
+    the object moves (`carried_runs` with `carry_moved_m`); each finger touches through the grasp if its
+    median distance over it is below `finger_m`. Without `grasp`, contacts frame by frame: per finger
+    hysteresis with `on_m` / `off_m` (`occluded_hold`: in occluded frames a contact ends only once the
+    fingertip is an object diameter further away than `off_m`), then `enforce_durations`.
+    Both: frames without the hand hold the state for up to `max_gap_frames`, frames with the hand but
+    no object estimate for up to `max_hidden_frames`.
     Returns (contacts (T, 5) uint8, distance (T, 5) float64 with NaN where unseen).
     """
     T = np.asarray(keypoints).shape[0]
@@ -322,15 +475,33 @@ def propose_contacts(
         occluded_off = off_m + 2.0 * float(np.percentile(ext[seen, 0], 90))  # + the object's usual diameter
     kp = np.asarray(keypoints, dtype=np.float64)
     hand_ok = np.isfinite(kp).all((1, 2)) if hand_valid is None else np.asarray(hand_valid, bool) & np.isfinite(kp).all((1, 2))
-    hidden = hand_ok & ~seen
+    # the object's whole shape where it is known (the template where it is tracked, else what is seen)
+    whole, trusted = pts, seen & ~occluded
     if template:
-        pts = np.concatenate([pts, track_template(pts)[0]], axis=1)
+        tmpl, tracked = track_template(pts)
+        if tracked.any():
+            whole, trusted = tmpl, tracked
+            occluded = occluded & ~tracked
+    if follow:
+        whole = follow_hand(whole, trusted, hand_reference(kp, hand_valid), moved_m=moved_m)
+    obj = pts if whole is pts else np.concatenate([pts, whole], axis=1)
+    known = np.isfinite(obj).all(-1).sum(1) >= 3
+    hidden = hand_ok & ~known
     if back:
-        pts = complete_back(pts, camera)
-    dist = fingertip_distances(kp, pts, None, hand_valid, k=k)
-    on = hysteresis(dist, on_m, off_m, max_gap_frames=max_gap_frames, hidden=hidden, max_hidden_frames=max_hidden_frames,
-                    occluded=occluded, occluded_off_m=occluded_off)
-    on = enforce_durations(on, min_on_frames=min_on_frames, min_off_frames=min_off_frames)
+        obj = complete_back(obj, camera)
+    dist = fingertip_distances(kp, obj, None, hand_valid, k=min(k, obj.shape[1]))
+    if grasp:
+        good = np.isfinite(whole).all(-1, keepdims=True)  # (T, M, 1)
+        n = good.sum(1)
+        centres = np.where(n > 0, np.where(good, whole, 0.0).sum(1) / np.maximum(n, 1), np.nan)  # (T, 3)
+        on = grasp_contacts(dist, carried_runs(centres, moved_m=carry_moved_m), grasp_on_m, grasp_off_m, finger_m,
+                            max_gap_frames=max_gap_frames, hidden=hidden, max_hidden_frames=max_hidden_frames,
+                            gap_frames=grasp_gap_frames, min_frames=grasp_min_frames, fingers=grasp_fingers)
+    else:
+        on = hysteresis(dist, on_m, off_m, max_gap_frames=max_gap_frames, hidden=hidden,
+                        max_hidden_frames=max_hidden_frames, occluded=occluded if occluded_hold else None,
+                        occluded_off_m=occluded_off)
+        on = enforce_durations(on, min_on_frames=min_on_frames, min_off_frames=min_off_frames)
     return on.astype(np.uint8), dist
 
 

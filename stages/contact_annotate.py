@@ -5,10 +5,11 @@ contact head to the policy (paper, "Policy"). The paper has a person label it, a
 demonstration, and notes it can be inferred from fingertip-object proximity. This stage does both:
 
 - `mode: auto` proposes labels from the hand keypoints and the target's object points
-  (`dppipe.contacts.propose_contacts`: the object as first seen carried along by ICP, its unseen back
-  side mirrored from the visible points,
-  mean distance to the k nearest points, an on and a larger off threshold, gaps held for a while, a
-  contact kept while the holding hand hides the object, short contacts and short breaks removed). The target is the object to be
+  (`dppipe.contacts.propose_contacts`: the object as first seen carried along by ICP, put where it must
+  be while the hand hides it (at rest, or carried with the hand), its unseen back side mirrored from the
+  visible points; mean distance from each fingertip to the k nearest points; by default one decision
+  per finger and grasp, a grasp being where three fingertips are near the object or the object moves;
+  or frame by frame with an on and a larger off threshold). The target is the object to be
   grasped: the first of the objects artifact's `names` (they come target-first from the instruction).
 - `mode: manual` stores labels a person made in the annotator (`dppipe annotate-contacts --serve`), and
   `mode: import` labels made elsewhere (`--import FILE`, CSV or JSON intervals). The labels live in the
@@ -31,31 +32,66 @@ from dppipe.stage import ArraySpec, Context, Outputs, Slot, Stage, register
 
 Finger = Literal["thumb", "index", "middle", "ring", "pinky"]
 
+PROPOSAL_PARAMS = (
+    "grasp", "grasp_on_m", "grasp_off_m", "grasp_fingers", "finger_m", "grasp_gap_frames", "grasp_min_frames",
+    "carry_moved_m", "on_m", "off_m", "k", "min_on_frames", "min_off_frames", "max_gap_frames", "max_hidden_frames",
+    "occluded_below", "occluded_hold", "template", "follow", "moved_m", "back",
+)
+"""The Params that `dppipe.contacts.propose_contacts` takes (mode auto)."""
+
 
 class Params(Frozen):
     mode: Literal["auto", "manual", "import"] = Field(
         "auto", description="auto: propose from proximity; manual: a person's labels; import: labels from a file."
     )
 
-    # --- proposals (mode auto) ---
+    # --- proposals (mode auto); defaults chosen on synthesized pick-and-place, seed 100 (bench/contacts.py) ---
+    grasp: bool = Field(
+        True, description="Contacts per grasp (a finger touches through a grasp if its median distance is below finger_m); "
+        "false: frame by frame with on_m / off_m (for well-tracked hands)."
+    )
+    grasp_on_m: float = Field(
+        0.02, gt=0, description="grasp: starts when grasp_fingers fingertips are within this distance (m) of the target."
+    )
+    grasp_off_m: float = Field(0.06, gt=0, description="grasp: ends when they are beyond this distance (m); >= grasp_on_m.")
+    grasp_fingers: int = Field(3, ge=1, le=5, description="grasp: how many fingertips must be near (one brushing past is none).")
+    finger_m: float = Field(
+        0.1, gt=0, description="grasp: a finger touches through the grasp if its median distance over it is below this (m); "
+        "large, because fingertips hidden in a grasp are tracked centimetres off."
+    )
+    grasp_gap_frames: int = Field(20, ge=0, description="grasp: breaks shorter than this many frames are closed.")
+    grasp_min_frames: int = Field(10, ge=1, description="grasp: grasps shorter than this many frames are dropped.")
+    carry_moved_m: float = Field(
+        0.015, gt=0, description="grasp: the target is carried where its centre 5 frames on is this far (m) from 5 frames back."
+    )
     # The fingertip keypoint is the finger's end; a touch by the pad of the distal phalanx puts it
-    # 1-3 cm from the surface (chosen on synthesized pick-and-place: bench/contacts.py).
-    on_m: float = Field(0.03, gt=0, description="Contact starts when the k-nearest distance falls below this (m).")
-    off_m: float = Field(0.04, gt=0, description="Contact ends when the k-nearest distance rises above this (m); >= on_m.")
+    # 1-3 cm from the surface.
+    on_m: float = Field(0.03, gt=0, description="Frame by frame: contact starts when the k-nearest distance falls below this (m).")
+    off_m: float = Field(0.04, gt=0, description="Frame by frame: contact ends when the k-nearest distance rises above this (m); >= on_m.")
     k: int = Field(4, ge=1, le=128, description="Nearest object points averaged per fingertip (robust to stray points).")
-    min_on_frames: int = Field(3, ge=1, description="Contacts shorter than this many frames are dropped.")
-    min_off_frames: int = Field(3, ge=0, description="Breaks shorter than this many frames between two contacts are filled.")
+    min_on_frames: int = Field(3, ge=1, description="Frame by frame: contacts shorter than this many frames are dropped.")
+    min_off_frames: int = Field(3, ge=0, description="Frame by frame: breaks shorter than this many frames between two contacts are filled.")
     max_gap_frames: int = Field(5, ge=0, description="Frames without the hand hold the previous state for at most this many.")
     max_hidden_frames: int = Field(
-        90, ge=0, description="Frames with the hand but without the target (hidden in the hand) hold the state for at most "
-        "this many (3 s at 30 fps: a carry)."
+        90, ge=0, description="Frames with the hand but no estimate of the target hold the state for at most this many "
+        "(3 s at 30 fps: a carry)."
     )
     occluded_below: float = Field(
-        0.5, ge=0, le=1, description="Visible target size below this fraction of its usual size = occluded: contacts then "
-        "end only an object diameter further out (0 = off)."
+        0.5, ge=0, le=1, description="Visible target size below this fraction of its usual size = occluded: not trusted to "
+        "place the object (follow), and frame by frame contacts then end only an object diameter further out (0 = off)."
+    )
+    occluded_hold: bool = Field(
+        True, description="Frame by frame: in occluded frames a contact ends only an object diameter further out than off_m."
     )
     template: bool = Field(
         True, description="Register the target as first seen to every frame, so parts the hand hides still count."
+    )
+    follow: bool = Field(
+        True, description="Where the target is neither tracked nor well seen, put it where it must be: at rest, or carried "
+        "by the hand (moving with the mean of the hand's keypoints)."
+    )
+    moved_m: float = Field(
+        0.02, gt=0, description="follow: an unseen stretch after which the target is this much further (m) was a carry."
     )
     back: bool = Field(
         True, description="Mirror the visible object points to the unseen back side first (depth-lifted points cover one side)."
@@ -84,6 +120,8 @@ class Params(Frozen):
     def _check(self):
         if self.off_m < self.on_m:
             raise ValueError(f"off_m ({self.off_m}) must be >= on_m ({self.on_m})")
+        if self.grasp_off_m < self.grasp_on_m:
+            raise ValueError(f"grasp_off_m ({self.grasp_off_m}) must be >= grasp_on_m ({self.grasp_on_m})")
         if self.mode == "auto" and (self.labels is not None or self.proposal is not None):
             raise ValueError("mode 'auto' takes no 'labels' or 'proposal'; use mode 'manual' or 'import'")
         if self.mode != "auto" and self.labels is None:
@@ -94,7 +132,7 @@ class Params(Frozen):
 @register
 class ContactAnnotate(Stage):
     name = "contact_annotate"
-    version = "1"
+    version = "2"
     Params = Params
     mode = "episode"
     doc = "Per-frame fingertip contact with the target object: proposed from proximity, or labelled by a person."
@@ -149,16 +187,7 @@ class ContactAnnotate(Stage):
                 points[:, j],
                 pts_valid,
                 hand_valid,
-                on_m=p.on_m,
-                off_m=p.off_m,
-                k=p.k,
-                min_on_frames=p.min_on_frames,
-                min_off_frames=p.min_off_frames,
-                max_gap_frames=p.max_gap_frames,
-                max_hidden_frames=p.max_hidden_frames,
-                occluded_below=p.occluded_below,
-                template=p.template,
-                back=p.back,
+                **{name: getattr(p, name) for name in PROPOSAL_PARAMS},
                 camera=self._camera_centres(ctx.inputs.get("source"), T),
             )
             arrays["distance"] = dist.astype(np.float32)

@@ -27,8 +27,8 @@ def _ball(n=128, seed=0):
 
 def write_upstream(store, episode, source_key, T, contact=None, seed=0):
     """Hand and object artifacts as hand_track / depth_lift would write them: a ball of radius 3 cm at
-    0.5 m in front of the camera; thumb and index tips touch it on frames [contact[0], contact[1])
-    (default the middle third)."""
+    0.5 m in front of the camera; thumb, index and middle tips touch it on frames [contact[0],
+    contact[1]) (default the middle third), ring and pinky stay 12 cm off."""
     contact = contact or (T // 3, 2 * T // 3)
     center = np.array([0.0, 0.0, 0.5])
     pts = np.repeat((center + 0.03 * _ball(seed=seed))[None, None], T, axis=0).astype(np.float32)  # (T, 1, 128, 3)
@@ -40,7 +40,7 @@ def write_upstream(store, episode, source_key, T, contact=None, seed=0):
     joints[:, 0] = center + [0.0, 0.12, 0.0]
     for f in range(5):
         d = np.array([np.cos(1.0 + f * 0.5), -np.sin(1.0 + f * 0.5), 0.0])
-        r = np.where(touch & (f < 2), 0.036, 0.09)
+        r = np.where(touch & (f < 3), 0.036, 0.09 if f < 3 else 0.15)
         for j in range(4):  # joints along a line from the wrist towards the tip
             tip = center + d * r[:, None]
             joints[:, 1 + 4 * f + j] = joints[:, 0] + (tip - joints[:, 0]) * (j + 1) / 4
@@ -61,9 +61,9 @@ def write_upstream(store, episode, source_key, T, contact=None, seed=0):
     return hand_key, obj_key
 
 
-def build_store(tmp_path, episodes=("ep0", "ep1"), n_frames=30, size=(64, 48)):
-    """A store with ingested episodes, upstream artifacts and one contact proposal each.
-    Returns (store, {episode: proposal key})."""
+def build_store(tmp_path, episodes=("ep0", "ep1"), n_frames=30, size=(64, 48), proposal=None):
+    """A store with ingested episodes, upstream artifacts and one contact proposal each (stage defaults
+    updated with `proposal`). Returns (store, {episode: proposal key})."""
     videos = tmp_path / "videos"
     for i, ep in enumerate(episodes):
         make_episode(videos, name=ep, n_frames=n_frames, size=size, seed=i)
@@ -72,7 +72,7 @@ def build_store(tmp_path, episodes=("ep0", "ep1"), n_frames=30, size=(64, 48)):
     proposals = {}
     for i, ep in enumerate(episodes):
         hand, obj = write_upstream(store, ep, sources[ep], n_frames, seed=i)
-        proposals[ep] = run_stage(store, "contact_annotate", {"mode": "auto"}, inputs={"objects": obj, "hand": hand, "source": sources[ep]}, episode=ep)
+        proposals[ep] = run_stage(store, "contact_annotate", {"mode": "auto", **(proposal or {})}, inputs={"objects": obj, "hand": hand, "source": sources[ep]}, episode=ep)
     return store, proposals
 
 
@@ -91,7 +91,7 @@ def test_auto_proposal_finds_the_grasp(built):
     assert c.shape == (30, 5) and c.dtype == np.uint8
     assert art.attrs["origin"] == "auto" and art.attrs["target"] == "ball"
     truth = np.zeros((30, 5), np.uint8)
-    truth[10:20, :2] = 1
+    truth[10:20, :3] = 1
     np.testing.assert_array_equal(c, truth)
     assert art.has("distance")
 
@@ -143,7 +143,7 @@ def test_params_are_checked_before_anything_runs():
         parse(Params, {"off_m": 0.01}, "params")
     with pytest.raises(ConfigError, match="mode 'auto' takes no 'labels' or 'proposal'"):
         parse(Params, {"labels": {"index": [[0, 2]]}}, "params")
-    with pytest.raises(ConfigError, match=r"unknown key 'thresh'; valid keys: back, k, labels"):
+    with pytest.raises(ConfigError, match=r"unknown key 'thresh'; valid keys: back, carry_moved_m, finger_m, follow, grasp"):
         parse(Params, {"thresh": 0.1}, "params")
     p = parse(Params, {"mode": "import", "labels": {"index": [[5, 8], [0, 5]]}}, "params")
     assert p.labels["index"] == [(0, 8)] and p.labels["thumb"] == []
@@ -153,7 +153,7 @@ def test_params_are_checked_before_anything_runs():
 
 
 def test_annotator_lists_states_and_loads_an_episode(tmp_path):
-    store, props = build_store(tmp_path, episodes=("a", "b"), n_frames=12)
+    store, props = build_store(tmp_path, episodes=("a", "b"), n_frames=12, proposal={"grasp_min_frames": 3})
     ann = Annotator(store)
     assert [(e["episode"], e["state"]) for e in ann.episodes()] == [("a", "proposed"), ("b", "proposed")]
     desc, ov = ann.load("a")
@@ -182,12 +182,12 @@ def test_annotator_lists_states_and_loads_an_episode(tmp_path):
 
 
 def test_export_then_import_round_trips(tmp_path):
-    store, props = build_store(tmp_path, episodes=("a",), n_frames=12)
+    store, props = build_store(tmp_path, episodes=("a",), n_frames=36)
     out = export_labels(store, None, tmp_path / "labels.csv")
     back = C.read_intervals(out)
-    assert back["a"][0]["index"] == [(4, 8)] and back["a"][0]["middle"] == []
+    assert back["a"][0]["index"] == [(12, 24)] and back["a"][0]["ring"] == []
     (tmp_path / "mine.json").write_text(json.dumps(
-        {"format": "dppipe.contacts/1", "episodes": {"a": {"n_frames": 12, "intervals": {"middle": [[1, 4]]}}}}))
+        {"format": "dppipe.contacts/1", "episodes": {"a": {"n_frames": 36, "intervals": {"middle": [[1, 4]]}}}}))
     keys = import_labels(store, props, tmp_path / "mine.json")
     art = store.open("contact_annotate", keys["a"])
     assert art.attrs["origin"] == "import" and art.manifest.derived["proposal"] == props["a"]
@@ -195,7 +195,7 @@ def test_export_then_import_round_trips(tmp_path):
     assert Annotator(store).episodes()[0]["state"] == "reviewed"
     # the same through dppipe.contacts (what the CLI calls), with the JSON format: the import now shows
     js = C.export_labels(store, props, tmp_path / "now.json")
-    assert C.read_intervals(js)["a"] == ({**{f: [] for f in C.FINGERS}, "middle": [(1, 4)]}, 12)
+    assert C.read_intervals(js)["a"] == ({**{f: [] for f in C.FINGERS}, "middle": [(1, 4)]}, 36)
     (tmp_path / "other.csv").write_text("episode,finger,start,stop\nnope,index,1,2\n")
     with pytest.raises(ConfigError, match=r"episode\(s\) \['nope'\] have no contact proposal"):
         import_labels(store, None, tmp_path / "other.csv")
@@ -205,7 +205,7 @@ def test_export_then_import_round_trips(tmp_path):
 
 
 def _serving(tmp_path):
-    store, props = build_store(tmp_path, episodes=("ep0", "ep 1"), n_frames=12)
+    store, props = build_store(tmp_path, episodes=("ep0", "ep 1"), n_frames=12, proposal={"grasp_min_frames": 3})
     srv = make_server(store)
     threading.Thread(target=srv.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True).start()
     return srv, store, props
@@ -367,7 +367,8 @@ def test_contact_step_in_a_pipeline_plans_runs_and_hits(tmp_path):
             make_episode(tmp_path / "videos", name=f"ep{i}", n_frames=15, size=(32, 24), seed=i)
         (tmp_path / "p.yaml").write_text(yaml.safe_dump({"name": "c", "steps": [
             {"stage": "ingest"}, {"stage": "t_ca_hand"}, {"stage": "t_ca_objects"},
-            {"stage": "contact_annotate", "params": {"mode": "auto"}, "inputs": {"hand": "t_ca_hand", "objects": "t_ca_objects"}},
+            {"stage": "contact_annotate", "params": {"mode": "auto", "grasp_min_frames": 3},
+             "inputs": {"hand": "t_ca_hand", "objects": "t_ca_objects"}},
         ]}))
         pipe, _ = load_pipeline(tmp_path / "p.yaml")
         store = Store(tmp_path / "cache")
@@ -379,7 +380,7 @@ def test_contact_step_in_a_pipeline_plans_runs_and_hits(tmp_path):
         assert sorted(props) == ["ep0", "ep1"]
         art = store.open("contact_annotate", props["ep0"])
         assert set(art.spec.inputs) == {"hand", "objects", "source"}  # the optional video slot found ingest
-        assert art.array("contacts")[5:10, :2].all() and art.array("contacts").sum() == 10
+        assert art.array("contacts")[5:10, :3].all() and art.array("contacts").sum() == 15
         assert [e["episode"] for e in Annotator(store, props).episodes()] == ["ep0", "ep1"]
     finally:
         unregister("t_ca_hand")
@@ -389,7 +390,7 @@ def test_contact_step_in_a_pipeline_plans_runs_and_hits(tmp_path):
 def test_serve_prints_its_url_and_stops_on_interrupt(tmp_path, capsys, monkeypatch):
     from dppipe.annotate import server as S
 
-    store, _ = build_store(tmp_path, episodes=("a",), n_frames=6)
+    store, _ = build_store(tmp_path, episodes=("a",), n_frames=6, proposal={"grasp_min_frames": 3})
 
     def interrupt(self, poll_interval=0.5):
         raise KeyboardInterrupt

@@ -119,7 +119,7 @@ def test_durations_fill_short_gaps_and_drop_short_contacts():
 
 def test_proposal_recovers_a_noisy_grasp():
     kp, pts, truth = grasp_fixture(T=120, noise=0.002)
-    contacts, dist = C.propose_contacts(kp, pts, on_m=0.02, off_m=0.03, k=4)
+    contacts, dist = C.propose_contacts(kp, pts, grasp=False, on_m=0.02, off_m=0.03, k=4)
     assert contacts.dtype == np.uint8 and contacts.shape == (120, 5)
     assert dist.shape == (120, 5)
     f1 = C.f1_scores(contacts, truth)
@@ -134,7 +134,7 @@ def test_proposal_survives_a_dropout_inside_the_grasp():
     kp, pts, truth = grasp_fixture(T=120, noise=0.0)
     kp = kp.copy()
     kp[60:63] = np.nan
-    contacts, _ = C.propose_contacts(kp, pts, max_gap_frames=5)
+    contacts, _ = C.propose_contacts(kp, pts, grasp=False, max_gap_frames=5)
     assert contacts[45:85, :2].all()  # the gap at 60..62 is held
 
 
@@ -285,3 +285,114 @@ def test_template_refuses_what_does_not_fit():
     assert ok[:3].all() and not ok[3:].any()
     empty, ok2 = C.track_template(np.full((4, 8, 3), np.nan))
     assert empty.shape == (4, 0, 3) and not ok2.any()
+
+
+# --- the object where it is not seen: at rest or carried ---------------------------------------------
+
+
+def test_hand_reference_interpolates_lost_frames():
+    kp = np.zeros((5, 6, 3))
+    kp[:, :, 0] = np.arange(5)[:, None] * 0.01
+    kp[2] = np.nan
+    ref = C.hand_reference(kp)
+    np.testing.assert_allclose(ref[:, 0], [0.0, 0.01, 0.02, 0.03, 0.04])
+    assert np.isnan(C.hand_reference(np.full((3, 6, 3), np.nan))).all()
+
+
+def carried_ball(T=60, grasp=20, lift=30, hide=(15, 45)):
+    """A ball resting at the origin until the hand (reference point 4 cm above it) arrives at `grasp`,
+    carried 10 cm to the right from `lift` on; the hand hides it over frames `hide`."""
+    ball = sphere_points([0, 0, 0.5], 0.03, seed=4)
+    move = np.clip((np.arange(T) - lift) / 10, 0, 1)[:, None] * np.array([0.1, 0.0, 0.0])
+    centre = np.array([0, 0, 0.5]) + move
+    hand = centre + [0, -0.04, 0]
+    hand[:grasp] += np.linspace(0.1, 0, grasp)[:, None] * np.array([-1, 0, 0])  # approaching from the left
+    pts = np.repeat(ball[None], T, axis=0) + move[:, None, :]
+    seen = np.ones(T, bool)
+    seen[hide[0] : hide[1]] = False
+    return pts, seen, hand, centre
+
+
+def test_follow_hand_puts_a_hidden_object_at_rest_then_in_the_hand():
+    pts, seen, hand, centre = carried_ball()
+    blind = np.where(seen[:, None, None], pts, np.nan)
+    filled = C.follow_hand(blind, seen, hand)
+    got = filled.mean(1)
+    assert np.isfinite(got).all()
+    # at rest until the hand arrives, then carried along: within 1 cm of the truth throughout
+    assert np.abs(got - centre).max() < 0.01, np.abs(got - centre).max(1)
+    np.testing.assert_array_equal(filled[seen], pts[seen])
+
+
+def test_follow_hand_keeps_a_resting_object_and_the_episode_ends():
+    pts, _, hand, _ = carried_ball(lift=100)  # never lifted
+    seen = np.ones(len(pts), bool)
+    seen[:5] = seen[20:30] = seen[-5:] = False
+    filled = C.follow_hand(np.where(seen[:, None, None], pts, np.nan), seen, hand)
+    np.testing.assert_allclose(filled, pts, atol=1e-12)
+
+
+def test_carried_runs():
+    _, _, _, centre = carried_ball(T=80, lift=30)
+    runs = C.carried_runs(centre + np.random.default_rng(0).normal(scale=0.001, size=centre.shape))
+    assert len(runs) == 1 and 22 <= runs[0][0] <= 30 and 40 <= runs[0][1] <= 48
+    assert C.carried_runs(np.repeat(centre[:1], 80, axis=0)) == []
+
+
+def test_grasp_contacts_decide_once_per_grasp():
+    T = 100
+    d = np.full((T, 5), 0.12)
+    d[30:70, :3] = 0.01  # thumb, index and middle close on the object
+    d[30:70, 3] = 0.06  # the ring finger hovers near it
+    rng = np.random.default_rng(1)
+    d[30:70, 1] += rng.uniform(0, 0.06, 40)  # the index tip is tracked badly while it touches
+    on = C.grasp_contacts(d, [], on_m=0.02, off_m=0.06, finger_m=0.05, fingers=2)
+    assert on[30:70, :3].all() and not on[:, 3:].any() and not on[:30].any() and not on[70:].any()
+    # one fingertip brushing past is no grasp; a carried object is one even when the fingertips are lost
+    d2 = np.full((T, 5), 0.12)
+    d2[10:20, 0] = 0.01
+    d2[50:60, :2] = np.nan
+    assert not C.grasp_contacts(d2, [], 0.02, 0.06, 0.05, fingers=2).any()
+    d2[50:60, :2] = 0.03
+    carried = C.grasp_contacts(d2, [(50, 60)], 0.02, 0.06, 0.05, fingers=2)
+    assert carried[50:60, :2].all() and not carried[:50].any() and not carried[:, 2:].any()
+
+
+def test_proposal_finds_a_grasp_the_hand_hides():
+    # thumb and index close on the ball while the hand hides it, then carry it: the hidden object is
+    # put where it must be, so the contacts start at the grasp, not when the ball reappears
+    T = 70
+    pts, seen, hand, centre = carried_ball(T=T, grasp=20, lift=30, hide=(15, 45))
+    truth = np.zeros((T, 5), np.uint8)
+    truth[20:60, :2] = 1
+    kp = np.repeat(hand[:, None, :], 6, axis=1)
+    for f in range(5):
+        d = np.array([np.cos(2 * f), 0.0, np.sin(2 * f)])
+        gap = np.where(truth[:, f] == 1, 0.008, 0.06)
+        kp[:, f + 1] = centre + d * (0.03 + gap)[:, None]
+    kp[:, 0] = hand + [0, -0.05, 0]
+    pv = seen.copy()
+    for mode in (dict(grasp=False), dict(grasp=True, grasp_fingers=2, finger_m=0.03)):
+        without, _ = C.propose_contacts(kp, pts, pv, follow=False, max_hidden_frames=0, **mode)
+        with_follow, _ = C.propose_contacts(kp, pts, pv, **mode)
+        assert C.f1_scores(with_follow, truth)["all"] >= 0.95, mode
+        assert C.f1_scores(with_follow, truth)["all"] > C.f1_scores(without, truth)["all"] + 0.1, mode
+
+
+def test_grasp_proposal_outlasts_fingertips_tracked_badly_in_the_grasp():
+    # thumb, index and middle touch a ball over [40, 90); while they do, their keypoints are 2-4 cm off
+    # (a closing hand hides its fingertips): frame by frame the contacts break up, per grasp they hold
+    kp, pts, truth = grasp_fixture(T=120, noise=0.001)
+    truth[40:90, 2] = 1
+    kp = kp.copy()
+    kp[:, 3] = np.where(truth[:, 2:3] == 1, pts[:, :1].mean(1) + (kp[:, 1] - pts[:, :1].mean(1)) * [[1, -1, 1]], kp[:, 3])
+    rng = np.random.default_rng(5)
+    centre = pts[:1].mean(1)  # (1, 3)
+    out = kp[40:90, 1:4] - centre[:, None]
+    out /= np.linalg.norm(out, axis=-1, keepdims=True)
+    kp[40:90, 1:4] += (out * rng.uniform(0.02, 0.04, (50, 3, 1))).astype(np.float32)  # pushed out of the ball
+    per_frame, _ = C.propose_contacts(kp, pts, grasp=False, on_m=0.02, off_m=0.03)
+    per_grasp, _ = C.propose_contacts(kp, pts, grasp_on_m=0.05, grasp_off_m=0.06, finger_m=0.05)
+    assert C.f1_scores(per_grasp, truth)["all"] >= 0.9
+    assert C.f1_scores(per_grasp, truth)["all"] > C.f1_scores(per_frame, truth)["all"] + 0.1
+    assert not per_grasp[:, 3:].any()
