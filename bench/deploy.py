@@ -18,14 +18,27 @@ Figures (one JSON line each on stdout, fractions 0-1):
   ik_retarget stage's solver and defaults), trained from scratch (no joint-space pretraining corpus here),
   deployed with its chunks as joint targets (no IK, no force injection).
 
-Training data are the demonstrations' ground truth, not the extraction pipeline's output: keypoints and
-contacts as recorded, object points lifted from the ground-truth masks and depth maps with the
-depth-lift code (`dppipe.vision.depth.lift_episode`, as the `depth` backend does); deployment perceives
-the same way (`perception: depth`, the rendered depth map and segmentation), so the figures measure the
-policy and the control loop, not extraction. The target is the one observed object in both.
+- success_dpp-<variant>_<object>, success_dpp-<variant>_avg for the multi-object and novel-object
+  variants (`--variants`): the dpp policy of the main table on those scenes.
+
+Training data (`--data`, recorded in every figure's settings as `training_data`):
+- `extracted` (the default): the demonstrations through the real extraction, as `dppipe run` does:
+  ingest -> segment -> depth_lift -> hand_track -> contact_annotate (mode auto) -> tokenize, with
+  ik_retarget on the extracted hand tracks for the joint-space dataset (the pretraining corpus: the same
+  without contacts), run by the engine into a store under the work folder; the policy observes the
+  target and the container, as extraction lists them, and deploys with stereo perception (the paper's).
+- `ground-truth`: the synthesizer's ground truth instead: keypoints and contacts as recorded, object
+  points lifted from the ground-truth masks and depth maps with the depth-lift code
+  (`dppipe.vision.depth.lift_episode`, as the `depth` backend does); deployment perceives the same way
+  (`perception: depth`); the target is the one observed object. It measures the policy and the control
+  loop without extraction's errors.
+The joint-space dataset supervises every frame that has a hand (the IK's least-squares solution, as the
+paper feeds VITRA its IK output), not only the frames the IK reaches within 1 cm (on human hands that is
+a small share: see `ik_feasible_fraction`).
 Everything is small on this shared 2-core CPU; `settings` says how small.
 
-    python bench/deploy.py [--quick] [--work DIR] [--threads N]
+    python bench/deploy.py [--quick] [--work DIR] [--data extracted|ground-truth] [--archs dpp,no-ar,...]
+                           [--variants multi-object,novel] [--control replan|ensemble] [--threads N]
 """
 
 from __future__ import annotations
@@ -47,7 +60,8 @@ ARCHS = ("dpp", "no-ar", "point-policy", "no-pretrain", "joint-space")
 
 
 def with_joints(ep, kin, T_base_from_cam):
-    """`ep` with its keypoints retargeted onto the robot by the offline IK (ik_retarget's defaults)."""
+    """`ep` with its keypoints retargeted onto the robot by the offline IK (ik_retarget's defaults); every
+    frame with a hand supervises (see the module docstring). Returns (episode, feasibility report)."""
     import dataclasses
 
     from dppipe.robot.ik import retarget
@@ -55,9 +69,70 @@ def with_joints(ep, kin, T_base_from_cam):
     from stages.ik_retarget import Params as IKParams
 
     p = IKParams()
-    r = retarget(transform_points(T_base_from_cam, np.asarray(ep.keypoints, np.float64)), kin, solver=p.solver,
-                 config=p.ik_config())
-    return dataclasses.replace(ep, joints=r.q, joints_valid=r.reachable), float(r.reachable.mean())
+    kp = np.asarray(ep.keypoints, np.float64)
+    # the MuJoCo solver: the same iteration as the stage's torch default, 3x faster at one trajectory's batch
+    r = retarget(transform_points(T_base_from_cam, kp), kin, solver="mujoco", config=p.ik_config())
+    return dataclasses.replace(ep, joints=r.q, joints_valid=np.isfinite(kp).all(axis=(1, 2))), r.feasibility
+
+
+def extracted_datasets(work: Path, demos: Path, diverse: Path, workers: int):
+    """The demonstrations and the pretraining corpus through the real extraction, run by the engine (as
+    `dppipe run` runs manifests/pick_place.yaml up to tokenize). Returns (fine-tuning arrays, their
+    language, pretraining arrays, its language, notes)."""
+    from dppipe.manifest import Pipeline, parse
+    from dppipe.policy.dataset import JOINT_ARRAYS, REQUIRED
+    from dppipe.run import Runner, make_executor, plan
+    from dppipe.store import Store
+
+    steps = [
+        {"id": "ingest_pre", "stage": "ingest", "sources": "pretrain"},
+        {"id": "segment_pre", "stage": "segment", "inputs": {"source": "ingest_pre"}},
+        {"id": "depth_lift_pre", "stage": "depth_lift", "inputs": {"source": "ingest_pre", "masks": "segment_pre"}},
+        {"id": "hand_track_pre", "stage": "hand_track", "inputs": {"source": "ingest_pre"}},
+        {"id": "tokenize_pre", "stage": "tokenize",
+         "inputs": {"objects": "depth_lift_pre", "hand": "hand_track_pre", "source": "ingest_pre"}},
+        {"id": "ingest", "stage": "ingest", "sources": "task"},
+        {"id": "segment", "stage": "segment"},
+        {"id": "depth_lift", "stage": "depth_lift"},
+        {"id": "hand_track", "stage": "hand_track"},
+        {"id": "ik_retarget", "stage": "ik_retarget", "params": {"solver": "mujoco"}},  # faster at batch 1, same result
+        {"id": "contact_annotate", "stage": "contact_annotate", "params": {"mode": "auto"}},
+        {"id": "tokenize", "stage": "tokenize"},
+    ]
+    pipe = parse(Pipeline, {"name": "bench-deploy", "steps": steps}, "bench/deploy.py pipeline")
+    store = Store(str(work / "store"))
+    pl = plan(pipe, store, {"pretrain": diverse, "task": demos})
+    t0 = time.perf_counter()
+    ex = make_executor(workers)
+    try:
+        summary = Runner(store, ex, lambda ev: note(ev.line()) if ev.kind in ("FAIL", "SKIP") else None).run(pl)
+    finally:
+        ex.close()
+    notes = {"extraction_s": round(time.perf_counter() - t0, 1), "extraction_counts": summary.counts(),
+             "extraction_failed": [f"{e.step}/{e.episode}: {e.reason}"[:200] for e in summary.failed]}
+    note(f"extraction: {notes['extraction_counts']} in {notes['extraction_s']:.0f}s")
+
+    def arrays(step):
+        key = summary.keys.get((step, None))
+        if key is None:
+            raise SystemExit(f"bench/deploy.py: the extraction produced no '{step}' dataset: {notes['extraction_failed']}")
+        art = store.open("tokenize", key)
+        out = {k: art.array(k) for k in (*REQUIRED, "norm_mean", "norm_scale")}
+        if all(art.has(k) for k in JOINT_ARRAYS):
+            out.update({k: art.array(k) for k in JOINT_ARRAYS})
+            out["joints_valid"] = np.isfinite(out["joints"]).all(axis=1)  # every frame with a hand supervises
+        return out, str(art.attrs.get("language", "minilm")), art.attrs.get("joint_names")
+
+    ft, ft_lang, joint_names = arrays("tokenize")
+    pre, pre_lang, _ = arrays("tokenize_pre")
+    feas = [store.open("ik_retarget", k).attrs.get("feasibility") or {} for (st, ep), k in summary.keys.items()
+            if st == "ik_retarget" and ep is not None]
+    n = sum(f.get("n_with_targets", 0) for f in feas)
+    if n:
+        notes["ik_feasible_fraction_extracted"] = round(sum(f["n_reachable"] for f in feas) / n, 4)
+        notes["ik_arm_reachable_fraction_extracted"] = round(
+            sum(f.get("arm_reachable_fraction", 0) * f["n_with_targets"] for f in feas) / n, 4)
+    return ft, ft_lang, pre, pre_lang, joint_names, notes
 
 
 def lifted_episode(folder: Path, seed: int, targets_only: bool, contacts: bool):
@@ -89,38 +164,61 @@ def lifted_episode(folder: Path, seed: int, targets_only: bool, contacts: bool):
 
 def main() -> None:
     ap = parser(__doc__.split("\n\n")[0])
-    ap.add_argument("--work", help="folder for demonstrations and checkpoints (default: a temp folder)")
+    ap.add_argument("--work", help="folder for demonstrations, the store and checkpoints (default: a temp folder)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1 on this shared machine)")
+    ap.add_argument("--workers", type=int, default=1, help="extraction worker processes (default 1)")
+    ap.add_argument("--data", choices=("extracted", "ground-truth"), default="extracted",
+                    help="training data: the extraction pipeline's output (default) or the synthesizer's ground truth")
+    ap.add_argument("--resolution", type=int, nargs=2, default=None, metavar=("W", "H"),
+                    help="synthesized video size (default 320 180: mediapipe needs it; 160 90 for ground-truth)")
+    ap.add_argument("--archs", default=",".join(ARCHS), help=f"closed-loop rows (default {','.join(ARCHS)}; 'none')")
+    ap.add_argument("--variants", default="", help="also run dpp on these task variants: multi-object,novel")
+    ap.add_argument("--objects", default=",".join(OBJECTS), help="closed-loop objects (default all five)")
     ap.add_argument("--replay-speed", type=float, default=0.5, help="replay speed of the demonstrations (1 = theirs)")
+    ap.add_argument("--no-replay", action="store_true", help="skip the open-loop replay")
     ap.add_argument("--demos-per-object", type=int, help="fine-tuning demonstrations per object (default 4, quick 1)")
     ap.add_argument("--diverse", type=int, help="pretraining episodes (default 12, quick 10)")
     ap.add_argument("--trials", type=int, help="closed-loop trials per object and start cell (default 1; paper 6)")
+    ap.add_argument("--cells", help="closed-loop start cells (default 0,1,2,3; quick 0)")
     ap.add_argument("--timeout", type=float, help="seconds per closed-loop trial (default 15, quick 10; paper 60)")
     ap.add_argument("--steps", type=int, help="optimizer steps of each pretraining and fine-tuning (default 800, quick 100)")
+    ap.add_argument("--policy-fps", type=float, help="deploy: chunk frames per second (default 30 x --replay-speed)")
+    ap.add_argument("--control", choices=("replan", "ensemble"), default="replan", help="deploy: re-planning")
+    ap.add_argument("--replan-every", type=int, help="deploy: control steps between policy calls (ensemble)")
+    ap.add_argument("--perception", choices=("stereo", "depth", "privileged"),
+                    help="deploy perception (default: stereo for extracted data, depth for ground truth)")
+    ap.add_argument("--tag", default="", help="a suffix for the checkpoint folder (a second training setup)")
     args = ap.parse_args()
     os.environ.setdefault("MUJOCO_GL", "egl")
     import torch
 
     torch.set_num_threads(args.threads)
     from dppipe.policy import language as L
+    from dppipe.policy.inference import PolicyRunner
     from dppipe.policy.tokenize import tokenize
     from dppipe.policy.train import load_policy, train
-    from dppipe.policy.inference import PolicyRunner
-    from dppipe.sim.deploy import DeployConfig, Protocol, evaluate, load_demo, replay_demo, results_table
     from dppipe.robot.kinematics import RobotKinematics
     from dppipe.sim import world as W
+    from dppipe.sim.deploy import DeployConfig, Protocol, evaluate, load_demo, replay_demo, results_table
     from dppipe.sim.synth import synthesize
     from stages.ik_retarget import DEFAULT_ROBOT, resolve_robot_path
 
     q = args.quick
-    res = (160, 90)
+    extracted = args.data == "extracted"
+    res = tuple(args.resolution or ((320, 180) if extracted else (160, 90)))
     n_per_object = args.demos_per_object or (1 if q else 4)  # per object; episode i starts in cell (i // 5) % 4
     n_diverse = args.diverse or (10 if q else 12)
     steps_pre = steps_ft = args.steps or (100 if q else 800)
-    cells = (0,) if q else (0, 1, 2, 3)
+    cells = tuple(int(c) for c in args.cells.split(",")) if args.cells else ((0,) if q else (0, 1, 2, 3))
     trials = args.trials or 1
     timeout = args.timeout or (10.0 if q else 15.0)
     speed = args.replay_speed
+    archs = [a for a in args.archs.split(",") if a and a != "none"]
+    bad = [a for a in archs if a not in ARCHS]
+    if bad:
+        raise SystemExit(f"--archs: unknown {bad}; choose from {', '.join(ARCHS)}")
+    variants = [v for v in args.variants.split(",") if v]
+    objects = tuple(o for o in args.objects.split(",") if o)
     sizes = dict(n_layer=2, n_head=2, n_embd=64, pointnet_width=64, horizon=16)
     opt = dict(batch_size=32, lr=5e-4, warmup_steps=50, checkpoint_every=10**6, val_samples=64, seed=0)
     work = Path(args.work or tempfile.mkdtemp(prefix="dppipe-bench-deploy-"))
@@ -146,82 +244,115 @@ def main() -> None:
     for d in demos:
         by_obj[load_demo(d).target].append(d)
     cfg_replay = DeployConfig(resolution=(64, 36))
-    for o in OBJECTS:
+    for o in () if args.no_replay else OBJECTS:
         truths = [load_demo(d) for d in by_obj[o]]
         use = [d for d, t in zip(by_obj[o], truths) if t.success] or by_obj[o]
-        rates = {}
+        rates, per = {}, {}
         for sp in sorted({1.0, speed}):
-            ok = [replay_demo(d, cfg_replay, speed=sp).success for d in use]
-            rates[sp] = float(np.mean(ok)) if ok else 0.0
-        note(f"replay {o}: {rates} over {len(use)} demos")
+            runs = [replay_demo(d, cfg_replay, speed=sp) for d in use]
+            rates[sp] = float(np.mean([r.success for r in runs])) if runs else 0.0
+            per[sp] = {d.name: r.reason for d, r in zip(use, runs)}
+        note(f"replay {o}: {rates} over {len(use)} demos; {per}")
         figure(f"replay_success_{o}", rates[speed], "fraction", "the ceiling for the closed loop", speed=speed,
                success_at_demo_speed=rates[1.0], demos=len(use),
                demos_synthesized=len(truths), demos_successful=sum(t.success for t in truths),
-               approach_s=1.0, hold_s=2.0, control_hz=20, load_avg_start=round(load, 1))
+               approach_s=1.0, hold_s=2.0, control_hz=20, resolution=list(res), load_avg_start=round(load, 1))
 
-    # --- training ----------------------------------------------------------------------------------------
+    if not archs and not variants:
+        return
+    # --- training data ------------------------------------------------------------------------------------
     t0 = time.perf_counter()
-    ft_eps = [lifted_episode(d, 0, True, True) for d in demos]
-    ft_arrays, _ = tokenize(ft_eps, embed=L.embed, val_fraction=0.0)
     kin = RobotKinematics.load(resolve_robot_path(DEFAULT_ROBOT))
-    T_base_from_cam = kin.T_base_from_camera(W.Camera().T_mj_from_cam())
-    retargeted = [with_joints(ep, kin, T_base_from_cam) for ep in ft_eps]
-    js_arrays, _ = tokenize([ep for ep, _ in retargeted], embed=L.embed, val_fraction=0.0)
-    reach = float(np.mean([f for _, f in retargeted]))
-    note(f"retargeted {len(ft_eps)} demonstrations by IK: {reach:.1%} of frames reachable")
-    pre_arrays, _ = tokenize([lifted_episode(d, 0, False, False) for d in diverse], embed=L.embed, val_fraction=0.0)
-    note(f"tokenized {len(demos)} + {len(diverse)} episodes in {time.perf_counter() - t0:.0f}s")
+    data_notes: dict = {}
+    if extracted:
+        ft_arrays, ft_lang, pre_arrays, pre_lang, joint_names, data_notes = extracted_datasets(
+            work, work / "demos", work / "diverse", args.workers)
+        js_arrays = ft_arrays if "joints" in ft_arrays else None
+        if joint_names is not None and list(joint_names) != list(kin.joint_names):
+            raise SystemExit(f"bench/deploy.py: the retargeted joints {joint_names} are not the robot's {kin.joint_names}")
+        embed_name = ft_lang
+    else:
+        ft_eps = [lifted_episode(d, 0, True, True) for d in demos]
+        ft_arrays, _ = tokenize(ft_eps, embed=L.embed, val_fraction=0.0)
+        T_base_from_cam = kin.T_base_from_camera(W.Camera().T_mj_from_cam())
+        retargeted = [with_joints(ep, kin, T_base_from_cam) for ep in ft_eps]
+        js_arrays, _ = tokenize([ep for ep, _ in retargeted], embed=L.embed, val_fraction=0.0)
+        n_t = sum(f["n_with_targets"] for _, f in retargeted)
+        data_notes["ik_feasible_fraction_ground_truth"] = round(sum(f["n_reachable"] for _, f in retargeted) / n_t, 4)
+        data_notes["ik_arm_reachable_fraction_ground_truth"] = round(
+            sum(f["arm_reachable_fraction"] * f["n_with_targets"] for _, f in retargeted) / n_t, 4)
+        pre_arrays, _ = tokenize([lifted_episode(d, 0, False, False) for d in diverse], embed=L.embed, val_fraction=0.0)
+        ft_lang = pre_lang = embed_name = "minilm"
+    note(f"training data ({args.data}) in {time.perf_counter() - t0:.0f}s: {data_notes}")
+    from dppipe.sim.deploy import embedder
 
-    def fit(name: str, arrays, **kw):
-        out = work / "ckpt" / name
+    embed = embedder(embed_name)
+
+    def fit(name: str, arrays, language: str, **kw):
+        out = work / f"ckpt{args.tag}" / args.data / name
         if (out / "policy.safetensors").is_file():
             return out / "policy.safetensors"
         t1 = time.perf_counter()
-        r = train(arrays, out, sizes=sizes, progress=None, **opt, **kw)
+        r = train(arrays, out, sizes=sizes, progress=None, language=language, **opt, **kw)
         note(f"train {name}: {time.perf_counter() - t1:.0f}s, final L1 {r.metrics.get('final_l1')}")
         return r.weights
 
-    pre_dpp = fit("pretrain-dpp", pre_arrays, stage="pretrain", arch="dpp", steps=steps_pre)
-    pre_noar = fit("pretrain-no-ar", pre_arrays, stage="pretrain", arch="no-ar", steps=steps_pre)
-    ckpts = {
-        "dpp": fit("dpp", ft_arrays, stage="finetune", arch="dpp", init=pre_dpp, steps=steps_ft),
-        "no-ar": fit("no-ar", ft_arrays, stage="finetune", arch="no-ar", init=pre_noar, steps=steps_ft),
-        "point-policy": fit("point-policy", ft_arrays, stage="finetune", arch="point-policy", steps=steps_ft),
-        "no-pretrain": fit("no-pretrain", ft_arrays, stage="finetune", arch="dpp", steps=steps_ft),
-        "joint-space": fit("joint-space", js_arrays, stage="finetune", arch="joint-space", steps=steps_ft,
-                           joint_names=list(kin.joint_names)),
+    need = set(archs) | ({"dpp"} if variants else set())
+    pre = {}
+    if need & {"dpp"}:
+        pre["dpp"] = fit("pretrain-dpp", pre_arrays, pre_lang, stage="pretrain", arch="dpp", steps=steps_pre)
+    if need & {"no-ar"}:
+        pre["no-ar"] = fit("pretrain-no-ar", pre_arrays, pre_lang, stage="pretrain", arch="no-ar", steps=steps_pre)
+    recipes = {
+        "dpp": lambda: fit("dpp", ft_arrays, ft_lang, stage="finetune", arch="dpp", init=pre["dpp"], steps=steps_ft),
+        "no-ar": lambda: fit("no-ar", ft_arrays, ft_lang, stage="finetune", arch="no-ar", init=pre["no-ar"], steps=steps_ft),
+        "point-policy": lambda: fit("point-policy", ft_arrays, ft_lang, stage="finetune", arch="point-policy",
+                                    steps=steps_ft),
+        "no-pretrain": lambda: fit("no-pretrain", ft_arrays, ft_lang, stage="finetune", arch="dpp", steps=steps_ft),
+        "joint-space": lambda: fit("joint-space", js_arrays, ft_lang, stage="finetune", arch="joint-space",
+                                   steps=steps_ft, joint_names=list(kin.joint_names)),
     }
+    if "joint-space" in need and js_arrays is None:
+        note("no retargeted joints in the dataset: joint-space skipped")
+        need.discard("joint-space")
+        archs = [a for a in archs if a != "joint-space"]
+    ckpts = {a: recipes[a]() for a in ARCHS if a in need}
 
     # --- closed loop ---------------------------------------------------------------------------------
-    cfg = DeployConfig(timeout_s=timeout, policy_fps=30.0 * speed, perception="depth", observe="target", resolution=res)
-    proto = Protocol(objects=OBJECTS, cells=cells, trials_per_cell=trials, seed=0)
+    perception = args.perception or ("stereo" if extracted else "depth")
+    cfg = DeployConfig(timeout_s=timeout, policy_fps=args.policy_fps or 30.0 * speed, perception=perception,
+                       observe="target+container" if extracted else "target", resolution=res, control=args.control,
+                       replan_every=args.replan_every)
     rows = {}
-    for arch, path in ckpts.items():
+    runs = [(a, "pick-place", a) for a in archs] + [("dpp", v, f"dpp-{v}") for v in variants]
+    for arch, task, row in runs:
+        proto = Protocol(task=task, objects=objects, cells=cells, trials_per_cell=trials, seed=0)
         t1 = time.perf_counter()
         names = list(kin.joint_names) if arch == "joint-space" else None
-        ev = evaluate(PolicyRunner(load_policy(path), L.embed, joint_names=names), proto, cfg)
+        ev = evaluate(PolicyRunner(load_policy(ckpts[arch]), embed, joint_names=names), proto, cfg)
         wall = time.perf_counter() - t1
         counts = ev.counts()
-        rows[arch] = counts
-        note(f"closed loop {arch}: {counts} in {wall:.0f}s; reasons {ev.reasons}")
-        common = dict(trials_per_object=len(cells) * trials, cells=list(cells), timeout_s=timeout,
-                      policy_fps=cfg.policy_fps, perception=cfg.perception, observe=cfg.observe, resolution=list(res),
-                      control=cfg.control, model=sizes, steps_pretrain=steps_pre if arch in ("dpp", "no-ar") else 0,
-                      steps_finetune=steps_ft, batch_size=opt["batch_size"], lr=opt["lr"],
-                      demos_finetune=len(demos), demos_pretrain=len(diverse) if arch in ("dpp", "no-ar") else 0,
-                      s_per_trial=round(wall / len(ev.success), 1))
-        if arch == "joint-space":  # no keypoint targets to track; the share of demonstration frames IK reached
-            common["ik_reachable_fraction"] = round(reach, 4)
-        else:
+        rows[row] = counts
+        note(f"closed loop {row}: {counts} in {wall:.0f}s; reasons {ev.reasons}")
+        common = dict(task=task, training_data=args.data, trials_per_object=len(cells) * trials, cells=list(cells),
+                      timeout_s=timeout, policy_fps=cfg.policy_fps, perception=cfg.perception, observe=cfg.observe,
+                      resolution=list(res), control=cfg.control, replan_every=cfg.replan_every, model=sizes,
+                      steps_pretrain=steps_pre if arch in ("dpp", "no-ar") else 0, steps_finetune=steps_ft,
+                      batch_size=opt["batch_size"], lr=opt["lr"], demos_finetune=len(demos),
+                      demos_pretrain=len(diverse) if arch in ("dpp", "no-ar") else 0,
+                      s_per_trial=round(wall / len(ev.success), 1), load_avg_start=round(load, 1), **data_notes)
+        if arch != "joint-space":
             common["tracking_mm_median"] = float(np.nanmedian(ev.tracking_mm))
-        for o in OBJECTS:
+        for o in objects:
             k, n = counts[o]
-            figure(f"success_{arch}_{o}", k / n, "fraction", "paper (real robot): dpp 0.958/0.75/0.708/0.875/0.792",
+            figure(f"success_{row}_{o}", k / n, "fraction", "paper (real robot): dpp 0.958/0.75/0.708/0.875/0.792",
                    successes=k, **common)
-        md, table = results_table({arch: counts}, OBJECTS)
-        figure(f"success_{arch}_avg", table["rows"][0]["avg"]["rate"], "fraction",
-               "paper (real robot): dpp 0.817, no-ar 0.375, no-pretrain 0.675, point-policy 0.084; VITRA (joint space): 0.042 on towel, 0.0 on the other four", **common)
-    md, _ = results_table(rows, OBJECTS, title="Closed loop in simulation (synthesized human demonstrations)")
+        md, table = results_table({row: counts}, objects)
+        figure(f"success_{row}_avg", table["rows"][0]["avg"]["rate"], "fraction",
+               "paper (real robot): dpp 0.817, no-ar 0.375, no-pretrain 0.675, point-policy 0.084; multi-object 0.80, "
+               "novel 0.767; VITRA (joint space): 0.042 on towel, 0.0 on the other four", **common)
+    md, _ = results_table(rows, objects, title=f"Closed loop in simulation (synthesized human demonstrations, "
+                                               f"{args.data} training data)")
     note(md)
     note(f"bench/deploy.py done in {(time.perf_counter() - t_all) / 60:.1f} min; work folder {work}")
 

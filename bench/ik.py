@@ -13,8 +13,9 @@ Figures (one JSON line each on stdout):
   reachable targets: FK of random smooth joint trajectories inside the limits (goal <= 1 mm median).
 - ik_feasible_fraction: the share of a synthesized human demonstration's frames (`dppipe.sim.synth`,
   pick-and-place of the five objects over the four start cells, ground-truth keypoints, physics only)
-  that the robot reaches with every site within the ik_retarget stage's reach tolerance (1 cm), through
-  that stage's solver and defaults. Its settings split the misses by cause: `arm_reachable_fraction`
+  that the robot reaches with every site within the ik_retarget stage's reach tolerance (1 cm), with
+  that stage's defaults (on the MuJoCo solver, which agrees with its torch one and is faster at the
+  small batches of one trajectory). Its settings split the misses by cause: `arm_reachable_fraction`
   (the wrist alone reachable: the rest is outside the arm's workspace) and `free_hand_feasible_fraction`
   (a robot hand floating free, no arm, fitted to the same six keypoints by least squares: the bound the
   hand's shape alone sets); and the fractions at 2 and 3 cm.
@@ -215,7 +216,7 @@ def feasibility_figures(quick: bool) -> None:
     res, arm, free, per_demo = [], [], [], {}
     for name, kp_cam in demos:
         kp = transform_points(T_base_from_cam, kp_cam)
-        r = retarget(kp, kin, solver=p.solver, config=p.ik_config())
+        r = retarget(kp, kin, solver="mujoco", config=p.ik_config())  # the stage's torch solver agrees (tested)
         res.append(r.residuals)
         arm.append(r.arm_reachable)
         fr = free_hand_residuals(kin, kp[::stride], r.q[::stride].astype(np.float64))
@@ -229,7 +230,7 @@ def feasibility_figures(quick: bool) -> None:
     feasible = float(np.mean(worst <= tol))
     settings = {
         "demos": n, "frames": len(R), "source": "dppipe.sim.synth pick-and-place, ground-truth keypoints, seed 0",
-        "solver": p.solver, "reach_tolerance_mm": tol * 1e3,
+        "solver": "mujoco (ik_retarget's defaults otherwise)", "reach_tolerance_mm": tol * 1e3,
         "feasible_fraction_at_20mm": round(float(np.mean(worst <= 0.02)), 4),
         "feasible_fraction_at_30mm": round(float(np.mean(worst <= 0.03)), 4),
         "arm_reachable_fraction": round(float(A.mean()), 4),
