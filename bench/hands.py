@@ -211,7 +211,10 @@ def speed_figures(task: Path, quick: bool):
         T_rl = np.eye(4)
         T_rl[0, 3] = -0.06
         for name, model in variants:
-            H.detect_video(enumerate(left[:3]), 3, fps, model, nh)  # warm-up
+            # warm-up: models loaded, torch imported
+            wl = H.detect_video(enumerate(left[:3]), 3, fps, model, nh)
+            wr = H.detect_video(enumerate(right[:3]), 3, fps, model, nh)
+            H.track_from_candidates(wl, K, wr, K, T_rl, weights=weights)
             c0, w0 = time.process_time(), time.perf_counter()
             cl = H.detect_video(enumerate(left), n, fps, model, nh, refine_tips=p.tip_refine)
             cr = H.detect_video(enumerate(right), n, fps, model, nh, refine_tips=p.tip_refine)

@@ -63,6 +63,19 @@ def test_params_are_checked_before_anything_runs():
         st.parse_params({"smoothness": 3})
 
 
+def test_defaults_follow_one_hand_and_fit_stereo_with_fewer_iterations():
+    from dppipe.stage import get_stage
+
+    st = get_stage("hand_track")
+    p = st.parse_params({})
+    # one tracked hand lets MediaPipe skip its palm detector while tracking; choosing a side needs both
+    assert p.hands_per_frame() == 1 and st.parse_params({"hand": "left"}).hands_per_frame() == 2
+    assert st.parse_params({"num_hands": 3}).hands_per_frame() == 3
+    assert p.tip_refine
+    assert p.weights(stereo=True).iterations == 8 and p.weights(stereo=False).iterations == 25
+    assert st.parse_params({"iterations": 4}).weights(stereo=False).iterations == 4
+
+
 def test_missing_model_is_a_clear_per_episode_failure(tmp_path):
     from dppipe.errors import DppipeError
     from dppipe.run import run_stage
