@@ -6,7 +6,11 @@ only pose and wrist transform per frame.
 
 Backends:
 - `mediapipe` (default): MediaPipe's HandLandmarker in VIDEO mode on every view (the model file that
-  `dppipe models fetch` builds). One hand is followed through the video; with stereo the matching
+  `dppipe models fetch` builds; `hand_landmarker_lite.task` is its lite variant). With hand 'auto' it
+  tracks one hand (num_hands 1), so that its palm detector runs only until the hand is found and
+  again when it is lost, not on every frame. Each fingertip is moved along its finger to where the
+  skin ends in the image (`tip_refine`: MediaPipe's tip sits inside the fingertip, the keypoint is on
+  the skin, as MANO's fingertip vertices). One hand is followed through the video; with stereo the matching
   detection in the right view is found on the epipolar lines and the 21 joints are triangulated, with
   RGB-D they are lifted with the sensor's depth. Handedness is decided from the 3D geometry (the
   fingers curl towards the palm; see `dppipe.vision.hands`), not from MediaPipe's label. Then the hand

@@ -1,6 +1,7 @@
 """Hand landmarks from video (MediaPipe Tasks HandLandmarker, VIDEO mode) and the hand-track pipeline:
-detect in every view, pick one hand per frame, triangulate (stereo) or lift (depth), decide handedness
-from geometry, estimate the sequence's shape, and fit the fixed-shape hand model (`handmodel`).
+detect in every view, move the fingertips to the skin's end (`refine_tips`), pick one hand per frame,
+triangulate (stereo) or lift (depth), decide handedness from geometry, estimate the sequence's shape,
+and fit the fixed-shape hand model (`handmodel`).
 
 Handedness. MediaPipe's Left/Right label comes from a classifier that is unreliable on rendered and
 dorsal views. We decide it from the 3D geometry instead (`handmodel.chirality_score`): fingers flex
