@@ -205,3 +205,56 @@ def test_a_lost_textured_object_is_found_again_by_its_appearance():
     truth[47:71, 52:76] = True
     assert guess is not None and mask_iou(guess, truth) > 0.8
     assert tr._template_match(cv2.cvtColor(bg, cv2.COLOR_RGB2GRAY), (0, 0, W, H)) is None  # not there: nothing
+
+
+def _two_face_scene(occlude_from=None):
+    """A static object with a red and a blue face on a grey textured table; from `occlude_from` on, a bar
+    of another blue (a similar colour, other grey levels) covers the blue face. Returns frames, object box."""
+    rng = np.random.default_rng(5)
+    bg = rng.integers(90, 140, (H, W, 1)).repeat(3, 2).astype(np.uint8)
+    frames = []
+    for t in range(8):
+        img = bg.copy()
+        img[40:58, 60:90] = (200, 40, 40)
+        img[58:76, 60:90] = (40, 40, 200)
+        if occlude_from is not None and t >= occlude_from:
+            img[58:76, 56:94] = (70, 70, 235)
+        frames.append(img)
+    return frames
+
+
+def _track_with_a_cut_that_drops_the_lower_half(frames, monkeypatch):
+    import cv2
+
+    from dppipe.vision import segment as S
+
+    tr = S._Track(S.TrackerConfig())
+    gray = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in frames]
+    assert tr.init(frames[0], gray[0], PromptSpec("box", box=(56, 36, 94, 80))) is not None
+    real = S._grabcut
+
+    def drops_lower_half(rgb, gc, iters, max_px=0):  # GrabCut's mistake: a whole face lost at once
+        fg = real(rgb, gc, iters, max_px)
+        rows = np.nonzero(fg.any(axis=1))[0]
+        if len(rows):
+            fg[(rows[0] + rows[-1]) // 2 + 1 :] = False
+        return fg
+
+    monkeypatch.setattr(S, "_grabcut", drops_lower_half)
+    return [tr.step(f, g) for f, g in zip(frames[1:], gray[1:])]
+
+
+def test_a_face_the_cut_drops_at_once_stays_when_nothing_covered_it(monkeypatch):
+    truth = np.zeros((H, W), bool)
+    truth[40:76, 60:90] = True
+    outs = _track_with_a_cut_that_drops_the_lower_half(_two_face_scene(), monkeypatch)
+    assert all(o is not None for o in outs)
+    assert min(mask_iou(o[0], truth) for o in outs) > 0.85
+
+
+def test_a_face_that_something_came_over_is_let_go(monkeypatch):
+    top = np.zeros((H, W), bool)
+    top[40:58, 60:90] = True
+    outs = _track_with_a_cut_that_drops_the_lower_half(_two_face_scene(occlude_from=3), monkeypatch)
+    assert outs[2] is not None  # frame 3: the bar arrives; the cut drops the covered face and it stays dropped
+    assert mask_iou(outs[2][0], top) > 0.8

@@ -398,7 +398,7 @@ class _Track:
         # and its 5-component GMMs can drop at once a face that shares the table's colours (a box's shaded
         # side), which then never comes back: when a large part of the warped mask that the object's colour
         # model favours is dropped, it stays
-        dropped = _erode(g, 1) & (post > self.cfg.keep_colour) & ~fg
+        dropped = g & (post > self.cfg.keep_colour) & ~fg
         nd, ng = np.count_nonzero(dropped), np.count_nonzero(g)
         if self._moved is not None and self.cfg.max_drop[0] * ng < nd <= self.cfg.max_drop[1] * ng:
             # ... unless something came over them (the hand): those pixels changed since the last frame
