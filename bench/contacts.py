@@ -279,6 +279,12 @@ def load_synthesized(dirs, seed: int = 0):
     return out
 
 
+def _succeeded(ep: Path) -> bool:
+    import zarr
+
+    return bool(zarr.open_group(str(ep / "ground_truth.zarr"), mode="r").attrs.get("success", True))
+
+
 def _f1_of(preds, truths) -> dict:
     return C.f1_scores(np.concatenate(preds), np.concatenate(truths))
 
@@ -321,7 +327,8 @@ def bench_f1_synth(n: int, seed: int, quick: bool, synth_dir: Path | None, store
                 mixed_hand.append(np.zeros_like(truth))
                 mixed_pts.append(np.zeros_like(truth))
             per_episode[d.name] = {"extracted": round(C.f1_scores(pred, truth)["all"], 3),
-                                   "gt_inputs": round(C.f1_scores(g_pred, truth)["all"], 3)}
+                                   "gt_inputs": round(C.f1_scores(g_pred, truth)["all"], 3),
+                                   "demo_succeeded": _succeeded(d)}
     truth = np.concatenate(truths)
     pred = np.concatenate(preds)
     f1 = C.f1_scores(pred, truth)
@@ -335,6 +342,11 @@ def bench_f1_synth(n: int, seed: int, quick: bool, synth_dir: Path | None, store
                 "contact_annotate (defaults) through the engine", "per_episode_f1": per_episode,
                 "f1_extracted_hand_gt_points": round(_f1_of(mixed_hand, truths)["all"], 4),
                 "f1_gt_hand_extracted_points": round(_f1_of(mixed_pts, truths)["all"], 4)}
+    ok = [i for i, n in enumerate(names) if per_episode[n]["demo_succeeded"]]
+    if ok and len(ok) < len(names):  # a failed demonstration (the object slipped) has odd contacts
+        settings["f1_successful_demos_only"] = round(_f1_of([preds[i] for i in ok], [truths[i] for i in ok])["all"], 4)
+        settings["f1_gt_inputs_successful_demos_only"] = round(
+            _f1_of([gt_preds[i] for i in ok], [truths[i] for i in ok])["all"], 4)
     emit("contact_f1", round(f1["all"], 4), "fraction", ">= 0.9 on synthesized pick-and-place", settings)
     for name in C.FINGERS:
         emit(f"contact_f1_{name}", round(f1[name], 4), "fraction", ">= 0.9", settings)
