@@ -216,12 +216,12 @@ def speed_figures(task: Path, quick: bool):
             wr = H.detect_video(enumerate(right[:3]), 3, fps, model, nh)
             H.track_from_candidates(wl, K, wr, K, T_rl, weights=weights)
             c0, w0 = time.process_time(), time.perf_counter()
-            cl = H.detect_video(enumerate(left), n, fps, model, nh, refine_tips=p.tip_refine)
-            cr = H.detect_video(enumerate(right), n, fps, model, nh, refine_tips=p.tip_refine)
+            cl = H.detect_video(enumerate(left), n, fps, model, nh, refine_tips=p.refine_tips(True))
+            cr = H.detect_video(enumerate(right), n, fps, model, nh, refine_tips=p.refine_tips(True))
             c1 = time.process_time()
             H.track_from_candidates(cl, K, cr, K, T_rl, weights=weights)
             c2, w2 = time.process_time(), time.perf_counter()
-            s = dict(frames=n, num_hands=nh, tip_refine=p.tip_refine, fit_iterations=weights.iterations,
+            s = dict(frames=n, num_hands=nh, tip_refine=p.refine_tips(True), fit_iterations=weights.iterations,
                      wall_fps=n / (w2 - w0), detect_ms_per_stereo_frame=(c1 - c0) / n * 1000,
                      fit_ms_per_stereo_frame=(c2 - c1) / n * 1000)  # fmt: skip
             figure(f"fps_{name}_{w}x{h}", n / (c2 - c0), "stereo frames/s (CPU time)", "reference", **s)

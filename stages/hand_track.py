@@ -8,11 +8,11 @@ Backends:
 - `mediapipe` (default): MediaPipe's HandLandmarker in VIDEO mode on every view (the model file that
   `dppipe models fetch` builds; `hand_landmarker_lite.task` is its lite variant). With hand 'auto' it
   tracks one hand (num_hands 1), so that its palm detector runs only until the hand is found and
-  again when it is lost, not on every frame. Each fingertip is moved along its finger to where the
-  skin ends in the image (`tip_refine`: MediaPipe's tip sits inside the fingertip, the keypoint is on
-  the skin, as MANO's fingertip vertices). One hand is followed through the video; with stereo the matching
-  detection in the right view is found on the epipolar lines and the 21 joints are triangulated, with
-  RGB-D they are lifted with the sensor's depth. Handedness is decided from the 3D geometry (the
+  again when it is lost, not on every frame. With stereo each fingertip is moved along its finger to
+  where the skin ends in the image (`tip_refine`: MediaPipe's tip sits inside the fingertip, the
+  keypoint is on the skin, as MANO's fingertip vertices). One hand is followed through the video;
+  with stereo the matching detection in the right view is found on the epipolar lines and the 21
+  joints are triangulated, with RGB-D they are lifted with the sensor's depth. Handedness is decided from the 3D geometry (the
   fingers curl towards the palm; see `dppipe.vision.hands`), not from MediaPipe's label. Then the hand
   model is fitted (`dppipe.vision.handmodel`): one shape per sequence — bone lengths as the median of
   the per-frame metric estimates — and per frame the wrist transform and joint angles, minimising the
@@ -95,10 +95,12 @@ class Params(Frozen):
         "(MediaPipe then tracks the hand without running its palm detector on every frame: half the cost), "
         "2 with hand 'left'/'right' (both hands are needed to choose one).",
     )
-    tip_refine: bool = Field(
-        True,
+    tip_refine: bool | None = Field(
+        None,
         description="mediapipe: move each fingertip landmark along its finger to where the skin ends in the image "
-        "(MediaPipe's tip sits inside the fingertip; the keypoint convention, as MANO's fingertip vertices, is on the skin).",
+        "(MediaPipe's tip sits inside the fingertip; the keypoint convention, as MANO's fingertip vertices, is on the skin). "
+        "Default: on with stereo (synthesized demos: fingertip errors 3-6 mm lower), off otherwise (on the one labelled "
+        "real clip, mono VITRA, 14 frames, it was neutral to slightly worse: 10.3 -> 10.7 px).",
     )
     both_views: bool = Field(
         True, description="Stereo: fit only frames where both views found the hand (one view cannot fix the depth)."
@@ -135,6 +137,9 @@ class Params(Frozen):
     fill_gaps: int = Field(
         0, ge=0, description="Interpolate runs of at most this many invalid frames (0 = never); filled frames are flagged."
     )
+
+    def refine_tips(self, stereo: bool) -> bool:
+        return self.tip_refine if self.tip_refine is not None else stereo
 
     def hands_per_frame(self) -> int:
         return self.num_hands if self.num_hands is not None else (1 if self.hand == "auto" else 2)
@@ -253,7 +258,7 @@ class HandTrack(Stage):
             return ((i, fr) for i, fr in src.frames(view) if i not in bad)
 
         nh = p.hands_per_frame()
-        left = H.detect_video(frames("left"), T, src.fps, model_path, nh, prog(0), "left", p.tip_refine)
+        left = H.detect_video(frames("left"), T, src.fps, model_path, nh, prog(0), "left", p.refine_tips(stereo))
         for cs in left:
             for c in cs:
                 c.uv = H.undistort_px(c.uv, src.K, dist)
@@ -270,7 +275,7 @@ class HandTrack(Stage):
             except (TypeError, ValueError) as exc:
                 raise StageError(f"episode {ctx.episode}: stereo calibration unusable (baseline?): {exc}") from exc
             K_r = src.K_right
-            right = H.detect_video(frames("right"), T, src.fps, model_path, nh, prog(1), "right", p.tip_refine)
+            right = H.detect_video(frames("right"), T, src.fps, model_path, nh, prog(1), "right", p.refine_tips(stereo))
             rdist = st.right_intrinsics.distortion if st.right_intrinsics is not None else dist
             for cs in right:
                 for c in cs:

@@ -71,7 +71,8 @@ def test_defaults_follow_one_hand_and_fit_stereo_with_fewer_iterations():
     # one tracked hand lets MediaPipe skip its palm detector while tracking; choosing a side needs both
     assert p.hands_per_frame() == 1 and st.parse_params({"hand": "left"}).hands_per_frame() == 2
     assert st.parse_params({"num_hands": 3}).hands_per_frame() == 3
-    assert p.tip_refine
+    assert p.refine_tips(stereo=True) and not p.refine_tips(stereo=False)
+    assert st.parse_params({"tip_refine": True}).refine_tips(stereo=False)
     assert p.weights(stereo=True).iterations == 8 and p.weights(stereo=False).iterations == 25
     assert st.parse_params({"iterations": 4}).weights(stereo=False).iterations == 4
 

@@ -103,7 +103,7 @@ def detect_video(
     num_hands: int = 1,
     progress: Progress | None = None,
     what: str = "left",
-    refine_tips: bool = True,
+    refine_tips: bool = False,
 ) -> list[list[Candidate]]:
     """Candidates per frame index (frames missing from the iterator, e.g. undecodable, get none).
 
