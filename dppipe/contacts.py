@@ -283,19 +283,31 @@ def follow_hand(points: np.ndarray, seen: np.ndarray, hand_ref: np.ndarray, move
     return pts
 
 
-def carried_runs(centres: np.ndarray, window: int = 5, moved_m: float = 0.015, min_frames: int = 10) -> list[tuple[int, int]]:
-    """Half-open frame runs in which the object moves: it cannot move by itself, so a hand carries it.
+def carried_runs(centres: np.ndarray, window: int = 5, moved_m: float = 0.015, min_frames: int = 10,
+                 hand_ref: np.ndarray | None = None, hand_tol: float = 1.5) -> list[tuple[int, int]]:
+    """Half-open frame runs in which the object moves with the hand: a hand carries it.
 
     centres: (T, 3) the object's centre per frame, NaN where unknown. A frame counts as moving when the
     centre `window` frames later is more than `moved_m` from the one `window` frames earlier (so depth
-    noise of a few millimetres per frame does not count); runs shorter than `min_frames` are dropped.
+    noise of a few millimetres per frame does not count). With `hand_ref` (T, 3) the hand's move over the
+    same frames must not differ from the object's by more than `hand_tol` times the object's move (or
+    `moved_m`): a hand moving away from the object or the other way does not carry it (a soft object
+    settling after the put-down, a mask sliding off it). The tolerance is loose because the hand is
+    often lost while it carries, and is then interpolated. Runs shorter than `min_frames` are dropped.
     """
     c = np.asarray(centres, dtype=np.float64)
     T = c.shape[0]
     moving = np.zeros(T, bool)
     if T > 2 * window:
-        step = np.linalg.norm(c[2 * window :] - c[: T - 2 * window], axis=1)
-        moving[window : T - window] = np.nan_to_num(step, nan=0.0) > moved_m
+        dc = c[2 * window :] - c[: T - 2 * window]
+        step = np.linalg.norm(dc, axis=1)
+        ok = np.nan_to_num(step, nan=0.0) > moved_m
+        if hand_ref is not None:
+            h = np.asarray(hand_ref, dtype=np.float64)
+            dh = h[2 * window :] - h[: T - 2 * window]
+            apart = np.linalg.norm(dh - dc, axis=1)
+            ok &= np.nan_to_num(apart, nan=np.inf) <= np.maximum(moved_m, hand_tol * step)
+        moving[window : T - window] = ok
     return [(s, e) for s, e in _runs(moving) if e - s >= min_frames]
 
 
@@ -426,6 +438,7 @@ def propose_contacts(
     grasp_gap_frames: int = 20,
     grasp_min_frames: int = 10,
     carry_moved_m: float = 0.015,
+    carry_hand_tol: float | None = 1.5,
     on_m: float = 0.03,
     off_m: float = 0.04,
     k: int = 4,
@@ -452,7 +465,8 @@ def propose_contacts(
 
     `grasp` (the default): contacts per grasp (`grasp_contacts`): a grasp is where the
     `grasp_fingers`-th nearest fingertip is within `grasp_on_m` (until it is beyond `grasp_off_m`) or
-    the object moves (`carried_runs` with `carry_moved_m`); each finger touches through the grasp if its
+    the object moves with the hand (`carried_runs` with `carry_moved_m`, `carry_hand_tol`; None: any
+    move counts); each finger touches through the grasp if its
     median distance over it is below `finger_m`. Without `grasp`, contacts frame by frame: per finger
     hysteresis with `on_m` / `off_m` (`occluded_hold`: in occluded frames a contact ends only once the
     fingertip is an object diameter further away than `off_m`), then `enforce_durations`.
@@ -494,7 +508,9 @@ def propose_contacts(
         good = np.isfinite(whole).all(-1, keepdims=True)  # (T, M, 1)
         n = good.sum(1)
         centres = np.where(n > 0, np.where(good, whole, 0.0).sum(1) / np.maximum(n, 1), np.nan)  # (T, 3)
-        on = grasp_contacts(dist, carried_runs(centres, moved_m=carry_moved_m), grasp_on_m, grasp_off_m, finger_m,
+        runs = carried_runs(centres, moved_m=carry_moved_m, hand_ref=None if carry_hand_tol is None else
+                            hand_reference(kp, hand_valid), hand_tol=carry_hand_tol or 0.0)
+        on = grasp_contacts(dist, runs, grasp_on_m, grasp_off_m, finger_m,
                             max_gap_frames=max_gap_frames, hidden=hidden, max_hidden_frames=max_hidden_frames,
                             gap_frames=grasp_gap_frames, min_frames=grasp_min_frames, fingers=grasp_fingers)
     else:

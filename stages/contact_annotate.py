@@ -34,7 +34,7 @@ Finger = Literal["thumb", "index", "middle", "ring", "pinky"]
 
 PROPOSAL_PARAMS = (
     "grasp", "grasp_on_m", "grasp_off_m", "grasp_fingers", "finger_m", "grasp_gap_frames", "grasp_min_frames",
-    "carry_moved_m", "on_m", "off_m", "k", "min_on_frames", "min_off_frames", "max_gap_frames", "max_hidden_frames",
+    "carry_moved_m", "carry_hand_tol", "on_m", "off_m", "k", "min_on_frames", "min_off_frames", "max_gap_frames", "max_hidden_frames",
     "occluded_below", "occluded_hold", "template", "follow", "moved_m", "back",
 )
 """The Params that `dppipe.contacts.propose_contacts` takes (mode auto)."""
@@ -63,6 +63,10 @@ class Params(Frozen):
     grasp_min_frames: int = Field(10, ge=1, description="grasp: grasps shorter than this many frames are dropped.")
     carry_moved_m: float = Field(
         0.015, gt=0, description="grasp: the target is carried where its centre 5 frames on is this far (m) from 5 frames back."
+    )
+    carry_hand_tol: float | None = Field(
+        1.5, ge=0, description="grasp: ... and the hand's move then differs from the target's by at most this times the "
+        "target's move (a hand moving away does not carry it); null: any move of the target counts."
     )
     # The fingertip keypoint is the finger's end; a touch by the pad of the distal phalanx puts it
     # 1-3 cm from the surface.

@@ -337,6 +337,9 @@ def test_carried_runs():
     runs = C.carried_runs(centre + np.random.default_rng(0).normal(scale=0.001, size=centre.shape))
     assert len(runs) == 1 and 22 <= runs[0][0] <= 30 and 40 <= runs[0][1] <= 48
     assert C.carried_runs(np.repeat(centre[:1], 80, axis=0)) == []
+    # with the hand: carried when the hand moves along, not when it moves off the other way
+    assert C.carried_runs(centre, hand_ref=centre + [0, -0.04, 0]) == C.carried_runs(centre)
+    assert C.carried_runs(centre, hand_ref=-3 * centre) == []
 
 
 def test_grasp_contacts_decide_once_per_grasp():
