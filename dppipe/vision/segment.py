@@ -77,6 +77,8 @@ class TrackerConfig:
     bg_ring_px: tuple[int, int] = (4, 16)  # background colours are learnt in this ring around the mask
     bg_rate: float = 0.3  # how fast the background model follows the surroundings
     exclude_skin: bool = True  # skin-coloured pixels are never the object, unless the object is skin-coloured
+    search_colour: tuple[float, ...] = (0.6, 0.8, 0.9)  # re-acquisition: P(object | colour) thresholds tried
+    accept_blob: bool = True  # re-acquisition: a colour blob GrabCut cannot refine is taken as it is
     min_similarity: float = 0.6  # re-acquisition: colour-histogram similarity a candidate needs
     min_template_score: float = 0.6  # re-acquisition by appearance: normalised correlation needed
     keep_colour: float = 0.5  # P(object | colour) of the pixels a refinement may not drop en masse
@@ -436,40 +438,53 @@ class _Track:
         h, w = gray.shape
         grow = min(self.cfg.search_growth ** (self.lost_for + self.skipped + 1), max(w, h))
         win = _grow(self.last_box, 0.5 * grow, 8, w, h)
-        for guess in (self._colour_blob(rgb, win), self._template_match(gray, win)):
+        blob = self._colour_blob(rgb, win)
+        for guess in (blob, self._template_match(gray, win)):
             if guess is None:
                 continue
             out = self._refine(rgb, guess)
             if out is not None and self.colour.similarity(self._last_idx) >= self.cfg.min_similarity:
                 return out
+        if blob is not None and self.cfg.accept_blob:
+            # GrabCut can lose the object to a similar-coloured neighbour in its band (a green bottle held
+            # over a green bowl): the blob of the object's colours stands, if its colours match the object's
+            blob = _close(blob)
+            idx = _hsv_index(rgb)[blob]
+            if self.colour.similarity(idx) >= self.cfg.min_similarity:
+                return blob, float(self.colour.posterior(idx).mean())
         return None
 
     def _colour_blob(self, rgb, win) -> np.ndarray | None:
+        """The blob of the object's colours nearest its last place, with a plausible area. A blob merged
+        with a similar-coloured neighbour (a green bottle over a green bowl) is too large at the first
+        threshold; stricter ones split it."""
         import cv2
 
         x0, y0, x1, y1 = win
         h, w = rgb.shape[:2]
         bx = self.last_box
         post = self.colour.posterior(_hsv_index(rgb[y0:y1, x0:x1]))
-        cand = post > 0.6
-        if self.skip_skin:
-            cand &= ~skin_mask(rgb[y0:y1, x0:x1])
-        cand = cv2.morphologyEx(cand.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
-        n, lab, stats, cents = cv2.connectedComponentsWithStats(cand, connectivity=8)
+        skin = skin_mask(rgb[y0:y1, x0:x1]) if self.skip_skin else None
         lo, hi = self.cfg.area_ratio
         last_c = np.array([(bx[0] + bx[2]) / 2 - x0, (bx[1] + bx[3]) / 2 - y0])
-        best, best_d = None, np.inf
-        for i in range(1, n):
-            if not (lo <= stats[i, cv2.CC_STAT_AREA] / max(self.ref_area, 1.0) <= hi):
-                continue
-            d = float(np.linalg.norm(cents[i] - last_c))
-            if d < best_d:
-                best, best_d = i, d
-        if best is None:
-            return None
-        guess = np.zeros((h, w), bool)
-        guess[y0:y1, x0:x1] = lab == best
-        return guess
+        for thr in self.cfg.search_colour:
+            cand = post > thr
+            if skin is not None:
+                cand &= ~skin
+            cand = cv2.morphologyEx(cand.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+            n, lab, stats, cents = cv2.connectedComponentsWithStats(cand, connectivity=8)
+            best, best_d = None, np.inf
+            for i in range(1, n):
+                if not (lo <= stats[i, cv2.CC_STAT_AREA] / max(self.ref_area, 1.0) <= hi):
+                    continue
+                d = float(np.linalg.norm(cents[i] - last_c))
+                if d < best_d:
+                    best, best_d = i, d
+            if best is not None:
+                guess = np.zeros((h, w), bool)
+                guess[y0:y1, x0:x1] = lab == best
+                return guess
+        return None
 
     def _template_match(self, gray, win) -> np.ndarray | None:
         """The prompt-frame mask placed where the prompt-frame appearance correlates best with the
