@@ -258,3 +258,17 @@ def test_a_face_that_something_came_over_is_let_go(monkeypatch):
     outs = _track_with_a_cut_that_drops_the_lower_half(_two_face_scene(occlude_from=3), monkeypatch)
     assert outs[2] is not None  # frame 3: the bar arrives; the cut drops the covered face and it stays dropped
     assert mask_iou(outs[2][0], top) > 0.8
+
+
+def test_a_static_object_keeps_its_mask_without_a_new_cut_and_is_refined_again_when_touched(monkeypatch):
+    from dppipe.vision import segment as S
+
+    frames = _two_face_scene(occlude_from=5)  # static until a bar comes over it at frame 5
+    calls = []
+    real = S._grabcut
+    monkeypatch.setattr(S, "_grabcut", lambda *a, **k: calls.append(1) or real(*a, **k))
+    res = segment_prompted(enumerate(frames), len(frames), (W, H), [PromptSpec("box", box=(56, 36, 94, 80))])
+    assert res.valid.all()
+    assert len(calls) == 1 + 1  # the prompt's cut, then none while static, one when the bar arrives
+    assert all(np.array_equal(res.masks[t], res.masks[0]) for t in range(5))
+    assert not np.array_equal(res.masks[5], res.masks[0])  # the bar changed the picture: cut again

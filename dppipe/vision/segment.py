@@ -84,6 +84,8 @@ class TrackerConfig:
     keep_colour: float = 0.5  # P(object | colour) of the pixels a refinement may not drop en masse
     max_drop: tuple[float, float] = (0.15, 0.5)  # a drop of them between these shares of the warped mask is
     # GrabCut's mistake; a larger one is the object changing or leaving, left to the acceptance tests
+    static_change: float = 0.005  # share of changed pixels around an unmoved object below which it is static
+    static_max: int = 15  # a static object is refined at least every this many frames
     same_gray: int = 12  # a pixel whose gray level moved by at most this along the flow was not covered
 
 
@@ -253,6 +255,9 @@ class _Track:
         self.lost_for = 0
         self.skipped = 0  # corrupt frames since the last accepted mask
         self.last_box = None
+        self._M = None  # the last flow transform (2x3)
+        self.score: float | None = None  # colour score of the last accepted mask
+        self.static_run = 0  # frames in a row the mask was kept without refinement
         self._moved = None  # (last frame warped by the mask's motion, this frame), gray, while following
 
     # first frame ----------------------------------------------------------------------------------
@@ -302,6 +307,7 @@ class _Track:
         bx0, by0, bx1, by1 = _bbox(full)
         self.template = (gray[by0:by1, bx0:bx1].copy(), full[by0:by1, bx0:bx1].copy())
         score = float(self.colour.posterior(idx[fg]).mean())
+        self.score = score
         self._accept(full, gray)
         return full, score
 
@@ -325,6 +331,7 @@ class _Track:
             self.lost_for += 1
             return None
         mask, score = cand
+        self.score = score
         self._accept(mask, gray)
         self._learn_surroundings(rgb, mask)
         return mask, score
@@ -344,6 +351,7 @@ class _Track:
 
         prev, mask = self.gray, self.mask
         h, w = gray.shape
+        self._M = None
         bx0, by0, bx1, by1 = _grow(_bbox(mask), 0.0, 8, w, h)
         feats = cv2.goodFeaturesToTrack(prev[by0:by1, bx0:bx1], maxCorners=120, qualityLevel=0.01, minDistance=3,
                                         mask=_dilate(mask[by0:by1, bx0:bx1], 2).astype(np.uint8) * 255, blockSize=5)
@@ -371,6 +379,7 @@ class _Track:
                 M = np.array([[1, 0, d[0]], [0, 1, d[1]]], np.float64)
         if M is None:
             return None
+        self._M = M
         warped = cv2.warpAffine(mask.astype(np.uint8), M, (w, h), flags=cv2.INTER_NEAREST)
         self._moved = (cv2.warpAffine(prev, M, (w, h), flags=cv2.INTER_LINEAR), gray)
         return warped.astype(bool)
@@ -427,10 +436,28 @@ class _Track:
 
     def _follow(self, rgb, gray):
         self._moved = None
+        prev = self.gray
         warped = self._warp(gray)
         if warped is None or not warped.any():
             return None
+        if self._static(prev, gray):  # nothing moved in or around the object: its mask stands (no GrabCut)
+            self.static_run += 1
+            return self.mask, self.score
+        self.static_run = 0
         return self._refine(rgb, warped)
+
+    def _static(self, prev: np.ndarray, gray: np.ndarray) -> bool:
+        """The flow says the object stayed put (under half a pixel) and hardly a pixel around it changed
+        its grey level; at most `static_max` frames in a row (lighting may drift slowly)."""
+        M = self._M
+        if self.static_run >= self.cfg.static_max or M is None or self.score is None:
+            return False
+        if np.abs(M[:, :2] - np.eye(2)).max() > 0.005 or np.abs(M[:, 2]).max() > 0.5:
+            return False
+        h, w = gray.shape
+        x0, y0, x1, y1 = _grow(self.last_box, 0.25, self.cfg.band_px + 4, w, h)
+        diff = np.abs(prev[y0:y1, x0:x1].astype(np.int16) - gray[y0:y1, x0:x1]) > self.cfg.same_gray
+        return np.count_nonzero(diff) <= self.cfg.static_change * diff.size
 
     def _search(self, rgb, gray):
         """Find a lost object again near its last place: first as a blob of its colours, then (textured
