@@ -30,16 +30,19 @@ class Grasp:
     height: float  # grasp-centre height above the object's centre (m)
     back: float = 0.0  # grasp centre offset along the finger direction (m, + = fingers further out)
     squeeze_axis: str = "any"  # which object axis the thumb-finger squeeze runs along: x | y | any
+    pitch: float = 0.0  # preferred palm pitch (rad, < 0: fingers pointing down), added to every tilt tried
+    slack: tuple[float, ...] = ()  # finger directions off the squeeze axis (rad) to try before squeezing across
     close_time: float = 0.6
+    across: "Grasp | None" = None  # the grasp to use where the arm cannot squeeze along squeeze_axis
 
 
 GRASPS = {
     "ball": Grasp(preshape=(1.31, 0.0, 0.0, 0.0, 0.0, 0.0), closed=(1.31, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.03),
     "bottle": Grasp(preshape=(1.31, 0.0, 0.0, 0.0, 0.0, 0.0), closed=(1.31, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.030),
-    "box": Grasp(preshape=(1.31, 0.0, 0.0, 0.0, 0.0, 0.0), closed=(1.31, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.0, back=0.02,
+    "box": Grasp(preshape=(1.31, 0.2, 0.0, 0.0, 0.0, 0.0), closed=(1.31, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.012, back=0.0,
                  squeeze_axis="x"),
-    "towel": Grasp(preshape=(1.31, 0.0, 0.0, 0.0, 0.0, 0.0), closed=(1.31, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.0, back=0.017,
-                   squeeze_axis="y"),
+    "towel": Grasp(preshape=(1.31, 0.0, 0.0, 0.0, 0.0, 0.0), closed=(1.31, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.025, back=0.015,
+                   squeeze_axis="y", pitch=-0.5, slack=(0.35, -0.35, 0.6, -0.6)),
     "teddy": Grasp(preshape=(1.31, 0.0, 0.0, 0.0, 0.0, 0.0), closed=(1.31, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.045,
                    squeeze_axis="y"),
 }
@@ -49,23 +52,44 @@ def min_jerk(s: np.ndarray) -> np.ndarray:
     return 10 * s**3 - 15 * s**4 + 6 * s**5
 
 
-def _finger_dir(env, obj: str, axis: str, base_xy: np.ndarray) -> np.ndarray:
-    """Horizontal finger direction: from the shoulder towards the object, snapped to the object's axis."""
+def _finger_dirs(env, obj: str, axis: str, base_xy: np.ndarray, slack: tuple[float, ...] = ()) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Horizontal finger directions to try, best first, as (along, across): from the shoulder towards the
+    object, or snapped to the object's squeeze axis (along: either sign; across: the perpendicular ones
+    as a fallback), never pointing the fingers back at the robot."""
     m, d = env.model, env.data
     p = W.object_position(m, d, obj)
     fwd = p[:2] - base_xy
     fwd /= np.linalg.norm(fwd)
     if axis == "any":
-        return np.array([fwd[0], fwd[1], 0.0])
+        return [np.array([fwd[0], fwd[1], 0.0])], []
     R = d.xmat[m.body(obj).id].reshape(3, 3)
-    a = R[:2, 0] if axis == "x" else R[:2, 1]
-    a = a / (np.linalg.norm(a) + 1e-9)
-    cands = [a, -a, np.array([-a[1], a[0]]), np.array([a[1], -a[0]])]
-    # prefer the object axis, but never point the fingers back at the robot
-    best = max(cands[:2], key=lambda c: c @ fwd)
-    if best @ fwd < 0.35:
-        best = max(cands, key=lambda c: c @ fwd)
-    return np.array([best[0], best[1], 0.0])
+    a = R[:2, 0] / (np.linalg.norm(R[:2, 0]) + 1e-9)
+    if axis == "y":  # horizontally across the object's x axis (a rolled towel's axis stays put as it rolls)
+        a = np.array([-a[1], a[0]])
+    along = sorted([a, -a], key=lambda c: -(c @ fwd))
+    for ang in slack:  # directions off the squeeze axis by `slack` (rad), after the exact ones
+        c, s_ = np.cos(ang), np.sin(ang)
+        along += sorted([np.array([c * v[0] - s_ * v[1], s_ * v[0] + c * v[1]]) for v in (a, -a)], key=lambda v: -(v @ fwd))
+    across = sorted([np.array([-a[1], a[0]]), np.array([a[1], -a[0]])], key=lambda c: -(c @ fwd))
+    def h(cs, lo):
+        return [np.array([c[0], c[1], 0.0]) for c in cs if c @ fwd > lo]
+
+    return h(along, -0.2), h(across, 0.35)
+
+
+TILTS = ((0.0, 0.0), (0.3, 0.0), (-0.3, 0.0), (0.0, -0.3), (0.3, -0.3), (-0.3, -0.3), (0.6, -0.4), (-0.6, -0.4),
+         (0.0, -0.6), (0.3, -0.6), (-0.3, -0.6), (0.6, -0.6), (-0.6, -0.6), (0.9, -0.8), (-0.9, -0.8), (0.9, -1.0),
+         (-0.9, -1.0))
+
+
+def _tilted(fdir: np.ndarray, roll: float, pitch: float) -> np.ndarray:
+    """Hand rotation with the palm facing down, rolled about the finger direction and pitched (< 0: the
+    fingers point down) by the given angles (rad)."""
+    fdir = np.asarray(fdir, float)
+    side = np.cross([0, 0, 1.0], fdir)
+    n = np.array([0, 0, -1.0]) * np.cos(roll) + side * np.sin(roll)
+    n = n * np.cos(pitch) + fdir * np.sin(pitch)
+    return hand_rotation(n, fdir)
 
 
 def _slerp(R0: np.ndarray, R1: np.ndarray, s: float) -> np.ndarray:
@@ -121,11 +145,30 @@ class Oracle:
         spec = env.placements[0].spec
         g = grasp or GRASPS[spec.category]
         shoulder = np.asarray(W.ROBOT_BASE_POS[:2]) + np.array([0.06, 0.0])
-        fdir = _finger_dir(env, obj, g.squeeze_axis, shoulder)
-        R = hand_rotation([0, 0, -1.0], fdir)
         p = W.object_position(env.model, env.data, obj)
-        grasp = p + np.array([0, 0, g.height * spec.scale]) + fdir * g.back
-        above = grasp + np.array([0, 0, 0.10])
+        # the privileged planner checks reach: the first finger direction and palm tilt whose grasp and
+        # pre-grasp poses the arm's IK reaches within 1 mm (else the one it reaches best). Squeezing along
+        # the designed axis with a tilted palm beats squeezing across it with a level one.
+        best = None
+        along, across_dirs = _finger_dirs(env, obj, g.squeeze_axis, shoulder, g.slack)
+        tilts = [(r, q + g.pitch) for r, q in TILTS] + ([t for t in TILTS] if g.pitch else [])
+        plans = [(f, t, False) for f in along for t in tilts] + [(f, (0.0, g.pitch), True) for f in across_dirs]
+        for fdir, (roll, pitch), across in plans:
+            R = _tilted(fdir, roll, pitch)
+            grasp = p + R @ np.array([-g.height * spec.scale, 0.0, g.back])
+            above = grasp + np.array([0, 0, 0.10])
+            err = max(self.ik.solve(env.data.qpos, x, R, q0=self.q_arm, iters=80)[1] for x in (grasp, above))
+            if best is None or err < best[0]:
+                best = (err, fdir, R, grasp, above, across)
+            if err < 1e-3:
+                break
+        _, fdir, R, grasp, above, across = best
+        if across and g.across is not None:
+            g = g.across
+            grasp = p + R @ np.array([-g.height * spec.scale, 0.0, g.back])
+            above = grasp + np.array([0, 0, 0.10])
+        self.log.append({"phase": "planned", "finger_dir": [round(float(v), 3) for v in fdir[:2]],
+                         "across": bool(across), "reach_error_mm": round(1e3 * best[0], 1)})
         self.move(above, R, 1.2 + 0.2 * rng.random(), hand=g.preshape)
         self.move(grasp, R, 0.8)
         self.move(grasp, R, g.close_time, hand=g.closed)

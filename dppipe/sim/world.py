@@ -232,7 +232,11 @@ def _object_xml(spec: ObjectSpec, pos, yaw: float) -> tuple[str, str]:
         r, half, gap = 0.024 * s, 0.010 * s, 0.026 * s
 
         def seg(k):
-            return (f'<geom name="{n}/seg{k}" {cls} type="capsule" size="{r} {half}" quat="0.7071068 0 0.7071068 0" '
+            # contype 4 / conaffinity 3: the segments touch the world, the hands and other objects but not
+            # each other (neighbours two apart overlap by 16 mm: without this the roll starts exploded).
+            # condim 6 with 5 mm rolling friction: cloth flattens where it rests, so a towel roll does not
+            # roll away like a rigid cylinder once nudged.
+            return (f'<geom name="{n}/seg{k}" {cls} contype="4" conaffinity="3" condim="6" friction="1.0 0.02 0.005" type="capsule" size="{r} {half}" quat="0.7071068 0 0.7071068 0" '
                     f'material="{mat}" mass="{m / 5}"/>')
 
         joint = 'type="ball" stiffness="0.08" damping="0.01" range="0 0.6"'
@@ -249,9 +253,15 @@ def _object_xml(spec: ObjectSpec, pos, yaw: float) -> tuple[str, str]:
 
 
 def _container_xml() -> str:
-    """A round bowl of 16 wall staves and a floor, fixed to the table."""
+    """A round bowl of 16 wall staves and a floor, fixed to the table.
+
+    The floor (top 6 mm above the table) is a disc to look at and, to collide with, two squares turned 45
+    degrees to each other whose corners touch the disc's rim (a star inside it): MuJoCo's native multi-point
+    CCD for box-vs-thin-cylinder produced a spurious 13 cm deep contact with a sideways normal that launched
+    a released box at 50 m/s; box-box collision is analytic."""
     x, y = CONTAINER_XY
     r, h, t = CONTAINER_INNER_R, CONTAINER_WALL_H, 0.006
+    fa = (r + 2 * t) / math.sqrt(2)  # half-size of the floor's collision squares
     staves = []
     for i in range(16):
         a = 2 * math.pi * i / 16
@@ -264,7 +274,12 @@ def _container_xml() -> str:
         )
     return (
         f'<body name="{CONTAINER_NAME}" pos="{x} {y} 0">'
-        f'<geom name="{CONTAINER_NAME}/floor" class="world" type="cylinder" size="{r + 2 * t} 0.003" pos="0 0 0.003" material="mat_bowl"/>'
+        f'<geom name="{CONTAINER_NAME}/floor" class="world" type="cylinder" size="{r + 2 * t} 0.003" pos="0 0 0.003" material="mat_bowl" contype="0" conaffinity="0"/>'
+        + "".join(
+            f'<geom name="{CONTAINER_NAME}/floor_c{k}" class="world" type="box" size="{fa:.5f} {fa:.5f} 0.003" pos="0 0 0.003" '
+            f'quat="{_f((math.cos(k * math.pi / 8), 0, 0, math.sin(k * math.pi / 8)))}" group="3" rgba="0 0 0 0"/>'
+            for k in range(2)
+        )
         + "".join(staves)
         + "</body>"
     )
@@ -320,7 +335,26 @@ def place_in_cell(spec: ObjectSpec, cell: int, rng: np.random.Generator, jitter:
     if not 0 <= cell < len(CELLS):
         raise ConfigError(f"start cell must be 0..{len(CELLS) - 1}, got {cell}")
     x, y = CELLS[cell] + rng.uniform(-jitter, jitter, 2)
-    return Placement(spec, float(x), float(y), float(rng.uniform(-math.pi, math.pi)), cell)
+    yaw = float(rng.uniform(-math.pi, math.pi))
+    for _ in range(20):  # a long object (the towel roll) must not start through the container's wall
+        if _clear_of_container(spec, float(x), float(y), yaw):
+            break
+        yaw = float(rng.uniform(-math.pi, math.pi))
+    return Placement(spec, float(x), float(y), yaw, cell)
+
+
+def _clear_of_container(spec: ObjectSpec, x: float, y: float, yaw: float, margin: float = 0.01) -> bool:
+    """The object's footprint (the towel: a segment along its x axis; others: a disc) keeps `margin` from
+    the container's outer wall."""
+    c = np.asarray(CONTAINER_XY) - [x, y]
+    if spec.category == "towel":
+        half, r = 0.062 * spec.scale, 0.024 * spec.scale  # roll: 5 segments 26 mm apart, capsule ends
+        u = np.array([math.cos(yaw), math.sin(yaw)])
+        t = float(np.clip(c @ u, -half, half))
+        d = float(np.linalg.norm(c - t * u)) - r
+    else:
+        d = float(np.linalg.norm(c)) - spec.radius
+    return d > CONTAINER_INNER_R + 0.012 + margin
 
 
 @dataclass(frozen=True)
