@@ -32,6 +32,8 @@ class Grasp:
     squeeze_axis: str = "any"  # which object axis the thumb-finger squeeze runs along: x | y | any
     pitch: float = 0.0  # preferred palm pitch (rad, < 0: fingers pointing down), added to every tilt tried
     slack: tuple[float, ...] = ()  # finger directions off the squeeze axis (rad) to try before squeezing across
+    release: tuple[float, ...] | None = None  # hand opening to let go (None: the pre-shape)
+    max_tilt: float = 2.0  # palm tilts tried are limited to |roll| and |pitch| <= this (rad)
     close_time: float = 0.6
     across: "Grasp | None" = None  # the grasp to use where the arm cannot squeeze along squeeze_axis
 
@@ -39,8 +41,13 @@ class Grasp:
 GRASPS = {
     "ball": Grasp(preshape=(1.31, 0.0, 0.0, 0.0, 0.0, 0.0), closed=(1.31, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.03),
     "bottle": Grasp(preshape=(1.31, 0.0, 0.0, 0.0, 0.0, 0.0), closed=(1.31, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.030),
+    # the box: a pinch across its 36 mm side (thumb pre-bent so its tip clears the table, the palm 12 mm
+    # above the centre); where the arm cannot reach that side even with the palm tilted, the fingers run
+    # along the 80 mm side with the thumb straight down as a backstop (the pre-2026-12 design)
     "box": Grasp(preshape=(1.31, 0.2, 0.0, 0.0, 0.0, 0.0), closed=(1.31, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.012, back=0.0,
-                 squeeze_axis="x"),
+                 squeeze_axis="x", release=(1.31, 0.0, 0.0, 0.0, 0.0, 0.0), max_tilt=0.6,
+                 across=Grasp(preshape=(1.31, 0.0, 0.0, 0.0, 0.0, 0.0), closed=(1.31, 0.6, 1.47, 1.47, 1.47, 1.47),
+                              height=0.0, back=0.02, squeeze_axis="x", release=(1.31, 0.0, 0.0, 0.0, 0.0, 0.0))),
     "towel": Grasp(preshape=(1.31, 0.0, 0.0, 0.0, 0.0, 0.0), closed=(1.31, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.025, back=0.015,
                    squeeze_axis="y", pitch=-0.5, slack=(0.35, -0.35, 0.6, -0.6)),
     "teddy": Grasp(preshape=(1.31, 0.0, 0.0, 0.0, 0.0, 0.0), closed=(1.31, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.045,
@@ -151,7 +158,8 @@ class Oracle:
         # the designed axis with a tilted palm beats squeezing across it with a level one.
         best = None
         along, across_dirs = _finger_dirs(env, obj, g.squeeze_axis, shoulder, g.slack)
-        tilts = [(r, q + g.pitch) for r, q in TILTS] + ([t for t in TILTS] if g.pitch else [])
+        ok = [t for t in TILTS if max(abs(t[0]), abs(t[1])) <= g.max_tilt + 1e-9]
+        tilts = [(r, q + g.pitch) for r, q in ok] + (ok if g.pitch else [])
         plans = [(f, t, False) for f in along for t in tilts] + [(f, (0.0, g.pitch), True) for f in across_dirs]
         for fdir, (roll, pitch), across in plans:
             R = _tilted(fdir, roll, pitch)
@@ -159,16 +167,17 @@ class Oracle:
             above = grasp + np.array([0, 0, 0.10])
             err = max(self.ik.solve(env.data.qpos, x, R, q0=self.q_arm, iters=80)[1] for x in (grasp, above))
             if best is None or err < best[0]:
-                best = (err, fdir, R, grasp, above, across)
+                best = (err, fdir, R, grasp, above, across, (roll, pitch))
             if err < 1e-3:
                 break
-        _, fdir, R, grasp, above, across = best
+        _, fdir, R, grasp, above, across, tilt = best
         if across and g.across is not None:
             g = g.across
             grasp = p + R @ np.array([-g.height * spec.scale, 0.0, g.back])
             above = grasp + np.array([0, 0, 0.10])
         self.log.append({"phase": "planned", "finger_dir": [round(float(v), 3) for v in fdir[:2]],
-                         "across": bool(across), "reach_error_mm": round(1e3 * best[0], 1)})
+                         "tilt": [round(float(v), 2) for v in tilt], "across": bool(across),
+                         "reach_error_mm": round(1e3 * best[0], 1)})
         self.move(above, R, 1.2 + 0.2 * rng.random(), hand=g.preshape)
         self.move(grasp, R, 0.8)
         self.move(grasp, R, g.close_time, hand=g.closed)
@@ -186,7 +195,7 @@ class Oracle:
         self.move(place, R2, 0.6)
         q = W.object_position(env.model, env.data, obj)
         self.log.append({"phase": "over_container", "dist": float(np.linalg.norm(q[:2] - W.CONTAINER_XY))})
-        self.move(place, R2, 0.5, hand=g.preshape)
+        self.move(place, R2, 0.5, hand=g.release or g.preshape)
         self.hold(0.3)
         self.move(drop + np.array([0, 0, 0.04]), R2, 0.8)
         self.hold(1.0)
