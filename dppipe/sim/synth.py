@@ -237,6 +237,82 @@ def push_script(model, data, name, category, scale, rng):
 # ---------------------------------------------------------------------------------------------------
 
 
+class _StereoRenderer:
+    """Offscreen renderer for the synthesizer: RGB per view, and the segmentation and depth of one view from
+    a single render pass. (`mujoco.Renderer` draws the scene twice for these, once per buffer; both passes
+    use the same segmentation colouring, so one draw and one read of both buffers gives the same images at
+    3/4 of the cost.)"""
+
+    def __init__(self, model, width: int, height: int):
+        import mujoco
+
+        self.mj, self.model, self.width, self.height = mujoco, model, width, height
+        self.gl = mujoco.GLContext(width, height)
+        self.gl.make_current()
+        self.ctx = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150.value)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self.ctx)
+        self.ctx.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
+        self.scene = mujoco.MjvScene(model, maxgeom=10000)
+        self.rect = mujoco.MjrRect(0, 0, width, height)
+        self.cams = {}
+        self.pert = mujoco.MjvPerturb()
+
+    def _update(self, data, camera: str, opt) -> None:
+        mj = self.mj
+        if camera not in self.cams:
+            cam = mj.MjvCamera()
+            cam.type = mj.mjtCamera.mjCAMERA_FIXED
+            cam.fixedcamid = self.model.camera(camera).id
+            self.cams[camera] = cam
+        mj.mjv_updateScene(self.model, data, opt, self.pert, self.cams[camera], mj.mjtCatBit.mjCAT_ALL.value, self.scene)
+
+    def rgb(self, data, camera: str, opt) -> np.ndarray:
+        mj = self.mj
+        self.gl.make_current()
+        self._update(data, camera, opt)
+        self.scene.flags[mj.mjtRndFlag.mjRND_SEGMENT] = False
+        self.scene.flags[mj.mjtRndFlag.mjRND_IDCOLOR] = False
+        mj.mjr_render(self.rect, self.scene, self.ctx)
+        out = np.empty((self.height, self.width, 3), np.uint8)
+        mj.mjr_readPixels(out, None, self.rect, self.ctx)
+        return np.flipud(out).copy()
+
+    def segmentation_and_depth(self, data, camera: str, opt) -> tuple[tuple[np.ndarray, np.ndarray], np.ndarray]:
+        """((object ids, object types) (H, W) int32 each, -1 = background; depth (H, W) float32 metres)."""
+        mj, m = self.mj, self.model
+        self.gl.make_current()
+        self._update(data, camera, opt)
+        self.scene.flags[mj.mjtRndFlag.mjRND_SEGMENT] = True
+        self.scene.flags[mj.mjtRndFlag.mjRND_IDCOLOR] = True
+        mj.mjr_render(self.rect, self.scene, self.ctx)
+        rgb = np.empty((self.height, self.width, 3), np.uint8)
+        zbuf = np.empty((self.height, self.width), np.float32)
+        mj.mjr_readPixels(rgb, zbuf, self.rect, self.ctx)
+        self.scene.flags[mj.mjtRndFlag.mjRND_SEGMENT] = False
+        self.scene.flags[mj.mjtRndFlag.mjRND_IDCOLOR] = False
+        rgb, zbuf = np.flipud(rgb), np.flipud(zbuf)
+        seg = rgb[..., 0].astype(np.int64) + (rgb[..., 1].astype(np.int64) << 8) + (rgb[..., 2].astype(np.int64) << 16)
+        n = self.scene.ngeom
+        lut = np.full((n + 1, 2), -1, np.int32)
+        for g in self.scene.geoms[:n]:
+            if g.segid != -1:
+                lut[g.segid + 1] = (g.objid, g.objtype)
+        seg = lut[np.clip(seg, 0, n)]
+        # reversed-Z depth buffer -> metres (as mujoco.Renderer does it, in float64)
+        extent = m.stat.extent
+        zn, zf = np.float32(m.vis.map.znear * extent), np.float32(m.vis.map.zfar * extent)
+        c = np.float32(-0.5) * (-(zf + zn) / (zf - zn)) - np.float32(0.5)
+        d = np.float32(-0.5) * (-(np.float32(2) * zf * zn) / (zf - zn))
+        z = (d / (zbuf.astype(np.float64) + c)).astype(np.float32)
+        return (seg[..., 0], seg[..., 1]), z
+
+    def close(self) -> None:
+        if self.gl is not None:
+            self.ctx.free()
+            self.gl.free()
+            self.gl = None
+
+
 class Demo:
     """A human-hand scene plus everything needed to run a script and record frames and ground truth."""
 
@@ -263,7 +339,7 @@ class Demo:
         self.finger_geoms = [set(np.nonzero(m.geom_bodyid == m.body(f"hh_{f}3").id)[0].tolist()) for f in FINGERS]
         self.T = scene.camera.T_cam_from_mj()
         self.hold_eq = m.equality("hold").id
-        self.renderer = mujoco.Renderer(m, scene.camera.height, scene.camera.width) if render else None
+        self.renderer = _StereoRenderer(m, scene.camera.width, scene.camera.height) if render else None
         self.opt = mujoco.MjvOption()
         self.opt.geomgroup[3] = 0  # hide the collision capsules under the skin
         self.opt.sitegroup[:] = 0
@@ -337,24 +413,16 @@ class Demo:
         return np.stack(poses), W.to_cam(self.T, np.stack(cents))
 
     def render(self):
+        """Left and right RGB, the left view's per-object masks and depth (uint16 mm, 0 = nothing)."""
         r = self.renderer
-        views = []
-        for cam in ("ego_left", "ego_right"):
-            r.update_scene(self.data, camera=cam, scene_option=self.opt)
-            views.append(r.render().copy())
-        r.enable_segmentation_rendering()
-        r.update_scene(self.data, camera="ego_left", scene_option=self.seg_opt)
-        seg = r.render()
-        r.disable_segmentation_rendering()
-        is_geom = seg[..., 1] == int(self.mj.mjtObj.mjOBJ_GEOM)
-        masks = np.stack([(is_geom & np.isin(seg[..., 0], g)).astype(np.uint8) for g in self.geoms])
-        r.enable_depth_rendering()
-        r.update_scene(self.data, camera="ego_left", scene_option=self.opt)
-        z = r.render()
-        r.disable_depth_rendering()
+        left = r.rgb(self.data, "ego_left", self.opt)
+        right = r.rgb(self.data, "ego_right", self.opt)
+        (ids, types), z = r.segmentation_and_depth(self.data, "ego_left", self.seg_opt)
+        is_geom = types == int(self.mj.mjtObj.mjOBJ_GEOM)
+        masks = np.stack([(is_geom & np.isin(ids, g)).astype(np.uint8) for g in self.geoms])
         far = z >= 0.99 * self.model.vis.map.zfar * self.model.stat.extent
         depth = np.where(far, 0, np.clip(np.round(z * 1000.0), 0, 65535)).astype(np.uint16)
-        return views[0], views[1], masks, depth
+        return left, right, masks, depth
 
     def run(self, segs: list[Segment], record: bool = True, on_frame: Callable | None = None) -> dict:
         mj, m, d = self.mj, self.model, self.data
