@@ -8,10 +8,16 @@ its prompt frame: GrabCut inside a region around the prompt gives the first mask
    transform (RANSAC) that warps the mask into the new frame;
 2. GrabCut, initialised from the warped mask (probable foreground) and a band around it (probable
    background), with pixels the colour model is sure about pushed to their side, refines it;
+   GrabCut may not drop at once a large part (15-50%) of the warped mask that the colour model favours
+   unless those pixels changed along the flow (something came over them): its colour mixtures otherwise
+   lose a face that shares the table's colours (a box's shaded side) for good. An object that did not
+   move, with hardly a pixel changing around it, keeps its mask without a cut (at most 15 frames);
 3. the result is accepted only if it agrees with the colour model, overlaps the warped mask and keeps a
    plausible area; otherwise the object is *lost* in that frame: its mask is empty and `valid` is False.
    A lost object is searched for again (colour back-projection in a window growing around its last
-   position) and picked up when a candidate passes the same tests.
+   position, at stricter thresholds when a blob is merged with a similar neighbour; then its prompt-frame
+   appearance) and picked up when a candidate passes the same tests, or, when GrabCut cannot refine it,
+   a colour blob whose histogram matches the object's.
 
 A frame that failed to decode gives every object an invalid, empty mask; tracking resumes from the last
 good frame. Lost frames are never filled unless `fill_gaps > 0` is asked for, and filled frames are
