@@ -112,7 +112,7 @@ def object_names(p: Params, src, first_frame: np.ndarray | None, prompts: list[P
 @register
 class Segment(Stage):
     name = "segment"
-    version = "1"
+    version = "2"  # 2: the prompted tracker's drop guard, static shortcut and blob re-acquisition
     Params = Params
     mode = "episode"
     doc = "Masks (T, K, H, W) of up to four task objects, target first, with per-frame validity."
