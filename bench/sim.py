@@ -35,17 +35,20 @@ def emit(figure, value, unit, goal, **settings):
 
 def oracle(trials_per_cell: int):
     from dppipe.sim.env import RobotEnv
-    from dppipe.sim.oracle import run_oracle
+    from dppipe.sim.oracle import Oracle
     from dppipe.sim.world import CATEGORIES, CELLS
 
     for obj in CATEGORIES:
-        ok = []
+        ok, failures = [], []
         for cell in range(len(CELLS)):
             for k in range(trials_per_cell):
                 env = RobotEnv("pick-place", obj, cell=cell, seed=1000 + 10 * cell + k, resolution=(32, 18))
-                ok.append(run_oracle(env, np.random.default_rng(k)))
+                o = Oracle(env, np.random.default_rng(k))
+                ok.append(o.pick_place())
+                if not ok[-1]:
+                    failures.append({"cell": cell, "trial": k, "why": o.outcome, "plan": o.log[0]})
         emit(f"oracle_success_{obj}", float(np.mean(ok)), "fraction", ">= 0.95",
-             trials=len(ok), cells=len(CELLS), per_cell=trials_per_cell)
+             trials=len(ok), cells=len(CELLS), per_cell=trials_per_cell, failures=failures)
 
 
 def synth_success(n: int):

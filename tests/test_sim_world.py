@@ -126,6 +126,19 @@ def test_oracle_picks_and_places_the_ball():
     assert run_oracle(env)
 
 
+@pytest.mark.parametrize("obj,seed,cell,across", [("box", 0, 0, False), ("box", 1, 2, True), ("towel", 0, 0, False)])
+def test_oracle_box_and_towel_by_friction(obj, seed, cell, across):
+    """The pinch across the box's thin side, its across-fallback, and the pitched-palm towel grasp; no weld or
+    other attachment exists in the robot's world."""
+    from dppipe.sim.oracle import Oracle
+
+    env = RobotEnv("pick-place", obj, cell=cell, seed=seed, resolution=(32, 18))
+    assert env.model.neq == 6  # only the hand's six joint couplings
+    o = Oracle(env)
+    assert o.pick_place(), o.outcome
+    assert o.outcome == "success" and o.log[0]["across"] is across
+
+
 def test_human_hand_model_loads_idles_and_has_21_keypoints():
     from dppipe.sim.human import HumanHand, bone_lengths
 
@@ -144,3 +157,18 @@ def test_human_hand_model_loads_idles_and_has_21_keypoints():
     assert bones.shape == (20,) and (bones > 0.015).all() and (bones < 0.1).all()
     # adult proportions differ from the robot hand's: the human index finger is longer
     assert np.linalg.norm(k0[8] - k0[5]) > 0.0321 + 0.0453 + 0.005
+
+
+def test_towel_roll_starts_at_rest_where_it_was_placed():
+    """The rolled towel's segments do not collide with each other, and it is never placed through the bowl's
+    wall (seed 1032 at cell 3 used to be: the roll was launched 18 cm at reset)."""
+    for seed, cell in ((1032, 3), (1000, 0)):
+        env = RobotEnv("pick-place", "towel", cell=cell, seed=seed, resolution=(32, 18))
+        m, d = env.model, env.data
+        p = env.placements[0]
+        c = W.object_position(m, d, "towel")
+        assert np.linalg.norm(c[:2] - [p.x, p.y]) < 0.005 and abs(c[2] - p.spec.half_height) < 0.003
+        assert W.object_speed(m, d, "towel") < 0.02
+        towel = set(W.object_geoms(m, ["towel"])[0].tolist())
+        for i in range(d.ncon):
+            assert not {d.contact[i].geom1, d.contact[i].geom2} <= towel

@@ -1,12 +1,17 @@
 """The oracle: a privileged scripted robot controller that picks and places each object.
 
-It reads the object's true pose, plans a top-down grasp with a designed pre-shape per category, moves
-the hand's grasp centre along minimum-jerk segments with wrist-pose DLS IK (`control.ArmIK`), and
-closes the fingers to targets *beyond* contact (the force-limited servos cap the squeeze), which is
-what contact-force injection supplies at deployment. It proves the tasks are solvable with this hand
-in this physics; it is not a learned policy.
+It reads the object's true pose and plans a palm-down grasp with a designed pre-shape per category
+(`GRASPS`): the finger direction runs along the object's squeeze axis, and the planner tries each sign
+of that axis with a few palm tilts (then directions off the axis, then squeezing across it with a
+fallback grasp) and takes the first whose grasp and pre-grasp poses the arm's IK reaches. It moves the
+hand's grasp centre and orientation along minimum-jerk segments with wrist-pose DLS IK
+(`control.ArmIK`) and closes the fingers to targets *beyond* contact (the force-limited servos cap the
+squeeze), which is what contact-force injection supplies at deployment. No weld, no hidden force: the
+object is held by contact friction alone. It proves the tasks are solvable with this hand in this
+physics; it is not a learned policy.
 
     ok = run_oracle(RobotEnv("pick-place", "ball", cell=0, seed=0))
+    o = Oracle(env); o.pick_place(); o.outcome   # 'success' or why not (see Oracle.outcome)
 """
 
 from __future__ import annotations
@@ -117,6 +122,7 @@ class Oracle:
         self.q_arm = env.qpos()[self.arm_idx]
         self.hand = env.qpos()[self.hand_idx]
         self.log: list[dict] = []
+        self.outcome = "not run"
 
     def _send(self, q_arm, hand):
         ctrl = np.zeros(len(self.env.actuated_joints))
@@ -203,7 +209,22 @@ class Oracle:
             if W.object_speed(env.model, env.data, obj) < 0.02:
                 break
             self.hold(0.05)
-        return env.success()
+        ok = env.success()
+        self.outcome = "success" if ok else self._failure(spec)
+        return ok
+
+    def _failure(self, spec) -> str:
+        """Why a trial failed, from the phase log and the final state: 'not lifted' (knocked over or
+        squeezed out while closing), 'dropped while carrying', 'missed the container', 'not at rest'."""
+        env, log = self.env, {e["phase"]: e for e in self.log}
+        if log.get("lifted", {}).get("height", 0.0) < 0.02:
+            return "not lifted"
+        if log.get("over_container", {}).get("dist", 1.0) > W.CONTAINER_INNER_R:
+            return "dropped while carrying"
+        q = W.object_position(env.model, env.data, env.target)
+        if np.linalg.norm(q[:2] - W.CONTAINER_XY) > W.CONTAINER_INNER_R or q[2] > W.CONTAINER_WALL_H + 0.05:
+            return "missed the container"
+        return "not at rest"
 
 
 def run_oracle(env, rng: np.random.Generator | None = None) -> bool:

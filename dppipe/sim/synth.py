@@ -18,7 +18,11 @@ Each episode is a folder `NAME/` that `dppipe extract` ingests:
 
 The motion is scripted but varied: approach along a bent path, a per-category pre-shape, closing past
 contact, lift, carry, place, release, retreat, with random durations, via points, speeds, wrist yaw and
-grasp offsets. `diverse=True` makes a pretraining corpus instead: novel object variants and the tasks
+grasp offsets. The hand is kinematic (a mocap wrist, position-controlled fingers) and its contacts are
+real MuJoCo contacts, but the grasp is *assisted*: while the closed hand touches the target with at
+least two digits, a weld between palm and target holds it (switched off as the hand opens; see
+`Demo.grip`). Friction alone does not hold objects in this rigid-capsule hand reliably; the robot's
+oracle, by contrast, holds by friction alone. `diverse=True` makes a pretraining corpus instead: novel object variants and the tasks
 reach, grasp (lift and put back), push and place-at-a-random-spot, each with its caption. The same seed
 gives the same bytes.
 """
