@@ -26,7 +26,11 @@ def machine() -> str:
 
 
 def figure(name: str, value: float, unit: str, goal: str, **settings) -> None:
-    """Print one figure as one JSON line on stdout."""
+    """Print one figure as one JSON line on stdout, with the machine's load when it was measured."""
+    try:
+        settings.setdefault("load_average_1m", round(os.getloadavg()[0], 2))
+    except OSError:  # pragma: no cover - no /proc/loadavg
+        pass
     print(json.dumps({"figure": name, "value": value, "unit": unit, "goal": goal, "machine": machine(),
                       "settings": settings}), flush=True)
 
