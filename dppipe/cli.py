@@ -530,7 +530,7 @@ def synth_cmd(
     out: Annotated[Path, typer.Option(help="Folder to write episodes into.")] = Path("videos"),
     task: Annotated[str, typer.Option(help="Task name in the registry.")] = "pick-place",
     objects: Annotated[str, typer.Option(help="Comma-separated objects.")] = "bottle,box,ball,towel,teddy",
-    episodes: Annotated[int, typer.Option(min=1, help="Episodes to synthesize (per object for pick-place).")] = 4,
+    episodes: Annotated[int, typer.Option(min=1, help="Episodes to synthesize in all; the objects take turns as the target.")] = 4,
     seed: Annotated[int, typer.Option(help="Same seed, same bytes.")] = 0,
     diverse: Annotated[bool, typer.Option(help="A pretraining corpus of many shapes and tasks.")] = False,
     resolution: Annotated[str, typer.Option(help="WxH of one view.")] = "640x360",
