@@ -188,6 +188,10 @@ def main() -> None:
     ap.add_argument("--perception", choices=("stereo", "depth", "privileged"),
                     help="deploy perception (default: stereo for extracted data, depth for ground truth)")
     ap.add_argument("--tag", default="", help="a suffix for the checkpoint folder (a second training setup)")
+    ap.add_argument("--start", choices=("rest", "demo-mean"), default="rest",
+                    help="deploy: start at rest, or first move to the fine-tuning demonstrations' mean first hand")
+    ap.add_argument("--eval-only", action="store_true",
+                    help="deploy the checkpoints an earlier run left in --work (another control setting on the same seeds)")
     args = ap.parse_args()
     os.environ.setdefault("MUJOCO_GL", "egl")
     import torch
@@ -264,7 +268,11 @@ def main() -> None:
     t0 = time.perf_counter()
     kin = RobotKinematics.load(resolve_robot_path(DEFAULT_ROBOT))
     data_notes: dict = {}
-    if extracted:
+    if args.eval_only:  # the checkpoints of an earlier run with the same --work, --data and --tag
+        ft_arrays = pre_arrays = js_arrays = None
+        ft_lang = pre_lang = embed_name = "minilm"  # the tokenizer's default backend, as both data paths use
+        data_notes["checkpoints"] = "from an earlier run (--eval-only)"
+    elif extracted:
         ft_arrays, ft_lang, pre_arrays, pre_lang, joint_names, data_notes = extracted_datasets(
             work, work / "demos", work / "diverse", args.workers)
         js_arrays = ft_arrays if "joints" in ft_arrays else None
@@ -292,6 +300,8 @@ def main() -> None:
         out = work / f"ckpt{args.tag}" / args.data / name
         if (out / "policy.safetensors").is_file():
             return out / "policy.safetensors"
+        if arrays is None:
+            raise SystemExit(f"bench/deploy.py --eval-only: no checkpoint at {out}")
         t1 = time.perf_counter()
         r = train(arrays, out, sizes=sizes, progress=None, language=language, **opt, **kw)
         note(f"train {name}: {time.perf_counter() - t1:.0f}s, final L1 {r.metrics.get('final_l1')}")
@@ -312,17 +322,34 @@ def main() -> None:
         "joint-space": lambda: fit("joint-space", js_arrays, ft_lang, stage="finetune", arch="joint-space",
                                    steps=steps_ft, joint_names=list(kin.joint_names)),
     }
-    if "joint-space" in need and js_arrays is None:
+    if "joint-space" in need and js_arrays is None and not args.eval_only:
         note("no retargeted joints in the dataset: joint-space skipped")
         need.discard("joint-space")
         archs = [a for a in archs if a != "joint-space"]
     ckpts = {a: recipes[a]() for a in ARCHS if a in need}
 
     # --- closed loop ---------------------------------------------------------------------------------
+    start = None
+    if args.start == "demo-mean":
+        if ft_arrays is not None:
+            ends = np.asarray(ft_arrays["episode_ends"])
+            valid = np.asarray(ft_arrays["hand_valid"]).reshape(len(ft_arrays["keypoints"]), -1).all(axis=1)
+            firsts = []
+            for b, e in zip(np.r_[0, ends[:-1]], ends):  # each episode's first frame with a hand
+                ok = np.flatnonzero(valid[b:e])
+                if ok.size:
+                    firsts.append(b + int(ok[0]))
+            first = np.asarray(ft_arrays["keypoints"])[firsts]
+        elif not extracted:  # --eval-only on ground truth: the same first frames the training data had
+            first = np.stack([load_demo(d).keypoints[0] for d in demos])
+        else:
+            raise SystemExit("bench/deploy.py: --start demo-mean with --eval-only needs --data ground-truth")
+        start = tuple(tuple(float(v) for v in p) for p in np.asarray(first, np.float64).mean(axis=0))
+        note(f"start: the mean first hand of {len(first)} demonstrations, wrist {np.round(start[0], 3)}")
     perception = args.perception or ("stereo" if extracted else "depth")
     cfg = DeployConfig(timeout_s=timeout, policy_fps=args.policy_fps or 30.0 * speed, perception=perception,
                        observe="target+container" if extracted else "target", resolution=res, control=args.control,
-                       replan_every=args.replan_every)
+                       replan_every=args.replan_every, start_keypoints=start)
     rows = {}
     runs = [(a, "pick-place", a) for a in archs] + [("dpp", v, f"dpp-{v}") for v in variants]
     for arch, task, row in runs:
@@ -336,11 +363,13 @@ def main() -> None:
         note(f"closed loop {row}: {counts} in {wall:.0f}s; reasons {ev.reasons}")
         common = dict(task=task, training_data=args.data, trials_per_object=len(cells) * trials, cells=list(cells),
                       timeout_s=timeout, policy_fps=cfg.policy_fps, perception=cfg.perception, observe=cfg.observe,
-                      resolution=list(res), control=cfg.control, replan_every=cfg.replan_every, model=sizes,
+                      resolution=list(res), control=cfg.control, replan_every=cfg.replan_every, start=args.start,
+                      model=sizes,
                       steps_pretrain=steps_pre if arch in ("dpp", "no-ar") else 0, steps_finetune=steps_ft,
                       batch_size=opt["batch_size"], lr=opt["lr"], demos_finetune=len(demos),
                       demos_pretrain=len(diverse) if arch in ("dpp", "no-ar") else 0,
-                      s_per_trial=round(wall / len(ev.success), 1), load_avg_start=round(load, 1), **data_notes)
+                      s_per_trial=round(wall / len(ev.success), 1), load_avg_start=round(load, 1),
+                      demos_per_object=n_per_object, **data_notes)
         if arch != "joint-space":
             common["tracking_mm_median"] = float(np.nanmedian(ev.tracking_mm))
         for o in objects:

@@ -157,6 +157,21 @@ def test_camera_frame_keypoints_map_onto_the_robot_model():
     assert robot.ik.last_residual.max() < 1e-3
 
 
+def test_home_moves_the_robot_to_the_start_keypoints():
+    from dppipe.sim.deploy import _Robot, home
+
+    env = RobotEnv("pick-place", "ball", cell=0, seed=6, resolution=RES)
+    goal = env.keypoints() + np.array([0.04, -0.03, 0.02])  # the rest hand, moved 5.4 cm
+    robot = _Robot(env, DeployConfig(resolution=RES))
+    home(env, robot, goal, seconds=0.5)
+    assert np.linalg.norm(env.keypoints() - goal, axis=1).max() < 0.01
+    cfg = DeployConfig(resolution=RES, timeout_s=0.2, policy_fps=20.0, start_keypoints=tuple(map(tuple, goal)))
+    res = run_trial(tiny_policy(), RobotEnv("pick-place", "ball", cell=0, seed=6, resolution=RES), cfg, seed=6)
+    assert res.steps == 4  # homing is not timed
+    with pytest.raises(ValueError, match="start_keypoints must be six"):
+        DeployConfig(start_keypoints=((0.0, 0.0, 0.5),))
+
+
 # --- open-loop replay ----------------------------------------------------------------------------------
 
 

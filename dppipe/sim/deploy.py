@@ -12,6 +12,8 @@ The closed loop (paper, "Deployment"), once per policy call:
    each object's name embedding and points (target first), identity extrinsics, the robot's six
    keypoints from forward kinematics of the current joint state as the hand token, and the last contact
    bits (the grip bits in force).
+   With `start_keypoints` (e.g. the training demonstrations' mean first frame) the robot first moves
+   there from rest, so its first hand token lies where the demonstrations' do.
 3. The policy predicts a chunk of H future keypoint sets (and contact probabilities); each step of the
    chunk is one frame at `policy_fps` after the observation.
 4. At every control step (20 Hz; physics at 2 ms, 25 steps per control period) the keypoint target for
@@ -95,6 +97,13 @@ class DeployConfig(Frozen):
     ik_iterations: int = Field(50, ge=1, description="Online IK: first-phase iterations per control step (warm-started).")
     ik_polish_iterations: int = Field(25, ge=0, description="Online IK: second-phase iterations.")
 
+    # --- start ---
+    start_keypoints: tuple[tuple[float, float, float], ...] | None = Field(
+        None, description="Home pose as six keypoints (camera frame), e.g. the training demonstrations' mean "
+        "first frame: before the trial the robot moves there from rest (hand open, not timed). None: start at rest."
+    )
+    home_s: float = Field(1.5, gt=0, description="Seconds of the move to start_keypoints.")
+
     @model_validator(mode="after")
     def _check_control(self):
         w, h = self.resolution
@@ -102,6 +111,8 @@ class DeployConfig(Frozen):
             raise ValueError(f"resolution must be even and at least 32x32, got {w}x{h}")
         if not 0 < self.z_range_m[0] < self.z_range_m[1]:
             raise ValueError(f"z_range_m must satisfy 0 < near < far, got {self.z_range_m}")
+        if self.start_keypoints is not None and len(self.start_keypoints) != 6:
+            raise ValueError(f"start_keypoints must be six (x, y, z) keypoints, got {len(self.start_keypoints)}")
         return self
 
 
@@ -515,11 +526,25 @@ class _Chunk:
         return kp, p
 
 
+def home(env, robot: "_Robot", keypoints: np.ndarray, seconds: float) -> None:
+    """Move the robot from where it is to the keypoints (6, 3) camera frame, linearly in keypoint space with a
+    smoothstep, hand open (no closing offsets), then hold a quarter of the time so it settles."""
+    start = env.keypoints()
+    n = max(1, int(round(seconds * CONTROL_HZ)))
+    for k in range(n + n // 4):
+        s = min(1.0, (k + 1) / n)
+        s = s * s * (3 - 2 * s)
+        env.step(robot.targets((1 - s) * start + s * keypoints))
+    robot.residuals.clear()
+
+
 def run_trial(policy, env, cfg: DeployConfig = DeployConfig(), *, seed: int = 0, record: bool = False,
               kin=None, progress: Callable[[float, str], None] | None = None) -> TrialResult:
     """One closed-loop trial of `policy` in `env` (freshly reset) until success, a drop or the timeout."""
     dt = 1.0 / CONTROL_HZ
     robot = _Robot(env, cfg, kin)
+    if cfg.start_keypoints is not None:
+        home(env, robot, np.asarray(cfg.start_keypoints, np.float64), cfg.home_s)
     joint_space = bool(getattr(policy.cfg, "joint_space", False))
     if joint_space:
         names_q = getattr(policy, "joint_names", None)
