@@ -59,6 +59,12 @@ HEADER = """
   over the joints as 0.06625+0.15375 and 0.0955+0.1205 (OpenArm v2 joint placement); joint axes,
   ranges and torque limits (40/40/27/27/7/7/7 N m) as OpenArm v2's published right arm. Links are
   capsules. Gravity compensation on every link (gravcomp=1) stands in for the real arm's controller.
+  Arm servos: kp 800/800/500/500/120/120/120 N m/rad, kv = kp/17 (about critically damped with the
+    0.05 kg m^2 armature), within the torque limits above. dppipe.sim.env drives them through
+    control.ServoInterpolator: each 20 Hz target is reached by a linear ramp over the period with
+    velocity feedforward (the real arm's motors take a velocity reference), so a target moving at
+    0.3-0.5 m/s is tracked within 1-3 mm instead of lagging 17-24 mm behind (position servo alone,
+    kp 400/250/60).
 
   Contact (chosen for grasping, documented here):
     cone="elliptic", impratio="10": elliptic friction cones with a stiff friction dimension, so
