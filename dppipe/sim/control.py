@@ -99,9 +99,11 @@ class ServoInterpolator:
     hold, so the new target is reached at the end of the period), and the position command is shifted
     by `(kv + damping) / kp * qd*`, which turns `kp (c - q) - kv qd - b qd` into
     `kp (q* - q) + (kv + b) (qd* - qd)`. A target that does not move gives exactly the old behaviour.
+    The velocity reference is capped at `max_speed` (rad/s; None: no cap): a target that jumps (an IK
+    solution switching branch) is then caught up by the position servo rather than whipped towards.
     """
 
-    def __init__(self, model, actuators: np.ndarray, joints: list[str]):
+    def __init__(self, model, actuators: np.ndarray, joints: list[str], max_speed: np.ndarray | None = None):
         self.model = model
         self.act = np.asarray(actuators)
         kp = model.actuator_gainprm[self.act, 0]
@@ -109,6 +111,7 @@ class ServoInterpolator:
         b = np.array([model.dof_damping[model.jnt_dofadr[model.joint(j).id]] for j in joints])
         self.lead = (kv + b) / kp  # seconds of velocity feedforward
         self.lo, self.hi = model.actuator_ctrlrange[self.act].T
+        self.max_speed = None if max_speed is None else np.asarray(max_speed, np.float64)
         self.target: np.ndarray | None = None
 
     def reset(self, target: np.ndarray) -> None:
@@ -120,6 +123,8 @@ class ServoInterpolator:
         old = new if self.target is None else self.target
         self.target = new
         vel = (new - old) / (n * dt)
+        if self.max_speed is not None:
+            vel = np.clip(vel, -self.max_speed, self.max_speed)
         shift = self.lead * vel
         for k in range(1, n + 1):
             yield np.clip(old + (new - old) * (k / n) + shift, self.lo, self.hi)

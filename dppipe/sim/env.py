@@ -76,7 +76,9 @@ class RobotEnv:
         self.n_substeps = int(round(1.0 / CONTROL_HZ / m.opt.timestep))
         from dppipe.sim.control import ServoInterpolator
 
-        self.servo = ServoInterpolator(m, self._act, self.actuated_joints)
+        arm = set(self.robot.arm_joints)  # arm velocity references capped at 3 rad/s; the hand's are not
+        self.servo = ServoInterpolator(m, self._act, self.actuated_joints,
+                                       max_speed=np.array([3.0 if j in arm else np.inf for j in self.actuated_joints]))
         self._renderer = None
         self._geoms = W.object_geoms(m, self.object_names)
         self.reset()
