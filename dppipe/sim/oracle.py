@@ -48,7 +48,7 @@ GRASPS = {
     "bottle": Grasp(preshape=(1.31, 0.0, 0.0, 0.0, 0.0, 0.0), closed=(1.31, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.030),
     # the box: a pinch across its 36 mm side (thumb pre-bent so its tip clears the table, the palm 12 mm
     # above the centre); where the arm cannot reach that side even with the palm tilted, the fingers run
-    # along the 80 mm side with the thumb straight down as a backstop (the pre-2026-12 design)
+    # along the 80 mm side with the thumb straight down as a backstop (the earlier box grasp)
     "box": Grasp(preshape=(1.31, 0.2, 0.0, 0.0, 0.0, 0.0), closed=(1.31, 0.6, 1.47, 1.47, 1.47, 1.47), height=0.012, back=0.0,
                  squeeze_axis="x", release=(1.31, 0.0, 0.0, 0.0, 0.0, 0.0), max_tilt=0.6,
                  across=Grasp(preshape=(1.31, 0.0, 0.0, 0.0, 0.0, 0.0), closed=(1.31, 0.6, 1.47, 1.47, 1.47, 1.47),
