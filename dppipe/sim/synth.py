@@ -10,7 +10,8 @@ Each episode is a folder `NAME/` that `dppipe extract` ingests:
   drawn from its visible mask with a user's sloppy margin);
 - `left.mp4`, `right.mp4`: H.264, 30 fps;
 - `ground_truth.zarr`: `joints` (T,21,3) and `keypoints` (T,6,3) float32 camera frame, `contacts` (T,5)
-  uint8 (MuJoCo contacts between each distal phalanx and the target), `object_poses` (T,K,4,4) float32
+  uint8 (a MuJoCo contact between each distal phalanx and the target in any of the frame's physics
+  steps, so one frame's last step does not decide it alone), `object_poses` (T,K,4,4) float32
   and `object_positions` (T,K,3) float32 camera frame, `masks` (T,K,H,W) uint8 (visible, left view),
   `depth_mm` (T,H,W) uint16 millimetres along the optical axis (left view, 0 = nothing), `timestamps`
   (T,) float64, `shape` (20,) float32 bone lengths; attrs `names`, `target`, `instruction`, `task`,
@@ -440,6 +441,7 @@ class Demo:
         n_frames = int(np.ceil(t_total * FPS))
         bounds = np.cumsum([0.0] + [s.duration for s in segs])
         for f in range(n_frames):
+            touched = np.zeros(5, np.uint8)  # a finger touches in this frame if it does in any of its physics steps
             for k in range(STEPS_PER_FRAME):
                 t = (f * STEPS_PER_FRAME + k + 1) * TIMESTEP
                 i = min(int(np.searchsorted(bounds, t, side="right")) - 1, len(segs) - 1)
@@ -450,9 +452,10 @@ class Demo:
                     s_rel = (t - bounds[i]) / max(segs[i].duration, 1e-9) if segs[i].soften else 0.0
                     m.eq_solref[self.hold_eq, 0] = HOLD_TIMECONST + s_rel * (0.5 - HOLD_TIMECONST)
                 mj.mj_step(m, d)
+                touched |= self.contacts()
             rec["t"].append(f / FPS)
             rec["joints"].append(W.to_cam(self.T, HumanHand.keypoints21(m, d, self.bound)))
-            rec["contacts"].append(self.contacts())
+            rec["contacts"].append(touched)
             P, C = self.object_poses()
             rec["poses"].append(P)
             rec["cents"].append(C)
