@@ -90,6 +90,7 @@ def test_short_episode_runs_with_a_tiny_policy():
     assert np.isfinite(res.ik_residual_mm)
     assert len(res.frames) == 20 and res.frames[0].shape == (RES[1], RES[0], 3)
     assert not np.allclose(env.qpos(), q0)  # the IK targets moved the robot
+    assert 0 < res.closest_mm < 1000 and res.lift_mm > -5  # graded progress: the approach, the lift
 
 
 def test_same_seed_same_result_and_ensemble():

@@ -439,6 +439,8 @@ class TrialResult:
     ik_residual_mm: float = float("nan")  # median over control steps of the worst site's IK residual
     tracking_mm: float = float("nan")  # median over control steps of the worst site's distance to its target
     frames: list | None = None  # left-view RGB frames when recording
+    closest_mm: float = float("nan")  # closest approach of the thumb-index midpoint to the target's origin
+    lift_mm: float = float("nan")  # the target's largest rise above its start height
 
 
 class _Robot:
@@ -541,6 +543,7 @@ def home(env, robot: "_Robot", keypoints: np.ndarray, seconds: float) -> None:
 def run_trial(policy, env, cfg: DeployConfig = DeployConfig(), *, seed: int = 0, record: bool = False,
               kin=None, progress: Callable[[float, str], None] | None = None) -> TrialResult:
     """One closed-loop trial of `policy` in `env` (freshly reset) until success, a drop or the timeout."""
+    from dppipe.sim import world as W
     dt = 1.0 / CONTROL_HZ
     robot = _Robot(env, cfg, kin)
     if cfg.start_keypoints is not None:
@@ -564,6 +567,8 @@ def run_trial(policy, env, cfg: DeployConfig = DeployConfig(), *, seed: int = 0,
     chunks: list[_Chunk] = []
     frames = [] if record else None
     last_call, calls, ok_run, reason, step = -10**9, 0, 0, "timeout", 0
+    z0 = float(W.object_position(env.model, env.data, env.target)[2])
+    closest, lift = np.inf, 0.0
     for step in range(n_steps):
         t = step * dt
         current = chunks[-1] if chunks else None
@@ -599,6 +604,9 @@ def run_trial(policy, env, cfg: DeployConfig = DeployConfig(), *, seed: int = 0,
         kp = robot.after_step()
         hist_kp.append(env.qpos() if joint_space else kp)
         hist_c.append(robot.inject.grip.astype(np.uint8))
+        p_obj = W.object_position(env.model, env.data, env.target)
+        closest = min(closest, float(np.linalg.norm(W.to_cam(env.T_cam_from_mj, p_obj[None])[0] - kp[1:3].mean(0))))
+        lift = max(lift, float(p_obj[2]) - z0)
         if record:
             frames.append(env.render_stereo()[0])
         if progress is not None and step % 20 == 0:
@@ -615,7 +623,7 @@ def run_trial(policy, env, cfg: DeployConfig = DeployConfig(), *, seed: int = 0,
             break
     success = reason == "success" or (reason == "timeout" and env.success())
     return TrialResult(bool(success), step + 1, (step + 1) * dt, "success" if success else reason, calls,
-                       robot.residual_mm(), robot.tracking_mm(), frames)
+                       robot.residual_mm(), robot.tracking_mm(), frames, closest * 1e3, lift * 1e3)
 
 
 # --- the protocol ----------------------------------------------------------------------------------------
@@ -637,6 +645,8 @@ class Evaluation:
     tracking_mm: np.ndarray  # (N,) float32: median distance of the robot's keypoints to their targets
     reasons: list[str]
     videos: dict[str, str]  # file name -> local path
+    closest_mm: np.ndarray | None = None  # (N,) float32: the grasp point's closest approach to the target
+    lift_mm: np.ndarray | None = None  # (N,) float32: the target's largest rise
 
     def counts(self) -> dict[str, tuple[int, int]]:
         return {o: (int(self.success[self.object_index == i].sum()), int((self.object_index == i).sum()))
@@ -662,7 +672,8 @@ def evaluate(policy, protocol: Protocol = Protocol(), cfg: DeployConfig = Deploy
     manifest = load_manifest(robot)
     kin = RobotKinematics.from_manifest(manifest, manifest.model_path())
     film = video_trials(protocol, videos)
-    rows: dict[str, list] = {k: [] for k in ("success", "object_index", "cell", "trial", "seed", "steps", "calls", "res", "track")}
+    rows: dict[str, list] = {k: [] for k in ("success", "object_index", "cell", "trial", "seed", "steps", "calls", "res", "track",
+                                             "closest", "lift")}
     reasons, vids = [], {}
     total = len(protocol.objects) * len(protocol.cells) * protocol.trials_per_cell
     done = 0
@@ -685,7 +696,7 @@ def evaluate(policy, protocol: Protocol = Protocol(), cfg: DeployConfig = Deploy
                     vids[name] = str(path)
                 for k, v in (("success", res.success), ("object_index", oi), ("cell", cell), ("trial", t), ("seed", s),
                              ("steps", res.steps), ("calls", res.policy_calls), ("res", res.ik_residual_mm),
-                             ("track", res.tracking_mm)):
+                             ("track", res.tracking_mm), ("closest", res.closest_mm), ("lift", res.lift_mm)):
                     rows[k].append(v)
                 reasons.append(res.reason)
                 done += 1
@@ -697,7 +708,8 @@ def evaluate(policy, protocol: Protocol = Protocol(), cfg: DeployConfig = Deploy
         trial=np.array(rows["trial"], np.int64), seed=np.array(rows["seed"], np.int64),
         steps=np.array(rows["steps"], np.int64), policy_calls=np.array(rows["calls"], np.int64),
         ik_residual_mm=np.array(rows["res"], np.float32), tracking_mm=np.array(rows["track"], np.float32),
-        reasons=reasons, videos=vids,
+        reasons=reasons, videos=vids, closest_mm=np.array(rows["closest"], np.float32),
+        lift_mm=np.array(rows["lift"], np.float32),
     )
 
 
