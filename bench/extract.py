@@ -6,7 +6,8 @@ The demonstrations are pick-and-place episodes of all five objects in turn (bott
 teddy; 10 episodes, two of each, or 5 with --quick), 640x360 stereo.
 
 Figures (one JSON line each):
-- `mask_iou`: prompted segmentation (the segment stage, as `dppipe extract` runs it) against the
+- `mask_iou`: prompted segmentation (the segment stage, as `dppipe extract` runs it, with the hand_track
+  stage's hand as its `hand` input; `--no-hand` leaves it out) against the
   synthesizer's ground-truth masks (the object's geoms in MuJoCo's segmentation render of the left
   view: visible pixels only, the hand's occlusion already cut out). Mean over every (frame, object)
   where at least a quarter of the object is visible (visible area >= 0.25 x its median visible area in
@@ -87,7 +88,14 @@ def gt_surface(depth_mm: np.ndarray, mask: np.ndarray, K: np.ndarray, n: int, rn
     return np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], 1)
 
 
-def accuracy(demos: list[Path], store_dir: Path) -> dict:
+def hand_model() -> Path | None:
+    from dppipe.vision.models import default_models_dir
+
+    task = default_models_dir() / "hand_landmarker.task"
+    return task if task.is_file() else None
+
+
+def accuracy(demos: list[Path], store_dir: Path, use_hand: bool = True) -> dict:
     import zarr
 
     from dppipe.run import run_stage
@@ -102,14 +110,22 @@ def accuracy(demos: list[Path], store_dir: Path) -> dict:
     per_obj: dict[str, list[float]] = {}
     ious_valid, missed, extra, gt_px = [], 0, 0, 0
     rng = np.random.default_rng(0)
-    wall = {"segment": 0.0, "depth_lift": 0.0}
+    wall = {"hand_track": 0.0, "segment": 0.0, "depth_lift": 0.0}
+    task = hand_model() if use_hand else None
+    if use_hand and task is None:
+        note("extract bench: no hand_landmarker.task (`dppipe models fetch`); segmenting without the hand input")
     frames_total = 0
     for ep in discover(folder):
         if Path(folder / ep.name) not in demos:
             continue
         src = run_stage(store, "ingest", {}, source=ep)
+        inputs = {"source": src}
+        if task is not None:
+            t0 = time.perf_counter()
+            inputs["hand"] = run_stage(store, "hand_track", {"model": str(task)}, inputs={"source": src}, episode=ep.name)
+            wall["hand_track"] += time.perf_counter() - t0
         t0 = time.perf_counter()
-        seg = run_stage(store, "segment", {}, inputs={"source": src}, episode=ep.name)
+        seg = run_stage(store, "segment", {}, inputs=inputs, episode=ep.name)
         wall["segment"] += time.perf_counter() - t0
         t0 = time.perf_counter()
         dl = run_stage(store, "depth_lift", {"z_min_m": 0.25, "z_max_m": 1.2}, inputs={"source": src, "masks": seg},
@@ -160,7 +176,7 @@ def accuracy(demos: list[Path], store_dir: Path) -> dict:
             "valid": n_valid / max(1, n_vis), "pairs": n_vis, "frames": frames_total, "wall": wall,
             "per_object": {n: (float(np.mean(v)), len(v)) for n, v in sorted(per_obj.items())},
             "iou_valid": float(np.mean(ious_valid)) if ious_valid else float("nan"),
-            "missed": missed / max(1, gt_px), "extra": extra / max(1, gt_px)}
+            "missed": missed / max(1, gt_px), "extra": extra / max(1, gt_px), "hand": task is not None}
 
 
 def speed(demo: Path, n_frames: int) -> list[tuple[str, float, dict]]:
@@ -293,6 +309,7 @@ def main() -> None:
     ap = parser(__doc__)
     ap.add_argument("--episodes", type=int, default=None, help="demos to synthesize (default 4; 2 with --quick)")
     ap.add_argument("--demos", type=Path, default=None, help="reuse synthesized demos in this folder")
+    ap.add_argument("--no-hand", action="store_true", help="segment without the hand tracker's input")
     args = ap.parse_args()
     n = args.episodes or (5 if args.quick else 10)
     work = Path(tempfile.mkdtemp(prefix="dppipe-bench-extract-"))
@@ -300,9 +317,9 @@ def main() -> None:
     demos = make_demos(folder, n)
     if not demos:
         return
-    acc = accuracy(demos, work / "store")
+    acc = accuracy(demos, work / "store", use_hand=not args.no_hand)
     settings = {"episodes": len(demos), "frames": acc["frames"], "pairs": acc["pairs"], "resolution": "640x360",
-                "segment": "prompted", "depth": "stereo", "load": load()}
+                "segment": "prompted" + (" + hand_track" if acc["hand"] else ""), "depth": "stereo", "load": load()}
     figure("mask_iou", round(acc["iou"], 4), "IoU", ">= 0.85", p10=round(acc["iou_p10"], 4), **settings)
     for name, (v, pairs) in acc["per_object"].items():
         figure(f"mask_iou_{name}", round(v, 4), "IoU", ">= 0.85", pairs=pairs)

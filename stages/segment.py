@@ -10,6 +10,15 @@ video. Here:
 - masks: `prompted` (offline default) starts from first-frame box/click prompts (the sidecar's `prompts`,
   or this step's `prompts` for the episode, e.g. drawn in the annotator) and tracks by optical flow,
   GrabCut and a colour model; `sam3` queries transformers' SAM3 video model with each name.
+- the hand (optional slot `hand`, the hand_track step when it comes earlier in the pipeline): with
+  `prompted`, each frame's tracked joints are projected into the left image and drawn as a hand mask
+  (`dppipe.vision.segment.hand_mask`: capsules along the bones, the palm polygon). By default only the
+  optical flow ignores corners on the hand (they follow the hand, not the object). `hand_cut` also
+  takes the hand to be in front of the object: its pixels are cut out of the masks and kept out of
+  GrabCut's and the colour model's statistics, and the object's part under it is carried along. It is
+  off by default: on the synthesized grasps the fingers wrap round the object, and cutting the whole
+  hand outline lowered mask IoU (see docs/BENCHMARKS.md). Frames without a valid hand, or no hand input
+  at all, segment as before.
 
 An object that is lost in a frame is invalid there, with an empty mask; a corrupt frame makes every object
 invalid in it. Filling short gaps is an explicit option (`fill_gaps`) and filled frames are flagged in
@@ -64,6 +73,18 @@ class Params(Frozen):
     # --- prompted tracker ---
     min_colour_score: float = Field(0.55, gt=0, lt=1, description="prompted: mean P(object|colour) a mask needs.")
     min_overlap: float = Field(0.3, gt=0, lt=1, description="prompted: IoU with the flow-warped mask a mask needs.")
+    use_hand: bool = Field(True, description="prompted: use the hand input (when bound): flow ignores the hand's corners.")
+    hand_cut: bool = Field(
+        False, description="prompted, hand: the hand is in front of the objects: cut it out of their masks and keep it "
+        "out of their colour models (lowered mask IoU on synthesized grasps, where fingers wrap behind the object).",
+    )
+    finger_radius: float = Field(
+        0.1, gt=0, le=0.3,
+        description="prompted, hand: a finger's radius as a share of the palm length (wrist to middle knuckle).",
+    )
+    hand_margin_px: int = Field(
+        4, ge=0, le=30, description="prompted, hand: the hand mask grown by this many pixels for the flow (and hand_cut's colour models)."
+    )
 
     @model_validator(mode="after")
     def _check(self):
@@ -109,14 +130,45 @@ def object_names(p: Params, src, first_frame: np.ndarray | None, prompts: list[P
     return names
 
 
+class _HandMasks:
+    """Frame t -> the tracked hand's pixels in the left image (None where the hand is invalid)."""
+
+    def __init__(self, joints_cam: np.ndarray, valid: np.ndarray, K: np.ndarray, size, p: Params):
+        self.j, self.valid, self.K, self.size, self.p = joints_cam, valid, K, size, p
+        self.used = 0
+
+    def __call__(self, t: int):
+        from dppipe.vision.segment import hand_mask
+
+        if t >= len(self.valid) or not self.valid[t]:
+            return None
+        m = hand_mask(self.j[t], self.K, self.size, self.p.finger_radius)
+        self.used += m is not None
+        return m
+
+
+def _hand_masks(hand, src, p: Params, T: int) -> _HandMasks | None:
+    if hand is None:
+        return None
+    j, valid = hand.array("joints_cam"), hand.array("valid")
+    if len(valid) != T:
+        raise StageError(f"episode {src.name}: the hand input has {len(valid)} frames, the video {T}")
+    K = src.sidecar.intrinsics.matrix().astype(np.float64)  # the left view's, at the frames' size
+    return _HandMasks(j, valid, K, tuple(src.size), p)
+
+
 @register
 class Segment(Stage):
     name = "segment"
-    version = "2"  # 2: the prompted tracker's drop guard, static shortcut and blob re-acquisition
+    version = "3"  # 3: the hand input; 2: the prompted tracker's drop guard, static shortcut and blob re-acquisition
     Params = Params
     mode = "episode"
     doc = "Masks (T, K, H, W) of up to four task objects, target first, with per-frame validity."
-    slots = {"source": Slot(default="ingest", doc="the episode's video and sidecar")}
+    slots = {
+        "source": Slot(default="ingest", doc="the episode's video and sidecar"),
+        "hand": Slot(default="hand_track", optional=True,
+                     doc="the tracked hand (joints_cam, valid): cut out of the masks (prompted)"),
+    }
 
     def outputs(self, p: Params) -> dict[str, ArraySpec]:
         return {
@@ -143,6 +195,7 @@ class Segment(Stage):
         names = object_names(p, src, first, prompts)
         bad = set(src.bad_frames)
         skipped: list[str] = []
+        hands = None
 
         if p.backend == "prompted":
             by_name = {pr.name: pr for pr in prompts}
@@ -154,10 +207,12 @@ class Segment(Stage):
                 )
             skipped = [n for n in names if n not in by_name]  # no prompt: cannot be segmented by this backend
             names = [n for n in names if n in by_name]
-            cfg = S.TrackerConfig(min_colour_score=p.min_colour_score, min_overlap=p.min_overlap)
+            cfg = S.TrackerConfig(min_colour_score=p.min_colour_score, min_overlap=p.min_overlap,
+                                  hand_margin_px=p.hand_margin_px, hand_cut=p.hand_cut)
+            hands = _hand_masks(ctx.inputs.get("hand"), src, p, T) if p.use_hand else None
             res = S.segment_prompted(
                 src.frames("left"), T, (w, h), [S.PromptSpec.from_prompt(by_name[n]) for n in names],
-                bad_frames=bad, fill_gaps=p.fill_gaps, config=cfg, progress=ctx.progress,
+                bad_frames=bad, fill_gaps=p.fill_gaps, config=cfg, progress=ctx.progress, hands=hands,
             )
         else:
             frames: list[np.ndarray | None] = [None] * T
@@ -176,6 +231,7 @@ class Segment(Stage):
                 f"(backend {p.backend}); check its prompt or name, or set require_target: false"
             )
         metrics = {
+            "hand_frames": int(getattr(hands, "used", 0)) if p.backend == "prompted" and hands is not None else 0,
             "found": {n: bool(f) for n, f in zip(names, found)},
             "valid_fraction": {n: float(res.valid[:, k].mean()) for k, n in enumerate(names)},
             "interpolated_frames": int(res.interpolated.sum()),

@@ -93,6 +93,13 @@ class TrackerConfig:
     static_change: float = 0.005  # share of changed pixels around an unmoved object below which it is static
     static_max: int = 15  # a static object is refined at least every this many frames
     same_gray: int = 12  # a pixel whose gray level moved by at most this along the flow was not covered
+    # with a tracked hand (`hands` of segment_prompted):
+    hand_margin_px: int = 4  # the hand mask grown by this much (keypoint error) where it is kept out
+    hand_flow: bool = True  # corners on the (grown) hand are not used for the object's flow
+    hand_cut: bool = False  # the hand is taken to be in front of the object: its pixels are cut out of the
+    # mask, painted out of GrabCut's input, kept out of the colour model's background and of re-acquisition
+    # blobs, and the object's part under it is carried in the tracker's state. Off by default: in the
+    # synthesized grasps the fingers wrap round the object and much of the hand's outline lies behind it
 
 
 # --- colour model ------------------------------------------------------------------------------------
@@ -117,6 +124,53 @@ def skin_mask(rgb: np.ndarray) -> np.ndarray:
     ycc = cv2.cvtColor(rgb, cv2.COLOR_RGB2YCrCb)
     y, cr, cb = ycc[..., 0], ycc[..., 1], ycc[..., 2]
     return (cr > 135) & (cr < 180) & (cb > 85) & (cb < 135) & (y > 60)
+
+
+# --- the tracked hand ---------------------------------------------------------------------------------
+
+# the 20 bones of the 21-joint MediaPipe/OpenPose hand, and the joints that outline the palm
+HAND_BONES = ((0, 1), (1, 2), (2, 3), (3, 4), (0, 5), (5, 6), (6, 7), (7, 8), (9, 10), (10, 11), (11, 12),
+              (13, 14), (14, 15), (15, 16), (0, 17), (17, 18), (18, 19), (19, 20), (5, 9), (9, 13))
+PALM = (0, 1, 2, 5, 9, 13, 17)
+DISTAL = (3, 4, 7, 8, 11, 12, 15, 16, 19, 20)  # beyond the thumb's MCP and the fingers' PIP joints
+
+
+def hand_mask(joints_cam: np.ndarray, K: np.ndarray, size: tuple[int, int], finger_radius: float = 0.1,
+              margin_px: int = 0, distal: bool = True) -> np.ndarray | None:
+    """The pixels the hand covers in the (left) image, from its 21 joints in the camera frame (metres):
+    a capsule along each bone, its radius `finger_radius` x the hand's palm length (wrist to middle-finger
+    knuckle; a finger is about a fifth of the palm length wide) over the depth, and the palm polygon
+    grown by the same radius; then dilated by `margin_px` (keypoint error). None when the joints are
+    missing (NaN) or any lies behind the camera."""
+    import cv2
+
+    j = np.asarray(joints_cam, np.float64).reshape(21, 3)
+    if not np.isfinite(j).all() or (j[:, 2] < 0.02).any():
+        return None
+    w, h = size
+    palm = float(np.linalg.norm(j[9] - j[0]))
+    if not palm > 0:
+        return None
+    uv = np.stack([K[0, 0] * j[:, 0] / j[:, 2] + K[0, 2], K[1, 1] * j[:, 1] / j[:, 2] + K[1, 2]], 1)
+    r = finger_radius * palm * K[0, 0] / j[:, 2]  # pixels, per joint
+    out = np.zeros((h, w), np.uint8)
+    s = 4  # sub-pixel precision of cv2's drawing (2 fractional bits)
+    q = lambda p: (int(round(p[0] * s)), int(round(p[1] * s)))  # noqa: E731
+    for a, b in HAND_BONES:
+        if not distal and b in DISTAL:
+            continue
+        rr = max(1, int(round(0.5 * (r[a] + r[b]))))
+        cv2.line(out, q(uv[a]), q(uv[b]), 1, 2 * rr, cv2.LINE_8, shift=2)
+    for i in range(21):
+        if not distal and i in DISTAL:
+            continue
+        cv2.circle(out, q(uv[i]), max(1, int(round(r[i] * s))), 1, -1, cv2.LINE_8, shift=2)
+    hull = cv2.convexHull(np.round(uv[list(PALM)] * s).astype(np.int32))
+    cv2.fillConvexPoly(out, hull, 1, cv2.LINE_8, shift=2)
+    rp = int(round(float(np.mean(r[list(PALM)]))))
+    cv2.polylines(out, [hull], True, 1, max(1, 2 * rp), cv2.LINE_8, shift=2)
+    m = out.astype(bool)
+    return _dilate(m, margin_px) if margin_px > 0 else m
 
 
 class ColourModel:
@@ -183,6 +237,12 @@ def _bbox(mask: np.ndarray) -> tuple[int, int, int, int] | None:
     if w == 0 or h == 0:
         return None
     return x, y, x + w, y + h
+
+
+def _bbox_mask(box, shape) -> np.ndarray:
+    m = np.zeros(shape, bool)
+    m[box[1] : box[3], box[0] : box[2]] = True
+    return m
 
 
 def _keep_components(mask: np.ndarray, seed: np.ndarray) -> np.ndarray:
@@ -265,10 +325,17 @@ class _Track:
         self.score: float | None = None  # colour score of the last accepted mask
         self.static_run = 0  # frames in a row the mask was kept without refinement
         self._moved = None  # (last frame warped by the mask's motion, this frame), gray, while following
+        self._hand = self._hand_wide = None  # this frame's hand mask, and grown by the margin (or None)
+        self._prev_hand = None  # the hand mask of the last frame tracked
+        self._hidden = None  # the refined mask's companion: the object's part under the hand
+        self._last_idx = np.zeros(0, np.int64)
 
     # first frame ----------------------------------------------------------------------------------
-    def init(self, rgb: np.ndarray, gray: np.ndarray, prompt: PromptSpec) -> tuple[np.ndarray, float] | None:
+    def init(self, rgb: np.ndarray, gray: np.ndarray, prompt: PromptSpec,
+             hand: np.ndarray | None = None) -> tuple[np.ndarray, float] | None:
         import cv2
+
+        self._set_hand(hand)
 
         h, w = gray.shape
         pts = np.asarray(prompt.points, float).reshape(-1, 2)
@@ -290,9 +357,14 @@ class _Track:
             gc[:, :2] = gc[:, -2:] = cv2.GC_BGD
         _disc(gc, pts, cv2.GC_FGD, 3, (x0, y0))
         _disc(gc, prompt.negative_points, cv2.GC_BGD, 3, (x0, y0))
-        fg = _grabcut(rgb[y0:y1, x0:x1], gc, self.cfg.grabcut_iters_init)
+        crop_rgb = self._hide_hand(rgb, gc, (x0, y0, x1, y1))
+        fg = _grabcut(crop_rgb, gc, self.cfg.grabcut_iters_init)
         full = np.zeros((h, w), bool)
         full[y0:y1, x0:x1] = fg
+        hidden = None
+        if self._hand is not None and self.cfg.hand_cut:
+            hidden = self._hand & _bbox_mask(box, (h, w))  # the prompt box's part under the hand
+            full &= ~self._hand
         seed = np.zeros((h, w), bool)
         if len(pts):
             _disc(seed.view(np.uint8), pts, 1, 2)
@@ -308,14 +380,42 @@ class _Track:
         idx = _hsv_index(crop)
         fg = full[ry0:ry1, rx0:rx1]
         ring = ~_dilate(fg, 3)
+        if self._hand_wide is not None and self.cfg.hand_cut:  # the hand is neither the object's colours nor its surroundings'
+            ring &= ~self._hand_wide[ry0:ry1, rx0:rx1]
         self.colour = ColourModel(idx, fg, ring)
         self.skip_skin = self.cfg.exclude_skin and float(skin_mask(crop)[fg].mean()) < 0.05
         bx0, by0, bx1, by1 = _bbox(full)
         self.template = (gray[by0:by1, bx0:bx1].copy(), full[by0:by1, bx0:bx1].copy())
         score = float(self.colour.posterior(idx[fg]).mean())
         self.score = score
-        self._accept(full, gray)
+        self._accept(full if hidden is None else full | (hidden & _dilate(full, 2 * self.cfg.band_px)), gray)
         return full, score
+
+    def _set_hand(self, hand: np.ndarray | None) -> None:
+        """This frame's hand mask (None: no hand seen, or no hand input); the grown one for the models."""
+        self._hand = hand if hand is not None and hand.any() else None
+        self._hand_wide = _dilate(self._hand, self.cfg.hand_margin_px) if self._hand is not None else None
+
+    def _hide_hand(self, rgb: np.ndarray, gc: np.ndarray, roi) -> np.ndarray:
+        """The RGB crop for GrabCut with the hand's pixels marked background and painted one flat colour:
+        GrabCut then learns nothing of the hand's colours (a skin-coloured object such as a brown box
+        would otherwise lose its pixels to a background mixture that learnt the hand), and the edge
+        between object and hand costs little to cut. The margin around the hand keeps its colours (it is
+        mostly the object's, between and beside the fingers) and is only probably background where it
+        was surely background."""
+        x0, y0, x1, y1 = roi
+        crop = rgb[y0:y1, x0:x1]
+        if self._hand is None or not self.cfg.hand_cut:
+            return crop
+        import cv2
+
+        hw = self._hand_wide[y0:y1, x0:x1]
+        core = self._hand[y0:y1, x0:x1]
+        out = crop.copy()
+        out[core] = (255, 0, 255)
+        gc[core] = cv2.GC_BGD
+        gc[hw & ~core & (gc == cv2.GC_BGD)] = cv2.GC_PR_BGD
+        return out
 
     def _accept(self, mask: np.ndarray, gray: np.ndarray) -> None:
         area = float(np.count_nonzero(mask))
@@ -326,19 +426,37 @@ class _Track:
         self.skipped = 0
 
     # following frames -------------------------------------------------------------------------------
-    def step(self, rgb: np.ndarray, gray: np.ndarray) -> tuple[np.ndarray, float] | None:
+    def step(self, rgb: np.ndarray, gray: np.ndarray, hand: np.ndarray | None = None) -> tuple[np.ndarray, float] | None:
+        """The object's visible mask in this frame, or None when it is lost. `hand`: the tracked hand's
+        pixels in this frame (see `hand_mask`). The hand is in front of the object: its pixels are cut out
+        of the returned mask, while the part of the object it covers is carried along in the tracker's
+        state (warped with the object), so the object is neither dropped for shrinking under the hand nor
+        short of that part once the hand moves away."""
         if self.mask is None or self.colour is None:
             return None
         self._moved = None
+        self._set_hand(hand)
+        self._hidden = None
         cand = self._follow(rgb, gray) if self.lost_for == 0 else None
         if cand is None:  # flow failed, or the object was lost: look for it by colour near its last place
+            self._hidden = None
             cand = self._search(rgb, gray)
         if cand is None:
             self.lost_for += 1
+            self._prev_hand = self._hand
             return None
         mask, score = cand
+        state = mask
+        if self._hand is not None and self.cfg.hand_cut:
+            state = mask | self._hidden if self._hidden is not None else mask
+            mask = mask & ~self._hand
+            if np.count_nonzero(mask) < self.cfg.min_area_px:
+                self.lost_for += 1
+                self._prev_hand = self._hand
+                return None
         self.score = score
-        self._accept(mask, gray)
+        self._accept(state, gray)
+        self._prev_hand = self._hand
         self._learn_surroundings(rgb, mask)
         return mask, score
 
@@ -350,6 +468,8 @@ class _Track:
         x0, y0, x1, y1 = _grow(box, 0.0, self.cfg.bg_ring_px[1] + 2, w, h)
         m = mask[y0:y1, x0:x1]
         ring = _dilate(m, self.cfg.bg_ring_px[1]) & ~_dilate(m, self.cfg.bg_ring_px[0])
+        if self._hand_wide is not None and self.cfg.hand_cut:
+            ring &= ~self._hand_wide[y0:y1, x0:x1]
         self.colour.update_background(_hsv_index(rgb[y0:y1, x0:x1])[ring], self.cfg.bg_rate)
 
     def _warp(self, gray: np.ndarray) -> np.ndarray | None:
@@ -359,8 +479,11 @@ class _Track:
         h, w = gray.shape
         self._M = None
         bx0, by0, bx1, by1 = _grow(_bbox(mask), 0.0, 8, w, h)
+        where = _dilate(mask[by0:by1, bx0:bx1], 2)
+        if self._prev_hand is not None and self.cfg.hand_flow:  # corners on the hand follow the hand, not the object
+            where = where & ~_dilate(self._prev_hand[by0:by1, bx0:bx1], self.cfg.hand_margin_px)
         feats = cv2.goodFeaturesToTrack(prev[by0:by1, bx0:bx1], maxCorners=120, qualityLevel=0.01, minDistance=3,
-                                        mask=_dilate(mask[by0:by1, bx0:bx1], 2).astype(np.uint8) * 255, blockSize=5)
+                                        mask=where.astype(np.uint8) * 255, blockSize=5)
         if feats is not None:
             feats = (feats + np.array([bx0, by0], np.float32)).astype(np.float32)
         M = None
@@ -410,13 +533,16 @@ class _Track:
         skin = skin_mask(rgb[y0:y1, x0:x1]) if self.skip_skin else None
         if skin is not None:
             gc[skin] = cv2.GC_BGD
-        fg = _grabcut(rgb[y0:y1, x0:x1], gc, self.cfg.grabcut_iters_track, self.cfg.grabcut_max_px)
+        crop_rgb = self._hide_hand(rgb, gc, (x0, y0, x1, y1))
+        fg = _grabcut(crop_rgb, gc, self.cfg.grabcut_iters_track, self.cfg.grabcut_max_px)
         fg &= post > 0.2  # GrabCut's own model can keep background the colour model rules out
         # and its 5-component GMMs can drop at once a face that shares the table's colours (a box's shaded
         # side), which then never comes back: when a large part of the warped mask that the object's colour
         # model favours is dropped, it stays
-        dropped = g & (post > self.cfg.keep_colour) & ~fg
-        nd, ng = np.count_nonzero(dropped), np.count_nonzero(g)
+        hand = self._hand[y0:y1, x0:x1] if self._hand is not None and self.cfg.hand_cut else None
+        seen = g if hand is None else g & ~hand  # the warped mask's part not under the hand
+        dropped = seen & (post > self.cfg.keep_colour) & ~fg
+        nd, ng = np.count_nonzero(dropped), np.count_nonzero(seen)
         if self._moved is not None and self.cfg.max_drop[0] * ng < nd <= self.cfg.max_drop[1] * ng:
             # ... unless something came over them (the hand): those pixels changed since the last frame
             before, now = self._moved
@@ -424,8 +550,12 @@ class _Track:
             fg |= dropped & same
         if skin is not None:
             fg &= ~skin
-        fg = _keep_components(fg, _erode(g, 2))
+        if hand is not None:
+            fg &= ~hand
+        fg = _keep_components(fg, _erode(seen, 2) if seen.any() else _erode(g, 2))
         fg = _close(fg)
+        if hand is not None:
+            fg &= ~hand
         full = np.zeros((h, w), bool)
         full[y0:y1, x0:x1] = fg
         area = np.count_nonzero(full)
@@ -434,10 +564,19 @@ class _Track:
         score = float(post[fg].mean())
         self._last_idx = idx[fg]
         lo, hi = self.cfg.area_ratio
-        if score < self.cfg.min_colour_score or not (lo <= area / max(self.ref_area, 1.0) <= hi):
+        hidden = None
+        if hand is not None:
+            # the guess's part under the hand is the object's too (the hand is in front of it), if it joins
+            # the visible part: it counts towards the area and is carried in the tracker's state
+            hc = g & hand & _dilate(fg, 2 * self.cfg.band_px)
+            hidden = np.zeros((h, w), bool)
+            hidden[y0:y1, x0:x1] = hc
+        amodal = area + (np.count_nonzero(hidden) if hidden is not None else 0)
+        if score < self.cfg.min_colour_score or not (lo <= amodal / max(self.ref_area, 1.0) <= hi):
             return None
-        if _iou(full, guess) < self.cfg.min_overlap:
+        if _iou(full, guess if hand is None else guess & ~self._hand) < self.cfg.min_overlap:
             return None
+        self._hidden = hidden
         return full, score
 
     def _follow(self, rgb, gray):
@@ -504,6 +643,8 @@ class _Track:
             cand = post > thr
             if skin is not None:
                 cand &= ~skin
+            if self._hand_wide is not None and self.cfg.hand_cut:
+                cand &= ~self._hand_wide[y0:y1, x0:x1]
             cand = cv2.morphologyEx(cand.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
             n, lab, stats, cents = cv2.connectedComponentsWithStats(cand, connectivity=8)
             best, best_d = None, np.inf
@@ -580,9 +721,12 @@ def segment_prompted(
     fill_gaps: int = 0,
     config: TrackerConfig = TrackerConfig(),
     progress: Progress | None = None,
+    hands: Callable[[int], np.ndarray | None] | None = None,
 ) -> SegmentResult:
     """Track each prompted object through `frames` ((index, RGB HxWx3 uint8) in increasing order; an index
-    missing from the stream, listed in `bad_frames`, or given as None is a corrupt frame)."""
+    missing from the stream, listed in `bad_frames`, or given as None is a corrupt frame). `hands`, when
+    given, returns frame t's hand pixels (bool HxW, e.g. `hand_mask` of the hand tracker's joints) or None
+    where no hand was tracked: they are cut out of the objects' masks and kept out of their colour models."""
     import cv2
 
     w, h = size
@@ -609,14 +753,17 @@ def segment_prompted(
         if rgb.shape[:2] != (h, w):
             raise StageError(f"frame {t} is {rgb.shape[1]}x{rgb.shape[0]}, expected {w}x{h}")
         gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+        hand = hands(t) if hands is not None else None
+        if hand is not None and hand.shape != (h, w):
+            raise StageError(f"frame {t}: the hand mask is {hand.shape[1]}x{hand.shape[0]}, expected {w}x{h}")
         for k, (tr, pr) in enumerate(zip(tracks, prompts)):
             if not started[k]:
                 if t < pr.frame:
                     continue
                 started[k] = True  # the prompt frame, or the first good frame after it if that was corrupt
-                out = tr.init(rgb, gray, pr) if t == pr.frame else None
+                out = tr.init(rgb, gray, pr, hand) if t == pr.frame else None
             else:
-                out = tr.step(rgb, gray)
+                out = tr.step(rgb, gray, hand)
             if out is not None:
                 masks[t, k] = out[0]
                 valid[t, k] = True
