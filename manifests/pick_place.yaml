@@ -12,9 +12,9 @@ synth:
 steps:
   # --- pretraining corpus: extraction without contacts, then pretrain
   - {id: ingest_pre, stage: ingest, sources: pretrain}
+  - {id: hand_track_pre, stage: hand_track, inputs: {source: ingest_pre}}
   - {id: segment_pre, stage: segment, inputs: {source: ingest_pre}}
   - {id: depth_lift_pre, stage: depth_lift, inputs: {source: ingest_pre, masks: segment_pre}}
-  - {id: hand_track_pre, stage: hand_track, inputs: {source: ingest_pre}}
   - id: tokenize_pre
     stage: tokenize
     inputs: {objects: depth_lift_pre, hand: hand_track_pre, source: ingest_pre}
@@ -25,9 +25,9 @@ steps:
     ref: pick_place/pretrain
   # --- task demonstrations: extraction, automatic contacts, fine-tuning with the contact channel
   - {id: ingest, stage: ingest, sources: task}
+  - {id: hand_track, stage: hand_track}
   - {id: segment, stage: segment}
   - {id: depth_lift, stage: depth_lift}
-  - {id: hand_track, stage: hand_track}
   # the human trajectories on the robot hand (offline IK; `dppipe retarget`), with a feasibility report
   - {id: ik_retarget, stage: ik_retarget}
   # a person's reviewed labels (`dppipe annotate-contacts --serve`) replace the proposal where they exist
