@@ -86,15 +86,15 @@ def extracted_datasets(work: Path, demos: Path, diverse: Path, workers: int):
 
     steps = [
         {"id": "ingest_pre", "stage": "ingest", "sources": "pretrain"},
-        {"id": "segment_pre", "stage": "segment", "inputs": {"source": "ingest_pre"}},
-        {"id": "depth_lift_pre", "stage": "depth_lift", "inputs": {"source": "ingest_pre", "masks": "segment_pre"}},
         {"id": "hand_track_pre", "stage": "hand_track", "inputs": {"source": "ingest_pre"}},
+        {"id": "segment_pre", "stage": "segment", "inputs": {"source": "ingest_pre", "hand": "hand_track_pre"}},
+        {"id": "depth_lift_pre", "stage": "depth_lift", "inputs": {"source": "ingest_pre", "masks": "segment_pre"}},
         {"id": "tokenize_pre", "stage": "tokenize",
          "inputs": {"objects": "depth_lift_pre", "hand": "hand_track_pre", "source": "ingest_pre"}},
         {"id": "ingest", "stage": "ingest", "sources": "task"},
+        {"id": "hand_track", "stage": "hand_track"},
         {"id": "segment", "stage": "segment"},
         {"id": "depth_lift", "stage": "depth_lift"},
-        {"id": "hand_track", "stage": "hand_track"},
         {"id": "ik_retarget", "stage": "ik_retarget", "params": {"solver": "mujoco"}},  # faster at batch 1, same result
         {"id": "contact_annotate", "stage": "contact_annotate", "params": {"mode": "auto"}},
         {"id": "tokenize", "stage": "tokenize"},

@@ -35,9 +35,9 @@ def test_video_to_policy_to_sim_and_back_again(tmp_path, models_dir, monkeypatch
         "sources": str(videos),
         "steps": [
             {"stage": "ingest"},
-            {"stage": "segment"},
-            {"stage": "depth_lift"},
             {"stage": "hand_track"},
+            {"stage": "segment"},  # reads the hand from the earlier hand_track
+            {"stage": "depth_lift"},
             {"stage": "contact_annotate", "params": {"mode": "auto"}},
             {"stage": "tokenize", "params": {"language": "hashed", "val_fraction": 0.0}},
             {"id": "finetune", "stage": "train", "ref": "e2e/policy",
@@ -59,6 +59,8 @@ def test_video_to_policy_to_sim_and_back_again(tmp_path, models_dir, monkeypatch
     assert "| Ball |" in dep.attrs["table_markdown"]
     hand = st.open("hand_track", dep_upstream(st, "hand_track"))
     assert hand.array("keypoints").shape[1:] == (6, 3)
+    seg = st.open("segment", dep_upstream(st, "segment"))
+    assert seg.manifest.spec.inputs["hand"] == hand.key  # segment saw the earlier hand_track
     # the same inputs again: nothing runs
     r = CliRunner().invoke(app, ["run", str(manifest), "--store", store])
     assert r.exit_code == 0, r.output

@@ -13,7 +13,7 @@ steps:
   # --- pretraining corpus: extraction without contacts, then pretrain
   - {id: ingest_pre, stage: ingest, sources: pretrain}
   - {id: hand_track_pre, stage: hand_track, inputs: {source: ingest_pre}}
-  - {id: segment_pre, stage: segment, inputs: {source: ingest_pre}}
+  - {id: segment_pre, stage: segment, inputs: {source: ingest_pre, hand: hand_track_pre}}
   - {id: depth_lift_pre, stage: depth_lift, inputs: {source: ingest_pre, masks: segment_pre}}
   - id: tokenize_pre
     stage: tokenize
