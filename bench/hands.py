@@ -240,8 +240,8 @@ def realtime_figure(demos: list[Path], models: Path, store_dir: Path):
     manifest = store_dir.parent / "extract_bench.yaml"
     manifest.write_text(
         f"name: extract_bench\nsources: {demos[0].parent}\nsteps:\n  - {{id: ingest, stage: ingest}}\n"
-        "  - {id: segment, stage: segment}\n  - {id: depth_lift, stage: depth_lift}\n"
-        "  - {id: hand_track, stage: hand_track}\n"
+        "  - {id: hand_track, stage: hand_track}\n  - {id: segment, stage: segment}\n"
+        "  - {id: depth_lift, stage: depth_lift}\n"
     )  # what `dppipe extract` runs, on just these demos
     cmd = [sys.executable, "-m", "dppipe.cli", "run", str(manifest), "--store", str(store_dir), "--workers", "2"]
     t0 = time.perf_counter()
