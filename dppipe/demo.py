@@ -22,6 +22,20 @@ DEMO_MANIFEST = REPO / "manifests" / "smoke" / "demo.yaml"
 STAMP = ".dppipe-synth.json"
 
 
+def synthesizer_fingerprint() -> str:
+    """sha256 over the synthesizer's code and models: "same seed, same bytes" holds for one version of
+    them, so a source synthesized by older code is made again rather than reused."""
+    import hashlib
+
+    sim = REPO / "dppipe" / "sim"
+    assets = REPO / "dppipe" / "robot" / "assets"
+    files = sorted(p for p in sim.glob("*.py") if p.name != "deploy.py") + sorted(assets.glob("*.xml"))
+    h = hashlib.sha256()
+    for p in files:
+        h.update(p.name.encode() + b"\0" + p.read_bytes())
+    return h.hexdigest()
+
+
 def ensure_synth(pipe: Pipeline, base: Path, progress: bool = True) -> dict[str, Path]:
     """Synthesize every source the manifest describes and that is not there yet (same spec = skip)."""
     folders = resolve_sources(pipe, base)
@@ -31,7 +45,7 @@ def ensure_synth(pipe: Pipeline, base: Path, progress: bool = True) -> dict[str,
             from dppipe.errors import ConfigError
 
             raise ConfigError(f"pipeline '{pipe.name}': synth names source '{name}', which `sources` lacks")
-        want = canonical_json(spec)
+        want = canonical_json({"spec": spec.model_dump(mode="json"), "synthesizer": synthesizer_fingerprint()})
         stamp = folder / STAMP
         if stamp.exists() and stamp.read_text() == want:
             continue

@@ -213,3 +213,26 @@ def test_null_input_leaves_an_optional_slot_empty(world):
     pipe, _ = load_pipeline(tmp_path / "bad.yaml")
     with pytest.raises(ConfigError, match="slot 'total' of stage 't_after' is not optional"):
         plan(pipe, store, videos)
+
+
+def test_synthesized_sources_are_made_again_when_the_synthesizer_changes(tmp_path, monkeypatch):
+    import dppipe.demo as demo
+    import dppipe.sim.synth as synth
+    from dppipe.manifest import Pipeline
+
+    calls = []
+
+    def fake_synthesize(out, **kw):  # the caching is under test here, not the physics
+        calls.append(kw["seed"])
+        out.mkdir(parents=True)
+        (out / "episode").write_text(str(kw["seed"]))
+
+    monkeypatch.setattr(synth, "synthesize", fake_synthesize)
+    pipe = Pipeline.model_validate({"name": "p", "sources": {"task": "videos"}, "steps": [{"stage": "ingest"}],
+                                    "synth": {"task": {"episodes": 1, "seed": 5}}})
+    demo.ensure_synth(pipe, tmp_path)
+    demo.ensure_synth(pipe, tmp_path)
+    assert calls == [5]  # same spec, same code: reused
+    monkeypatch.setattr(demo, "synthesizer_fingerprint", lambda: "other code")
+    demo.ensure_synth(pipe, tmp_path)
+    assert calls == [5, 5] and (tmp_path / "videos" / "episode").read_text() == "5"
