@@ -29,7 +29,7 @@ steps:
   - {id: segment, stage: segment}
   - {id: depth_lift, stage: depth_lift}
   # the human trajectories on the robot hand (offline IK; `dppipe retarget`), with a feasibility report
-  - {id: ik_retarget, stage: ik_retarget}
+  - {id: ik_retarget, stage: ik_retarget, params: {solver: mujoco}}  # batch 1 per trajectory: ~3x faster on a CPU, same result
   # a person's reviewed labels (`dppipe annotate-contacts --serve`) replace the proposal where they exist
   - {id: contact_annotate, stage: contact_annotate, params: {mode: auto}, prefer_ref: "contacts/{episode}"}
   - {id: tokenize, stage: tokenize}
