@@ -146,3 +146,18 @@ def test_stereo_detects_in_both_views_and_triangulates(store, tmp_path, shared_d
     w = left[0].shape[1]
     z = np.nanmedian(art.array("joints_cam")[valid][:, :, 2])
     assert abs(z - 0.9 * w * 0.06 / d) < 0.05 * 0.9 * w * 0.06 / d
+
+
+def test_native_logs_are_held_unless_the_block_fails(capfd):
+    import os
+
+    from dppipe.vision.hands import native_logs_held
+
+    with native_logs_held():
+        os.write(2, b"INFO: chatter from native code\n")
+    assert "chatter" not in capfd.readouterr().err
+    with pytest.raises(RuntimeError):
+        with native_logs_held():
+            os.write(2, b"E: the reason it failed\n")
+            raise RuntimeError("boom")
+    assert "the reason it failed" in capfd.readouterr().err

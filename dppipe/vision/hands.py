@@ -22,7 +22,10 @@ it comes from the depth sensor.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import os
+import sys
 from pathlib import Path
 from typing import Callable, Iterable
 
@@ -40,6 +43,37 @@ class Candidate:
     score: float
     label: str  # MediaPipe's 'Left' / 'Right'
     uv_detector: np.ndarray | None = None  # (21, 2) the detector's own pixels where `uv` was refined
+
+
+@contextlib.contextmanager
+def native_logs_held():
+    """Hold what native code writes to fd 2 while the block runs; show it only if the block fails.
+
+    LiteRT under mediapipe prints INFO lines and alignment warnings straight to fd 2 when a landmarker is
+    made, first runs and is closed (two views per episode: hundreds of lines in a run, over the progress
+    bars). `DPPIPE_NATIVE_LOGS=1` lets them through."""
+    if os.environ.get("DPPIPE_NATIVE_LOGS") == "1":
+        yield
+        return
+    import tempfile
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as held:
+        os.dup2(held.fileno(), 2)
+        failed = False
+        try:
+            yield
+        except BaseException:
+            failed = True
+            raise
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            if failed:
+                held.seek(0)
+                sys.stderr.write(held.read().decode(errors="replace"))
+                sys.stderr.flush()
 
 
 class HandLandmarker:
@@ -60,8 +94,10 @@ class HandLandmarker:
             min_hand_presence_confidence=min_presence,
             min_tracking_confidence=min_tracking,
         )
-        self._lm = vision.HandLandmarker.create_from_options(opts)
+        with native_logs_held():
+            self._lm = vision.HandLandmarker.create_from_options(opts)
         self._last_ms = -1
+        self._first = True  # the first call logs its set-up warnings
 
     def detect(self, rgb: np.ndarray, t_ms: int, refine: bool = False) -> list[Candidate]:
         """Hands in one RGB frame at time `t_ms`; `refine` moves the fingertips to the end of the finger
@@ -72,7 +108,9 @@ class HandLandmarker:
         self._last_ms = t_ms
         h, w = rgb.shape[:2]
         img = mp.Image(image_format=mp.ImageFormat.SRGB, data=np.ascontiguousarray(rgb))
-        res = self._lm.detect_for_video(img, t_ms)
+        first, self._first = self._first, False
+        with native_logs_held() if first else contextlib.nullcontext():
+            res = self._lm.detect_for_video(img, t_ms)
         out = []
         for lms, wlms, cats in zip(res.hand_landmarks, res.hand_world_landmarks, res.handedness):
             uv = np.array([[p.x * w, p.y * h] for p in lms], dtype=np.float64)
@@ -85,7 +123,8 @@ class HandLandmarker:
 
     def close(self) -> None:
         if self._lm is not None:
-            self._lm.close()
+            with native_logs_held():
+                self._lm.close()
             self._lm = None
 
     def __enter__(self):
