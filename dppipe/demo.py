@@ -22,14 +22,19 @@ DEMO_MANIFEST = REPO / "manifests" / "smoke" / "demo.yaml"
 STAMP = ".dppipe-synth.json"
 
 
+# What synthesis reads: its module, the world, the human hand and its model, the task registry, the
+# wrist-rotation helper, and the writers of the episode files (not the robot, the oracle or deploy).
+SYNTH_FILES = ("dppipe/sim/synth.py", "dppipe/sim/world.py", "dppipe/sim/human.py", "dppipe/sim/tasks.py",
+               "dppipe/sim/control.py", "dppipe/robot/assets/human_hand.xml", "dppipe/io/write.py",
+               "dppipe/io/sidecar.py")
+
+
 def synthesizer_fingerprint() -> str:
-    """sha256 over the synthesizer's code and models: "same seed, same bytes" holds for one version of
-    them, so a source synthesized by older code is made again rather than reused."""
+    """sha256 over the synthesizer's code and hand model: "same seed, same bytes" holds for one version
+    of them, so a source synthesized by older code is made again rather than reused."""
     import hashlib
 
-    sim = REPO / "dppipe" / "sim"
-    assets = REPO / "dppipe" / "robot" / "assets"
-    files = sorted(p for p in sim.glob("*.py") if p.name != "deploy.py") + sorted(assets.glob("*.xml"))
+    files = [REPO / f for f in SYNTH_FILES]
     h = hashlib.sha256()
     for p in files:
         h.update(p.name.encode() + b"\0" + p.read_bytes())
