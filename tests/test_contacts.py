@@ -399,3 +399,16 @@ def test_grasp_proposal_outlasts_fingertips_tracked_badly_in_the_grasp():
     assert C.f1_scores(per_grasp, truth)["all"] >= 0.9
     assert C.f1_scores(per_grasp, truth)["all"] > C.f1_scores(per_frame, truth)["all"] + 0.1
     assert not per_grasp[:, 3:].any()
+
+
+def test_stage_params_cover_every_proposal_option_with_the_same_defaults():
+    import inspect
+
+    from dppipe.contacts import propose_contacts
+    from stages.contact_annotate import PROPOSAL_PARAMS, Params
+
+    options = {n: p.default for n, p in inspect.signature(propose_contacts).parameters.items()
+               if p.kind is inspect.Parameter.KEYWORD_ONLY and n != "camera"}
+    assert set(PROPOSAL_PARAMS) == set(options)
+    defaults = Params()
+    assert {n: getattr(defaults, n) for n in options} == options
