@@ -101,6 +101,7 @@ class Segment:
     bulge: np.ndarray = field(default_factory=lambda: np.zeros(3))
     hold: bool = False  # the hand holds the object through this segment (see Demo.run)
     soften: bool = False  # the hold loosens through this segment (letting go gently)
+    close: bool = False  # the fingers close on the object through this segment (see `Closing`)
 
     def __post_init__(self):
         self.p0, self.p1 = np.asarray(self.p0, float), np.asarray(self.p1, float)
@@ -161,7 +162,7 @@ def pick_place_script(model, data, name: str, category: str, scale: float, rng, 
         Segment(float(rng.uniform(0.2, 0.5)), start, start, R_start, R_start, h_open, h_open),
         Segment(float(rng.uniform(1.0, 1.6)), start, above, R_start, R_grasp, h_open, h_pre, bend(0.04)),
         Segment(float(rng.uniform(0.5, 0.8)), above, palm_grasp, R_grasp, R_grasp, h_pre, h_pre),
-        Segment(float(rng.uniform(0.5, 0.7)), palm_grasp, palm_grasp, R_grasp, R_grasp, h_pre, h_close),
+        Segment(float(rng.uniform(0.5, 0.7)), palm_grasp, palm_grasp, R_grasp, R_grasp, h_pre, h_close, close=True),
         Segment(float(rng.uniform(0.1, 0.3)), palm_grasp, palm_grasp, R_grasp, R_grasp, h_close, h_close, hold=True),
     ]
     lift = palm_grasp + np.array([0, 0, max(carry_dz, 0.08)])
@@ -318,6 +319,79 @@ class _StereoRenderer:
             self.gl = None
 
 
+class Closing:
+    """Fingers that close on the object until they touch it, as a person's do, and lift clear if they find nothing.
+
+    A person's fingers closing on an object stop where they meet it and press; a position-controlled
+    finger whose scripted target happens to stop short hovers millimetres from the surface, and one
+    whose proximal phalanx meets the object first never gets its fingertip there. So in the closing
+    segment (`Segment.close`) the scripted closing runs only until the finger's distal phalanx touches
+    the target: its flexion targets are then set `PRESS` rad past where it touched, so it keeps pressing
+    (a finger that loses the contact later closes on again at `RATE`). A finger that has not touched
+    when the closing segment ends goes on closing at `RATE` rad/s (all its flexion joints, up to their
+    limits) for up to `SEARCH_S`; one that still finds nothing (the index past the edge of a ball, the
+    pinky under a teddy's belly) does not take part in the grasp and stays curled in, clear of the
+    object (2-4 cm from it) rather than hovering millimetres from it. Which fingers take
+    part is therefore decided per grasp by the geometry of the hand and the object. From the release
+    segment on (`Segment.soften`) the fingers open from wherever they are to the release posture.
+    """
+
+    PRESS = 0.15
+    RATE = 2.0
+    SEARCH_S = 0.4
+    FLEX = {"thumb": ("thumb_cmc", "thumb_mcp", "thumb_ip"),
+            **{f: (f"{f}_mcp", f"{f}_pip", f"{f}_dip") for f in FINGERS[1:]}}
+
+    def __init__(self, model):
+        self.adr = {j: int(model.jnt_qposadr[model.joint(f"hh_{j}").id]) for js in self.FLEX.values() for j in js}
+        self.hi = {j: float(model.jnt_range[model.joint(f"hh_{j}").id, 1]) for j in self.adr}
+        self.state: dict[str, str | None] = {f: None for f in FINGERS}  # None, closing, touch, out
+        self.cmd: dict[str, float] = {}
+        self.search = {f: 0.0 for f in FINGERS}
+        self.last: dict = {}
+        self.release_from: dict | None = None
+
+    def targets(self, seg: Segment, t: float, h: dict, touch: np.ndarray, qpos: np.ndarray, dt: float) -> dict:
+        """The finger targets to send at time t into `seg`, given the script's `h` and which distal
+        phalanges touched the target in the last physics step."""
+        h = dict(h)
+        if seg.soften and self.release_from is None and any(self.state.values()):
+            self.release_from = dict(self.last)
+        if self.release_from is not None:  # opening: from the last command to the script's release posture
+            s = float(min_jerk(t / seg.duration)) if seg.duration > 0 else 1.0
+            for k, v0 in self.release_from.items():
+                if k in h and k in seg.h1:
+                    h[k] = v0 + s * (seg.h1[k] - v0)
+            self.last = h
+            return h
+        if not (seg.close or seg.hold):
+            self.last = h
+            return h
+        for i, f in enumerate(FINGERS):
+            js = self.FLEX[f]
+            st = self.state[f] or "closing"
+            if st == "closing":
+                if touch[i]:
+                    st = "touch"
+                    for j in js:
+                        self.cmd[j] = min(self.hi[j], float(qpos[self.adr[j]]) + self.PRESS)
+                elif not seg.close:  # the scripted closing is over: search on past it
+                    self.search[f] += dt
+                    for j in js:
+                        self.cmd[j] = min(self.hi[j], self.cmd.get(j, h.get(j, 0.0)) + self.RATE * dt)
+                    if self.search[f] > self.SEARCH_S:
+                        st = "out"
+            elif st == "touch" and not touch[i]:
+                for j in js:
+                    self.cmd[j] = min(self.hi[j], self.cmd[j] + self.RATE * dt)
+            self.state[f] = st
+            if st != "closing" or not seg.close:
+                for j in js:
+                    h[j] = self.cmd[j]
+        self.last = h
+        return h
+
+
 class Demo:
     """A human-hand scene plus everything needed to run a script and record frames and ground truth."""
 
@@ -440,19 +514,23 @@ class Demo:
         t_total = sum(s.duration for s in segs)
         n_frames = int(np.ceil(t_total * FPS))
         bounds = np.cumsum([0.0] + [s.duration for s in segs])
+        closing = Closing(m)
+        now = np.zeros(5, np.uint8)
         for f in range(n_frames):
             touched = np.zeros(5, np.uint8)  # a finger touches in this frame if it does in any of its physics steps
             for k in range(STEPS_PER_FRAME):
                 t = (f * STEPS_PER_FRAME + k + 1) * TIMESTEP
                 i = min(int(np.searchsorted(bounds, t, side="right")) - 1, len(segs) - 1)
                 p, q, h = segs[i].at(t - bounds[i])
+                h = closing.targets(segs[i], t - bounds[i], h, now, d.qpos, TIMESTEP)
                 self.set_hand(p, q, h)
                 if k == 0:
                     self.grip(segs[i].hold)
                     s_rel = (t - bounds[i]) / max(segs[i].duration, 1e-9) if segs[i].soften else 0.0
                     m.eq_solref[self.hold_eq, 0] = HOLD_TIMECONST + s_rel * (0.5 - HOLD_TIMECONST)
                 mj.mj_step(m, d)
-                touched |= self.contacts()
+                now = self.contacts()
+                touched |= now
             rec["t"].append(f / FPS)
             rec["joints"].append(W.to_cam(self.T, HumanHand.keypoints21(m, d, self.bound)))
             rec["contacts"].append(touched)
