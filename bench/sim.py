@@ -1,7 +1,10 @@
 """Simulation benchmarks (issue 3): oracle success per object, synthesized-demo success, MediaPipe detection
 on synthesized videos, synthesis speed, physics and render speed. One JSON line per figure on stdout.
 
-    python bench/sim.py [--quick] [--hand-model hand_landmarker.task]
+    python bench/sim.py [--quick] [--synth-only] [--hand-model hand_landmarker.task]
+
+`--synth-only` prints only the synthesizer's figures (synth_success, synth_s_per_10s_demo,
+synth_hand_detection), for re-measuring them after a change to the synthesizer.
 
 `synth_hand_detection` needs a MediaPipe HandLandmarker model (`--hand-model`, or $DPPIPE_HAND_LANDMARKER);
 without one that figure is not printed (a note goes to stderr).
@@ -145,9 +148,11 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="1 trial per cell, fewer episodes")
     ap.add_argument("--hand-model", default=os.environ.get("DPPIPE_HAND_LANDMARKER") or _fetched_model())
+    ap.add_argument("--synth-only", action="store_true", help="only the synthesizer's figures")
     a = ap.parse_args()
-    physics_and_render()
-    oracle(1 if a.quick else 6)
+    if not a.synth_only:
+        physics_and_render()
+        oracle(1 if a.quick else 6)
     synth_success(5 if a.quick else 50)
     synth_speed_and_detection(a.hand_model, 1 if a.quick else 5)
 

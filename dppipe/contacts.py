@@ -17,7 +17,8 @@ The proposal:
    point from a noisy mask cannot make a contact on its own;
 3. grasps (the default, `grasp_contacts`): a grasp is where three fingertips are near the object or
    the object moves (only a hand moves it); a finger touches through a grasp if its median distance
-   over the grasp is small. Fingertip keypoints are worst exactly while they touch (the hand hides
+   over the grasp is small and it is not folded into the palm (a finger that takes no part in a grasp
+   is curled out of the way, often still near the object). Fingertip keypoints are worst exactly while they touch (the hand hides
    them), so one decision per finger and grasp is steadier than one per frame;
 4. or frame by frame (`grasp: false`, for well-tracked hands): hysteresis (contact starts below
    `on_m`, ends above `off_m`), gaps without the hand or the object held for a while (`hysteresis`),
@@ -168,7 +169,8 @@ def track_template(
 
     Fingers touching an object hide the part they touch, and a hand moving it hides more. The template
     is the widest view of the object in the first `ref_fraction` of the frames it is seen in (usually at
-    rest, before the hand arrives); every frame's visible points are registered to it by rigid ICP
+    rest, before the hand arrives), among the views near its usual place (within half its usual size)
+    and no more than 1.5 times its usual size (so a mask that jumped elsewhere for a frame is none); every frame's visible points are registered to it by rigid ICP
     (trimmed point-to-point, started from the neighbouring frame's pose) and the template is put where
     they say. A frame whose points do not fit (median residual above `accept_m`) gets none.
 
@@ -186,6 +188,12 @@ def track_template(
         return np.full((T, 0, 3), np.nan), np.zeros(T, bool)
     extent = np.array([np.ptp(pts[t][good[t]], axis=0).max() if n[t] >= min_points else 0.0 for t in range(T)])
     early = seen[: max(1, int(len(seen) * ref_fraction))]
+    # a mask that jumped to something else now and then (the hand, the table) is no template: only views
+    # near the usual place and of about the usual size qualify
+    cent = np.array([np.median(pts[t][good[t]], axis=0) for t in early])
+    usual_c, usual_e = np.median(cent, axis=0), float(np.median(extent[early]))
+    typical = (np.linalg.norm(cent - usual_c, axis=1) <= max(0.5 * usual_e, 0.01)) & (extent[early] <= 1.5 * usual_e)
+    early = early[typical] if typical.any() else early
     ref = int(early[np.argmax(extent[early])])
     tmpl = np.unique(np.round(pts[ref][good[ref]], 4), axis=0)  # depth-lifted samples repeat pixels
     tree = cKDTree(tmpl)
@@ -392,6 +400,8 @@ def grasp_contacts(
     gap_frames: int = 10,
     min_frames: int = 10,
     fingers: int = 1,
+    curl: np.ndarray | None = None,
+    curl_below: float = 0.0,
 ) -> np.ndarray:
     """Contacts per grasp rather than per frame, for fingertips tracked too poorly to judge frame by frame.
 
@@ -402,7 +412,12 @@ def grasp_contacts(
     `off_m` on the `fingers`-th smallest of the five distances: one fingertip brushing past is no
     grasp), or the object moves (`carried` runs: only a hand moves it); breaks shorter than
     `gap_frames` are closed and grasps shorter than `min_frames` dropped. Each finger then touches
-    through the whole grasp if its median distance over the grasp is below `finger_m`.
+    through the whole grasp if its median distance over the grasp is below `finger_m`, unless it is
+    curled in: its median `curl` (T, F) over the grasp (`finger_curl`: the fingertip's distance from
+    the wrist over its usual, extended one) below `curl_below` while its median distance is not below
+    `on_m`. A fingertip folded into the palm holds nothing but what lies in the palm, and a finger
+    that takes no part in a grasp is folded out of the way, often still within centimetres of the
+    object; one wrapped round a small object is curled too, but then lies on it.
 
     distance: (T, F) NaN where unknown. Returns (T, F) bool.
     """
@@ -419,8 +434,29 @@ def grasp_contacts(
     for s, e in _runs(phase):
         for f in range(F):
             x = d[s:e, f][np.isfinite(d[s:e, f])]
-            if len(x) and float(np.median(x)) < finger_m:
-                out[s:e, f] = True
+            if not len(x) or float(np.median(x)) >= finger_m:
+                continue
+            if curl is not None and curl_below > 0 and float(np.median(x)) >= on_m:
+                c = curl[s:e, f][np.isfinite(curl[s:e, f])]
+                if len(c) and float(np.median(c)) < curl_below:
+                    continue
+            out[s:e, f] = True
+    return out
+
+
+def finger_curl(keypoints: np.ndarray, hand_valid: np.ndarray | None = None, extended_pct: float = 90.0) -> np.ndarray:
+    """(T, 6, 3) keypoints -> (T, 5): each fingertip's distance from the wrist over its usual extended
+    distance (the `extended_pct` percentile over the episode's tracked frames): about 1 for an open
+    finger, under 0.5 for one folded into the palm; NaN where the hand is not tracked."""
+    kp = np.asarray(keypoints, dtype=np.float64)
+    reach = np.linalg.norm(kp[:, 1:6] - kp[:, :1], axis=-1)  # (T, 5)
+    if hand_valid is not None:
+        reach[~np.asarray(hand_valid, bool)] = np.nan
+    out = np.full_like(reach, np.nan)
+    for f in range(5):
+        x = reach[:, f][np.isfinite(reach[:, f])]
+        if len(x):
+            out[:, f] = reach[:, f] / max(float(np.percentile(x, extended_pct)), 1e-6)
     return out
 
 
@@ -439,6 +475,7 @@ def propose_contacts(
     grasp_min_frames: int = 10,
     carry_moved_m: float = 0.015,
     carry_hand_tol: float | None = 1.5,
+    curl_below: float = 0.6,
     on_m: float = 0.03,
     off_m: float = 0.04,
     k: int = 4,
@@ -466,8 +503,9 @@ def propose_contacts(
     `grasp` (the default): contacts per grasp (`grasp_contacts`): a grasp is where the
     `grasp_fingers`-th nearest fingertip is within `grasp_on_m` (until it is beyond `grasp_off_m`) or
     the object moves with the hand (`carried_runs` with `carry_moved_m`, `carry_hand_tol`; None: any
-    move counts); each finger touches through the grasp if its
-    median distance over it is below `finger_m`. Without `grasp`, contacts frame by frame: per finger
+    move counts); each finger touches through the grasp if its median distance over it is below
+    `finger_m` and it is not curled into the palm (`finger_curl` below `curl_below`, 0 = no such check)
+    short of `grasp_on_m` from the object. Without `grasp`, contacts frame by frame: per finger
     hysteresis with `on_m` / `off_m` (`occluded_hold`: in occluded frames a contact ends only once the
     fingertip is an object diameter further away than `off_m`), then `enforce_durations`.
     Both: frames without the hand hold the state for up to `max_gap_frames`, frames with the hand but
@@ -512,7 +550,8 @@ def propose_contacts(
                             hand_reference(kp, hand_valid), hand_tol=carry_hand_tol or 0.0)
         on = grasp_contacts(dist, runs, grasp_on_m, grasp_off_m, finger_m,
                             max_gap_frames=max_gap_frames, hidden=hidden, max_hidden_frames=max_hidden_frames,
-                            gap_frames=grasp_gap_frames, min_frames=grasp_min_frames, fingers=grasp_fingers)
+                            gap_frames=grasp_gap_frames, min_frames=grasp_min_frames, fingers=grasp_fingers,
+                            curl=finger_curl(kp, hand_valid), curl_below=curl_below)
     else:
         on = hysteresis(dist, on_m, off_m, max_gap_frames=max_gap_frames, hidden=hidden,
                         max_hidden_frames=max_hidden_frames, occluded=occluded if occluded_hold else None,

@@ -34,7 +34,7 @@ Finger = Literal["thumb", "index", "middle", "ring", "pinky"]
 
 PROPOSAL_PARAMS = (
     "grasp", "grasp_on_m", "grasp_off_m", "grasp_fingers", "finger_m", "grasp_gap_frames", "grasp_min_frames",
-    "carry_moved_m", "carry_hand_tol", "on_m", "off_m", "k", "min_on_frames", "min_off_frames", "max_gap_frames", "max_hidden_frames",
+    "carry_moved_m", "carry_hand_tol", "curl_below", "on_m", "off_m", "k", "min_on_frames", "min_off_frames", "max_gap_frames", "max_hidden_frames",
     "occluded_below", "occluded_hold", "template", "follow", "moved_m", "back",
 )
 """The Params that `dppipe.contacts.propose_contacts` takes (mode auto)."""
@@ -67,6 +67,10 @@ class Params(Frozen):
     carry_hand_tol: float | None = Field(
         1.5, ge=0, description="grasp: ... and the hand's move then differs from the target's by at most this times the "
         "target's move (a hand moving away does not carry it); null: any move of the target counts."
+    )
+    curl_below: float = Field(
+        0.6, ge=0, lt=1, description="grasp: a finger whose tip stays nearer the wrist than this fraction of its extended "
+        "reach (folded into the palm) does not touch, unless it is within grasp_on_m of the target (0 = no such check)."
     )
     # The fingertip keypoint is the finger's end; a touch by the pad of the distal phalanx puts it
     # 1-3 cm from the surface.
@@ -136,7 +140,7 @@ class Params(Frozen):
 @register
 class ContactAnnotate(Stage):
     name = "contact_annotate"
-    version = "2"
+    version = "3"
     Params = Params
     mode = "episode"
     doc = "Per-frame fingertip contact with the target object: proposed from proximity, or labelled by a person."

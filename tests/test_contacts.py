@@ -361,6 +361,25 @@ def test_grasp_contacts_decide_once_per_grasp():
     assert carried[50:60, :2].all() and not carried[:50].any() and not carried[:, 2:].any()
 
 
+def test_a_finger_folded_into_the_palm_takes_no_part_in_the_grasp():
+    T = 100
+    d = np.full((T, 5), 0.12)
+    d[30:70] = [0.01, 0.03, 0.03, 0.04, 0.04]  # all five near the object; the pinky is folded in
+    curl = np.ones((T, 5))
+    curl[30:70] = [0.9, 0.85, 0.8, 0.85, 0.45]
+    on = C.grasp_contacts(d, [], 0.035, 0.06, 0.1, fingers=3, curl=curl, curl_below=0.6)
+    assert on[30:70, :4].all() and not on[:, 4].any()
+    assert C.grasp_contacts(d, [], 0.035, 0.06, 0.1, fingers=3)[30:70].all()  # without the check it counts
+    d[30:70, 4] = 0.01  # folded, but on the object (a small one, wrapped in a fist): it touches
+    assert C.grasp_contacts(d, [], 0.035, 0.06, 0.1, fingers=3, curl=curl, curl_below=0.6)[30:70].all()
+    # the curl: a fingertip's distance from the wrist over its extended one
+    kp = np.zeros((T, 6, 3))
+    kp[:, 1:, 2] = 0.18
+    kp[50:, 5, 2] = 0.08
+    c = C.finger_curl(kp)
+    assert np.allclose(c[:50], 1.0) and np.isclose(c[60, 4], 0.08 / 0.18) and np.allclose(c[60, :4], 1.0)
+
+
 def test_proposal_finds_a_grasp_the_hand_hides():
     # thumb and index close on the ball while the hand hides it, then carry it: the hidden object is
     # put where it must be, so the contacts start at the grasp, not when the ball reappears

@@ -96,3 +96,19 @@ def test_diverse_mode_writes_captioned_episodes(tmp_path):
     text = Sidecar.model_validate_json((eps[0] / "episode.json").read_text()).instruction
     assert text == plans[0].instruction
     assert any(w in text for w in ("reach", "pick up", "push", "move", "put"))
+
+
+def test_fingers_close_until_they_touch_or_stay_clear(ball_episode):
+    """Through the grasp each finger either touches the ball most of the time (it closed until its
+    fingertip met it; it lets go as the hand opens) or stays clear of it (it found nothing and curled
+    in): none hovers at the surface."""
+    _, ep = ball_episode
+    g = zarr.open_group(str(ep / "ground_truth.zarr"), mode="r")
+    joints, contacts, centre = g["joints"][:], g["contacts"][:], g["object_positions"][:][:, 0]
+    held = np.flatnonzero(contacts.sum(1) >= 3)
+    a, b = held[0], held[-1]
+    frac = contacts[a:b].mean(0)
+    gap = np.linalg.norm(joints[a:b][:, [4, 8, 12, 16, 20]] - centre[a:b, None], axis=-1) - 0.0335
+    assert ((frac > 0.75) | (frac < 0.05)).all(), frac
+    assert frac[0] > 0.75 and (frac > 0.75).sum() >= 3
+    assert (np.median(gap[:, frac < 0.05], axis=0) > 0.015).all()

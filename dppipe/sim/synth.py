@@ -17,9 +17,13 @@ Each episode is a folder `NAME/` that `dppipe extract` ingests:
   (T,) float64, `shape` (20,) float32 bone lengths; attrs `names`, `target`, `instruction`, `task`,
   `cell`, `success`, `fps`.
 
-The motion is scripted but varied: approach along a bent path, a per-category pre-shape, closing past
-contact, lift, carry, place, release, retreat, with random durations, via points, speeds, wrist yaw and
-grasp offsets. The hand is kinematic (a mocap wrist, position-controlled fingers) and its contacts are
+The motion is scripted but varied: approach along a bent path, a per-category pre-shape, closing,
+lift, carry, place, release, retreat, with random durations, via points, speeds, wrist yaw and grasp
+offsets. The fingers close as a person's do (`Closing`): each closes until its distal phalanx touches
+the target and then keeps pressing there; a finger that finds nothing within its reach (the index past
+the edge of a ball, the pinky under a teddy) takes no part in the grasp and stays curled in, centimetres
+clear of the object. So the ground-truth contacts are what a person would mark: the fingertips that
+hold the target, from when each meets it until the hand opens, and none that merely hover near it. The hand is kinematic (a mocap wrist, position-controlled fingers) and its contacts are
 real MuJoCo contacts, but the grasp is *assisted*: while the closed hand touches the target with at
 least two digits, a weld between palm and target holds it (switched off as the hand opens; see
 `Demo.grip`). Friction alone does not hold objects in this rigid-capsule hand reliably; the robot's
