@@ -63,3 +63,19 @@ def test_missing_landmarks_pass_through():
     uv = np.full((21, 2), np.nan)
     out, ext = H.refine_tips(img, uv)
     assert np.isnan(out).all() and (ext == 0).all()
+
+
+def test_synthesized_hand_skin_is_wound_outwards():
+    """The human hand's skin (what the synthesizer films) is wound with its faces outwards. Turned inside
+    out, the renderer culls the near side and draws the far one: the camera sees the palm through the back
+    of the hand, and the rendered depth and stereo lie 20-40 mm behind the joints."""
+    import re
+
+    from dppipe.sim.human import ASSET
+
+    xml = ASSET.read_text()
+    v = np.array(re.search(r'<skin [^>]*vertex="([^"]+)"', xml).group(1).split(), float).reshape(-1, 3)
+    f = np.array(re.search(r'<skin [^>]*face="([^"]+)"', xml).group(1).split(), int).reshape(-1, 3)
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    volume = np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6  # > 0 when the normals point outwards
+    assert 3e-4 < volume < 2e-3  # a hand and 17 cm of forearm: 0.3-2 litres

@@ -13,10 +13,11 @@ Buchholz et al. 1992 segment-length ratios of a ~190 mm hand) that differ from t
 (index 32.1 + 45.3 mm, palm 106 mm): that difference is the embodiment gap.
 
 Skin: one mesh made once by marching cubes on a smooth-union signed distance field of the rest pose
-(capsule phalanges, a rounded-box palm, a thenar pad, a tapered forearm; the smooth union makes the
-webbing), Taubin-smoothed, and bound to the bones with distance-based linear-blend weights; MuJoCo's
-<skin> deforms it with the bodies every frame. Collision geoms are capsules in geom group 3 (hidden
-when rendering); they move objects (contype 2 / conaffinity 1, like the robot).
+(capsule phalanges, a rounded-box palm, a thenar pad, and a tapered forearm of elliptical section that ends
+at the wrist; the smooth union makes the webbing), its faces wound outwards, Taubin-smoothed, and bound to
+the bones with distance-based linear-blend weights; MuJoCo's <skin> deforms it with the bodies every frame.
+Collision geoms are capsules in geom group 3 (hidden when rendering); they move objects (contype 2 /
+conaffinity 1, like the robot).
 """
 
 from __future__ import annotations
@@ -38,6 +39,16 @@ THUMB_DIR = (0.35, 0.72, 0.60)
 THUMB_LEN = (0.046, 0.032, 0.026)
 THUMB_R = 0.0105
 FOREARM = 0.17
+# The forearm's half-width (radial-ulnar, y) and half-thickness (palmar-dorsal, x) at the wrist and 17 cm
+# up the arm: a real wrist is about 58 x 38 mm (flatter than the forearm, much thinner than wide), the
+# forearm 66 x 50 mm; its distal end lies 5 mm past the wrist joint, where the palm (26 mm thick) takes
+# over. An earlier round 48-50 mm forearm tube whose end reached 34 mm into the palm made the wrist a
+# thick bulge over the base of the palm, and MediaPipe put its wrist landmark at the bulge's distal edge,
+# 12 mm distal of the joint.
+FOREARM_HALF_WRIST = (0.029, 0.019)
+FOREARM_HALF_PROX = (0.033, 0.025)
+FOREARM_END_R = 0.008
+WRIST_END = 0.005
 HAND_NAMES = ("thumb", "index", "middle", "ring", "pinky")
 
 
@@ -100,6 +111,23 @@ def _sd_round_box(P, c, half, r):
     return np.linalg.norm(np.maximum(q, 0), axis=1) + np.minimum(q.max(axis=1), 0) - r
 
 
+def _sd_forearm(P):
+    """The forearm: an elliptical cross-section (wider than thick), tapering from the forearm to the
+    wrist, its distal end rounded at `WRIST_END` just past the wrist joint, so the hand's silhouette
+    narrows and thins at the wrist as a real one does (the palm blends into it by the smooth union)."""
+    z = P[:, 2]
+    t = np.clip((WRIST_END - z) / (WRIST_END + FOREARM), 0.0, 1.0)  # 0 at the wrist end, 1 proximally
+    (w0, h0), (w1, h1) = FOREARM_HALF_WRIST, FOREARM_HALF_PROX
+    ay = w0 + (w1 - w0) * t  # half-width (radial-ulnar)
+    ax = h0 + (h1 - h0) * t  # half-thickness (palmar-dorsal)
+    r = FOREARM_END_R
+    # an extruded, rounded ellipse: its section shrunk by r, its ends pulled in by r, then inflated by r
+    sec = (np.hypot(P[:, 0] / ax, P[:, 1] / ay) - 1.0) * np.minimum(ax, ay) + r
+    ends = np.maximum(z - (WRIST_END - r), (-FOREARM + r) - z)
+    q = np.stack([sec, ends], 1)
+    return np.linalg.norm(np.maximum(q, 0), axis=1) + np.minimum(q.max(axis=1), 0) - r
+
+
 def _smin(a, b, k):
     h = np.clip(0.5 + 0.5 * (b - a) / k, 0, 1)
     return b + (a - b) * h - k * h * (1 - h)
@@ -109,8 +137,7 @@ def sdf(P: np.ndarray) -> np.ndarray:
     ch = chains()
     palm = _sd_round_box(P, np.array([0.0, -0.001, 0.047]), (0.0135, 0.040, 0.050), 0.012)
     d = palm
-    fore = _sd_round_cone(P, np.array([0.0, 0.0, 0.01]), np.array([0.0, 0.0, -FOREARM]), 0.024, 0.030)
-    d = _smin(d, fore, 0.015)
+    d = _smin(d, _sd_forearm(P), 0.015)
     for name in ("index", "middle", "ring", "pinky"):
         f = np.min([_sd_round_cone(P, *s) for s in ch[name]], axis=0)
         d = _smin(d, f, 0.007)
@@ -130,7 +157,12 @@ def build_mesh(step: float = 0.003):
     vol = sdf(G.reshape(-1, 3)).reshape(G.shape[:3])
     verts, faces, _, _ = marching_cubes(vol, 0.0, spacing=(step, step, step))
     verts += lo
-    mesh = trimesh.Trimesh(verts, faces[:, ::-1], process=True)
+    mesh = trimesh.Trimesh(verts, faces, process=True)
+    if mesh.volume < 0:
+        # marching cubes winds its triangles for the side of higher values, the outside of a signed distance
+        # field: turned inside out, the renderer culls the skin's near side and draws its far side, so the
+        # camera sees the palm through the back of the hand (and depth and stereo see the far surface)
+        mesh.invert()
     trimesh.smoothing.filter_taubin(mesh, iterations=10)
     return np.asarray(mesh.vertices), np.asarray(mesh.faces)
 
@@ -140,7 +172,7 @@ def bone_weights(V: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     ch = chains()
     bones, dists = [], []
     palm = _sd_round_box(V, np.array([0.0, -0.001, 0.047]), (0.0135, 0.040, 0.050), 0.012)
-    fore = _sd_round_cone(V, np.array([0.0, 0.0, 0.01]), np.array([0.0, 0.0, -FOREARM]), 0.024, 0.030)
+    fore = _sd_forearm(V)
     bones.append("hh_palm")
     dists.append(np.minimum(palm, fore) + 0.004)
     for name, segs in ch.items():
