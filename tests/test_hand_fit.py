@@ -57,6 +57,23 @@ def test_forward_kinematics_has_the_shapes_bone_lengths():
     np.testing.assert_allclose(back[:, 6:], np.clip(pose.numpy()[:, 6:], hm._LO[6:], hm._HI[6:]), atol=1e-6)
 
 
+def test_initial_angles_of_a_fist_flexed_past_90_degrees_at_the_knuckles():
+    """A knuckle flexed past 90 degrees points the finger back under the palm: the initial guess keeps it
+    flexed (1.7 rad), not abducted by 180 degrees and flexed 1.44 rad the other way round."""
+    import torch
+
+    model = hm.SkeletonModel(hm.SkeletonShape(hm.DEFAULT_BONE_LENGTHS))
+    pose = np.zeros((3, hm.N_ANGLES))
+    for f in range(4):
+        a = 6 + 4 * f
+        pose[:, a] = [-0.1, 0.0, 0.1]
+        pose[:, a + 1], pose[:, a + 2], pose[:, a + 3] = [1.2, 1.7, 1.75], 1.5, 1.2
+    pose[:, 1] = [0.3, 1.0, 1.15]  # the thumb's base flexed across the palm
+    back = model.init_pose(model.local_joints(torch.tensor(pose)).numpy())
+    np.testing.assert_allclose(back[:, 6:], pose[:, 6:], atol=1e-6)
+    np.testing.assert_allclose(back[:, :2], pose[:, :2], atol=1e-6)
+
+
 def test_stereo_fit_recovers_shape_and_pose():
     rng = np.random.default_rng(1)
     shape, pose, J = true_sequence()

@@ -235,6 +235,19 @@ def _thumb_rest_frame(cmc_dir: np.ndarray) -> np.ndarray:
     return np.stack([d, e2, e3], axis=-1)
 
 
+def _abduction_flexion(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Angles (abduction about the dorsal axis, then flexion about the turned lateral axis) that point a
+    bone along `d` (N, 3), given in its rest frame: d = (cos f cos a, cos f sin a, -sin f).
+
+    Two angle pairs do that, (a, f) and (a + pi, pi - f); the abduction is taken within +-90 degrees,
+    so a finger flexed past 90 degrees at its knuckle (a fist) starts flexed past 90 degrees, not
+    abducted by 180 degrees and flexed less than 90 (a start the fit does not recover from)."""
+    a = np.arctan2(d[:, 1], d[:, 0])
+    a = np.where(np.abs(a) > np.pi / 2, a - np.pi * np.sign(a), a)
+    f = np.arctan2(-d[:, 2], d[:, 0] * np.cos(a) + d[:, 1] * np.sin(a))
+    return a, f
+
+
 class SkeletonModel:
     """The fixed-shape kinematic skeleton: pose (T, 22) angles -> hand-local joints (T, 21, 3)."""
 
@@ -299,8 +312,7 @@ class SkeletonModel:
             F0 = self.rest_frames[f]
             a = 6 + 4 * f
             d1 = _unit(local[:, base + 1] - local[:, base]) @ F0  # in the finger's rest frame
-            pose[:, a] = np.arctan2(d1[:, 1], d1[:, 0])  # abduction
-            pose[:, a + 1] = np.arctan2(-d1[:, 2], np.hypot(d1[:, 0], d1[:, 1]))  # flexion
+            pose[:, a], pose[:, a + 1] = _abduction_flexion(d1)
             # the hinge axis: the rest lateral axis turned by the abduction
             ab = pose[:, a]
             axis = np.stack([-np.sin(ab), np.cos(ab), np.zeros_like(ab)], -1) @ F0.T
@@ -309,8 +321,7 @@ class SkeletonModel:
                 w = _unit(local[:, base + k] - local[:, base + k - 1])
                 pose[:, a + k] = np.arctan2(np.sum(np.cross(u, w) * axis, -1), np.sum(u * w, -1))
         d1 = _unit(local[:, 2] - local[:, 1]) @ self.thumb_frame
-        pose[:, 0] = np.arctan2(d1[:, 1], d1[:, 0])
-        pose[:, 1] = np.arctan2(-d1[:, 2], np.hypot(d1[:, 0], d1[:, 1]))
+        pose[:, 0], pose[:, 1] = _abduction_flexion(d1)
         for k, idx in ((3, 4), (4, 5)):
             u = _unit(local[:, k - 1] - local[:, k - 2])
             w = _unit(local[:, k] - local[:, k - 1])
