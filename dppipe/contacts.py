@@ -410,8 +410,9 @@ def grasp_contacts(
     about 1 cm off elsewhere); the hand as a whole is tracked better than any one fingertip. A grasp is
     a run of frames in which `fingers` fingertips are near the object (hysteresis with `on_m` /
     `off_m` on the `fingers`-th smallest of the five distances: one fingertip brushing past is no
-    grasp), or the object moves (`carried` runs: only a hand moves it); breaks shorter than
-    `gap_frames` are closed and grasps shorter than `min_frames` dropped. Each finger then touches
+    grasp), or the object moves (`carried` runs: only a hand moves it); a grasp ends only once the
+    distance has stayed beyond `off_m` for `gap_frames` frames, breaks shorter than `gap_frames` are
+    closed and grasps shorter than `min_frames` dropped. Each finger then touches
     through the whole grasp if its median distance over the grasp is below `finger_m`, unless it is
     curled in: its median `curl` (T, F) over the grasp (`finger_curl`: the fingertip's distance from
     the wrist over its usual, extended one) below `curl_below` while its median distance is not below
@@ -427,6 +428,16 @@ def grasp_contacts(
     nearest = np.where(np.isfinite(srt), srt, np.nan)  # the fingers-th nearest fingertip's distance
     phase = hysteresis(nearest[:, None], on_m, off_m, max_gap_frames=max_gap_frames, hidden=hidden,
                        max_hidden_frames=max_hidden_frames)[:, 0]
+    # a grasp ends only where the fingertips stay beyond off_m for gap_frames frames in a row (unknown
+    # frames count as beyond): one frame of a badly tracked fingertip or a lost object does not end it,
+    # nor does the need to come within on_m again
+    beyond = ~(nearest <= off_m)
+    for s, e in _runs(phase):
+        t, run = e, 0
+        while t < T and run < gap_frames:
+            run = run + 1 if beyond[t] else 0
+            t += 1
+        phase[e : t - run] = True
     for s, e in carried:
         phase[s:e] = True
     phase = enforce_durations(phase[:, None], min_on_frames=min_frames, min_off_frames=gap_frames)[:, 0]
@@ -468,10 +479,10 @@ def propose_contacts(
     *,
     grasp: bool = True,
     grasp_on_m: float = 0.02,
-    grasp_off_m: float = 0.06,
+    grasp_off_m: float = 0.035,
     grasp_fingers: int = 3,
     finger_m: float = 0.1,
-    grasp_gap_frames: int = 20,
+    grasp_gap_frames: int = 6,
     grasp_min_frames: int = 10,
     carry_moved_m: float = 0.015,
     carry_hand_tol: float | None = 1.5,
@@ -532,7 +543,10 @@ def propose_contacts(
     if template:
         tmpl, tracked = track_template(pts)
         if tracked.any():
-            whole, trusted = tmpl, tracked
+            # where the template does not fit but the object is well seen, what is seen places it
+            own = seen & ~occluded & ~tracked
+            whole = np.concatenate([tmpl, np.where(own[:, None, None], pts, np.nan)], axis=1)
+            trusted = tracked | own
             occluded = occluded & ~tracked
     if follow:
         whole = follow_hand(whole, trusted, hand_reference(kp, hand_valid), moved_m=moved_m)

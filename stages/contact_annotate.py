@@ -53,13 +53,17 @@ class Params(Frozen):
     grasp_on_m: float = Field(
         0.02, gt=0, description="grasp: starts when grasp_fingers fingertips are within this distance (m) of the target."
     )
-    grasp_off_m: float = Field(0.06, gt=0, description="grasp: ends when they are beyond this distance (m); >= grasp_on_m.")
+    grasp_off_m: float = Field(
+        0.035, gt=0, description="grasp: ends when they have stayed beyond this distance (m) for grasp_gap_frames; >= grasp_on_m."
+    )
     grasp_fingers: int = Field(3, ge=1, le=5, description="grasp: how many fingertips must be near (one brushing past is none).")
     finger_m: float = Field(
         0.1, gt=0, description="grasp: a finger touches through the grasp if its median distance over it is below this (m); "
         "large, because fingertips hidden in a grasp are tracked centimetres off."
     )
-    grasp_gap_frames: int = Field(20, ge=0, description="grasp: breaks shorter than this many frames are closed.")
+    grasp_gap_frames: int = Field(
+        6, ge=0, description="grasp: it ends only after this many frames beyond grasp_off_m; shorter breaks are closed."
+    )
     grasp_min_frames: int = Field(10, ge=1, description="grasp: grasps shorter than this many frames are dropped.")
     carry_moved_m: float = Field(
         0.015, gt=0, description="grasp: the target is carried where its centre 5 frames on is this far (m) from 5 frames back."
