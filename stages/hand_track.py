@@ -26,8 +26,8 @@ Backends:
 Hand models: `skeleton` (the default kinematic skeleton: 20 bone lengths, 22 joint angles) or `mano`
 (the MANO_RIGHT.pkl you downloaded from mano.is.tue.mpg.de, betas fitted to the measured bone lengths).
 
-A frame with no hand, or whose fit disagrees with the landmarks, is invalid: NaN joints, valid False,
-confidence 0. Interpolation across short gaps happens only with `fill_gaps > 0`, and every filled frame
+A frame with no hand, whose detection has the other hand's geometry (`mirrored_margin`), or whose fit
+disagrees with the landmarks, is invalid: NaN joints, valid False, confidence 0. Interpolation across short gaps happens only with `fill_gaps > 0`, and every filled frame
 is flagged in `interpolated` (and has confidence 0).
 """
 
@@ -105,6 +105,14 @@ class Params(Frozen):
     both_views: bool = Field(
         True, description="Stereo: fit only frames where both views found the hand (one view cannot fix the depth)."
     )
+    mirrored_margin: float | None = Field(
+        0.3,
+        description="A detection whose 3D geometry (triangulated, depth-lifted or the detector's own) is that of the "
+        "other hand by more than this chirality score (see dppipe.vision.handmodel.chirality_score; a curled hand "
+        "scores 1-2) is MediaPipe's mirror confusion (the back of a curled hand taken for the other hand's palm: "
+        "thumb and pinky change sides) and stays invalid. None: such frames are fitted as they are. On synthesized "
+        "demos 25% of the valid frames were such, with 37 mm median six-keypoint error against 15; on the real clips none.",
+    )
     mirror_left: bool = Field(True, description="vitra-import: mirror a left hand into a right-hand frame (camera x -> -x).")
 
     # --- the fit (residual / sigma for each term; see dppipe.vision.handmodel.FitWeights) ---
@@ -179,7 +187,7 @@ def _vitra_files(p: Params) -> list[Path]:
 @register
 class HandTrack(Stage):
     name = "hand_track"
-    version = "1"
+    version = "2"  # 2: mirrored detections invalid, fist-safe initial angles
     Params = Params
     mode = "episode"
     doc = "Six hand keypoints (T, 6, 3) and 21 joints in the world frame from a fixed-shape hand model."
@@ -291,6 +299,7 @@ class HandTrack(Stage):
         res = H.track_from_candidates(
             left, src.K, right, K_r, T_rl, depth_xyz=depth_xyz, side=p.hand, model=p.hand_model,
             mano_path=_resolve(p.mano) if p.mano else None, weights=p.weights(stereo), both_views=p.both_views,
+            mirror_margin=p.mirrored_margin,
             progress=lambda f, m: ctx.progress(0.6 + 0.4 * f, m),
         )  # fmt: skip
         fit = res.fit
@@ -318,6 +327,7 @@ class HandTrack(Stage):
             "valid_fraction": float(fit.valid.mean()) if T else 0.0,
             "reproj_px_median": float(np.nanmedian(fit.reproj_px)) if np.isfinite(fit.reproj_px).any() else None,
             "bone_cv_raw": raw_cv,
+            "mirrored_fraction": float(res.mirrored.mean()) if T and res.mirrored is not None else 0.0,
             "interpolated_frames": int(fit.interpolated.sum()),
         }
         attrs = {

@@ -159,3 +159,27 @@ def test_triangulation_and_placement_round_trip():
     assert np.abs(H.epipolar_px(F, project(J, K), project(J, K, T_RL))).max() < 1e-6
     placed = hm.place_relative(J[0] - J[0, 0] + 1.0, project(J[0], K), K)
     np.testing.assert_allclose(placed, J[0], atol=1e-9)
+
+
+def test_a_mirrored_detection_is_invalid_not_fitted():
+    """Frames where the detector's hand has the other hand's geometry (MediaPipe's mirror confusion on a
+    curled hand) stay invalid; the rest of the right hand's sequence is fitted as before."""
+    _, _, Jr = true_sequence(T=20)
+    _, _, Jl = true_sequence(T=20, side="left")
+    J = Jr.copy()
+    J[8:12] = Jl[8:12]  # four frames of a left hand's geometry where the right hand is
+
+    def cands(T_view):
+        uv = project(J, K, T_view)
+        return [[H.Candidate(uv[t], J[t] - J[t, :1], 0.9, "Right")] for t in range(len(J))]
+
+    args = (cands(np.eye(4)), K, cands(T_RL), K, T_RL)
+    res = H.track_from_candidates(*args, mirror_margin=0.3)
+    assert res.fit.handedness == "right"
+    assert res.mirrored[8:12].all() and not res.mirrored[:8].any() and not res.mirrored[12:].any()
+    assert not res.fit.valid[8:12].any() and np.isnan(res.fit.joints[8:12]).all()
+    assert res.fit.valid[:8].all() and res.fit.valid[12:].all()
+    ok = res.fit.valid
+    assert np.median(np.linalg.norm(res.fit.joints[ok] - Jr[ok], axis=-1)) < 0.004
+    assert res.detected.all()  # the detector did see a hand: detection and validity stay apart
+    assert not H.track_from_candidates(*args, mirror_margin=None).mirrored.any()  # the rule can be switched off

@@ -395,6 +395,7 @@ class TrackResult:
     detected: np.ndarray  # (T,) hand found in the left view
     detected_right: np.ndarray | None
     labels: list[str | None]
+    mirrored: np.ndarray | None = None  # (T,) detections rejected as the other hand's geometry (`mirror_margin`)
 
 
 def track_from_candidates(
@@ -409,6 +410,7 @@ def track_from_candidates(
     mano_path: str | Path | None = None,
     weights: hm.FitWeights = hm.FitWeights(),
     both_views: bool = True,
+    mirror_margin: float | None = None,
     progress: Progress | None = None,
 ) -> TrackResult:
     """From per-frame detector candidates to the fitted fixed-shape hand (left camera frame).
@@ -479,11 +481,29 @@ def track_from_candidates(
             handedness = "left" if votes and votes.count("Left") > votes.count("Right") else "right"
             source = "mediapipe-label"
 
+    # a detection whose own geometry is that of the other hand is a mirrored one (MediaPipe took the back
+    # of a curled hand for the palm of the other hand: thumb and pinky change sides): it is not fitted and
+    # stays invalid, and it counts for neither the shape nor the start of its neighbours
+    raw_world, uv_seen_raw = world, uv_seen
+    mirrored = np.zeros(T, bool)
+    if mirror_margin is not None:
+        sgn = 1.0 if handedness == "right" else -1.0
+        with np.errstate(invalid="ignore"):
+            mirrored = np.asarray(sgn * hm.chirality_score(geo) < -mirror_margin)
+        if mirrored.any():
+            drop = mirrored[:, None, None]
+            uv_views = [np.where(drop, np.nan, u) for u in uv_views]
+            uv_seen = np.where(drop, np.nan, uv_seen)
+            world = np.where(drop, np.nan, world)
+            metric = np.where(drop, np.nan, metric)
+            if xyz is not None:
+                xyz = np.where(drop, np.nan, xyz)
+
     if not detected.any():
         shape = hm.SkeletonShape(hm.DEFAULT_BONE_LENGTHS.copy(), scale_source="default")
         fit = hm.fit_sequence(hm.HandObservations(uv_views, None, None, score), views,
                               hm.SkeletonModel(shape), handedness, weights)  # fmt: skip
-        return TrackResult(fit, shape, source, info, world, world.copy(), xyz, detected, det_r, labels)
+        return TrackResult(fit, shape, source, info, world, world.copy(), xyz, detected, det_r, labels, mirrored)
 
     shape = hm.estimate_shape(metric, handedness, scale_source)
     if model == "mano":
@@ -500,11 +520,12 @@ def track_from_candidates(
     s_fit = float(np.median(hand_model.bone_lengths() / ratio)) if np.isfinite(ratio).all() else 1.0
     init = np.full((T, 21, 3), np.nan)
     for t in np.flatnonzero(detected):
-        raw_placed[t] = hm.place_relative(world[t], uv_seen[t], K, 1.0)
-        init[t] = hm.place_relative(world[t], uv_seen[t], K, s_fit)
+        raw_placed[t] = hm.place_relative(raw_world[t], uv_seen_raw[t], K, 1.0)
+        if not mirrored[t]:
+            init[t] = hm.place_relative(world[t], uv_seen[t], K, s_fit)
     if xyz is not None and scale_source == "triangulated":
         tri_ok = np.isfinite(xyz).all(axis=(1, 2))
         init[tri_ok] = xyz[tri_ok]
     obs = hm.HandObservations(uv_views, xyz, world, score)
     fit = hm.fit_sequence(obs, views, hand_model, handedness, weights, init_xyz=init, progress=progress)
-    return TrackResult(fit, shape, source, info, world, raw_placed, xyz, detected, det_r, labels)
+    return TrackResult(fit, shape, source, info, raw_world, raw_placed, xyz, detected, det_r, labels, mirrored)
