@@ -8,7 +8,8 @@ annotator (dppipe.annotate) lets a person correct it.
 
 The proposal:
 
-1. the object: depth-lifted points cover only the side the camera sees and the hand hides the part it
+1. the object: frames whose points jump away and back (a mask that slipped) are dropped
+   (`drop_jumps`); depth-lifted points cover only the side the camera sees and the hand hides the part it
    touches, so the object as first seen is carried along by registering it to each frame
    (`track_template`); where it is neither tracked nor well seen (a holding hand hides what it holds)
    it is put where it must be, at rest or carried with the hand (`follow_hand`); a mirrored back side
@@ -151,6 +152,31 @@ def complete_back(points: np.ndarray, camera: np.ndarray | None = None) -> np.nd
         mirrored = p + (2.0 * (centre_depth - depth))[:, None] * u
         back[t, good] = mirrored + cam[t]
     return np.concatenate([pts, back, 0.5 * (pts + back)], axis=1)
+
+
+def drop_jumps(points: np.ndarray, jump_m: float = 0.05, window: int = 10) -> np.ndarray:
+    """Drop frames whose points jumped away from where the object is just before and after.
+
+    A mask that slips to something else for a few frames (the hand passing over the object, the table)
+    puts the object's points centimetres away and back again; a real object, carried or not, moves
+    smoothly. A frame whose points' median is more than `jump_m` from the running median of the medians
+    over `window` frames either side is set to NaN.
+
+    points: (T, N, 3) NaN where invalid. Returns a copy.
+    """
+    pts = np.asarray(points, dtype=np.float64).copy()
+    T = pts.shape[0]
+    good = np.isfinite(pts).all(-1)
+    cent = np.full((T, 3), np.nan)
+    for t in np.flatnonzero(good.sum(1) >= 3):
+        cent[t] = np.median(pts[t][good[t]], axis=0)
+    have = np.isfinite(cent).all(1)
+    for t in np.flatnonzero(have):
+        lo, hi = max(0, t - window), min(T, t + window + 1)
+        near = cent[lo:hi][have[lo:hi]]
+        if len(near) >= 3 and np.linalg.norm(cent[t] - np.median(near, axis=0)) > jump_m:
+            pts[t] = np.nan
+    return pts
 
 
 def _kabsch(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -487,6 +513,7 @@ def propose_contacts(
     carry_moved_m: float = 0.015,
     carry_hand_tol: float | None = 1.5,
     curl_below: float = 0.6,
+    jump_m: float = 0.08,
     on_m: float = 0.03,
     off_m: float = 0.04,
     k: int = 4,
@@ -504,7 +531,8 @@ def propose_contacts(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Contact proposals for one episode and one target object.
 
-    The object: its points where valid; `template`: plus the object as first seen, registered to each
+    The object: its points where valid, less frames whose points jump more than `jump_m` away from
+    where the object is just before and after (`drop_jumps`, 0 = off); `template`: plus the object as first seen, registered to each
     frame (`track_template`), so that the parts the hand hides still count; `follow`: frames where it
     is neither tracked nor well seen (visible size, the geometric mean of its half-extents, below
     `occluded_below` times the episode's usual size) get it where it must be, at rest or carried by the
@@ -527,6 +555,8 @@ def propose_contacts(
     pts = np.asarray(points, dtype=np.float64)
     if points_valid is not None:
         pts = np.where(np.asarray(points_valid, bool)[:, None, None], pts, np.nan)
+    if jump_m > 0:
+        pts = drop_jumps(pts, jump_m)
     ext = visible_extent(pts, camera)  # (T, 2)
     seen = np.isfinite(ext).all(1)
     size = np.sqrt(np.prod(ext, axis=1))

@@ -5,11 +5,12 @@ contact head to the policy (paper, "Policy"). The paper has a person label it, a
 demonstration, and notes it can be inferred from fingertip-object proximity. This stage does both:
 
 - `mode: auto` proposes labels from the hand keypoints and the target's object points
-  (`dppipe.contacts.propose_contacts`: the object as first seen carried along by ICP, put where it must
-  be while the hand hides it (at rest, or carried with the hand), its unseen back side mirrored from the
-  visible points; mean distance from each fingertip to the k nearest points; by default one decision
-  per finger and grasp, a grasp being where three fingertips are near the object or the object moves;
-  or frame by frame with an on and a larger off threshold). The target is the object to be
+  (`dppipe.contacts.propose_contacts`: frames whose points jump away and back dropped, the object as
+  first seen carried along by ICP, put where it must be while the hand hides it (at rest, or carried
+  with the hand), its unseen back side mirrored from the visible points; mean distance from each
+  fingertip to the k nearest points; by default one decision per finger and grasp, a grasp being where
+  three fingertips are near the object or the object moves, and a finger touching through it if it is
+  near and not folded into the palm; or frame by frame with an on and a larger off threshold). The target is the object to be
   grasped: the first of the objects artifact's `names` (they come target-first from the instruction).
 - `mode: manual` stores labels a person made in the annotator (`dppipe annotate-contacts --serve`), and
   `mode: import` labels made elsewhere (`--import FILE`, CSV or JSON intervals). The labels live in the
@@ -34,7 +35,7 @@ Finger = Literal["thumb", "index", "middle", "ring", "pinky"]
 
 PROPOSAL_PARAMS = (
     "grasp", "grasp_on_m", "grasp_off_m", "grasp_fingers", "finger_m", "grasp_gap_frames", "grasp_min_frames",
-    "carry_moved_m", "carry_hand_tol", "curl_below", "on_m", "off_m", "k", "min_on_frames", "min_off_frames", "max_gap_frames", "max_hidden_frames",
+    "carry_moved_m", "carry_hand_tol", "curl_below", "jump_m", "on_m", "off_m", "k", "min_on_frames", "min_off_frames", "max_gap_frames", "max_hidden_frames",
     "occluded_below", "occluded_hold", "template", "follow", "moved_m", "back",
 )
 """The Params that `dppipe.contacts.propose_contacts` takes (mode auto)."""
@@ -75,6 +76,10 @@ class Params(Frozen):
     curl_below: float = Field(
         0.6, ge=0, lt=1, description="grasp: a finger whose tip stays nearer the wrist than this fraction of its extended "
         "reach (folded into the palm) does not touch, unless it is within grasp_on_m of the target (0 = no such check)."
+    )
+    jump_m: float = Field(
+        0.08, ge=0, description="Frames whose target points jump more than this (m) from the running median of their "
+        "centre over 10 frames either side are dropped (a mask that slipped to something else); 0 = off."
     )
     # The fingertip keypoint is the finger's end; a touch by the pad of the distal phalanx puts it
     # 1-3 cm from the surface.

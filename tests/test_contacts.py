@@ -380,6 +380,18 @@ def test_a_finger_folded_into_the_palm_takes_no_part_in_the_grasp():
     assert np.allclose(c[:50], 1.0) and np.isclose(c[60, 4], 0.08 / 0.18) and np.allclose(c[60, :4], 1.0)
 
 
+def test_points_that_jump_away_and_back_are_dropped():
+    T = 60
+    t = np.arange(T)[:, None, None]
+    rng = np.random.default_rng(2)
+    pts = rng.normal(scale=0.01, size=(T, 32, 3)) + np.array([0.0, 0.0, 0.5]) + t * np.array([0.004, 0, 0])  # carried
+    pts[20:24] += [0.0, 0.15, 0.0]  # the mask slipped to something else for four frames
+    out = C.drop_jumps(pts, jump_m=0.05, window=10)
+    gone = ~np.isfinite(out).all((1, 2))
+    assert gone[20:24].all() and not gone[:20].any() and not gone[24:].any()
+    assert np.array_equal(out[~gone], pts[~gone])
+
+
 def test_proposal_finds_a_grasp_the_hand_hides():
     # thumb and index close on the ball while the hand hides it, then carry it: the hidden object is
     # put where it must be, so the contacts start at the grasp, not when the ball reappears
