@@ -99,7 +99,7 @@ def test_diverse_mode_writes_captioned_episodes(tmp_path):
 
 
 def test_fingers_close_until_they_touch_or_stay_clear(ball_episode):
-    """Through the grasp each finger either touches the ball most of the time (it closed until its
+    """Through the grasp each finger either touches the ball nearly all the time (it closed until its
     fingertip met it; it lets go as the hand opens) or stays clear of it (it found nothing and curled
     in): none hovers at the surface."""
     _, ep = ball_episode
@@ -109,6 +109,9 @@ def test_fingers_close_until_they_touch_or_stay_clear(ball_episode):
     a, b = held[0], held[-1]
     frac = contacts[a:b].mean(0)
     gap = np.linalg.norm(joints[a:b][:, [4, 8, 12, 16, 20]] - centre[a:b, None], axis=-1) - 0.0335
-    assert ((frac > 0.75) | (frac < 0.05)).all(), frac
-    assert frac[0] > 0.75 and (frac > 0.75).sum() >= 3
+    assert ((frac > 0.9) | (frac < 0.05)).all(), frac
+    assert frac[0] > 0.9 and (frac > 0.9).sum() >= 3
     assert (np.median(gap[:, frac < 0.05], axis=0) > 0.015).all()
+    # one contact per finger and grasp: no flicker, no touching again while the hand opens and leaves
+    starts = (np.diff(contacts.astype(int), axis=0) == 1).sum(0) + contacts[0]
+    assert (starts <= 1).all(), starts

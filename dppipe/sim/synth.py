@@ -361,6 +361,9 @@ class Closing:
         h = dict(h)
         if seg.soften and self.release_from is None and any(self.state.values()):
             self.release_from = dict(self.last)
+        if self.release_from is not None and not seg.soften:  # opened: the script from here on
+            self.last = h
+            return h
         if self.release_from is not None:  # opening: from the last command to the script's release posture
             s = float(min_jerk(t / seg.duration)) if seg.duration > 0 else 1.0
             for k, v0 in self.release_from.items():
