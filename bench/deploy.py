@@ -180,7 +180,7 @@ def main() -> None:
     ap.add_argument("--diverse", type=int, help="pretraining episodes (default 12, quick 10)")
     ap.add_argument("--trials", type=int, help="closed-loop trials per object and start cell (default 1; paper 6)")
     ap.add_argument("--cells", help="closed-loop start cells (default 0,1,2,3; quick 0)")
-    ap.add_argument("--timeout", type=float, help="seconds per closed-loop trial (default 15, quick 10; paper 60)")
+    ap.add_argument("--timeout", type=float, help="seconds per closed-loop trial (default 30, quick 20; paper 60): at policy_fps 15 a demonstration plays at half speed")
     ap.add_argument("--steps", type=int, help="optimizer steps of each pretraining and fine-tuning (default 800, quick 100)")
     ap.add_argument("--policy-fps", type=float, help="deploy: chunk frames per second (default 30 x --replay-speed)")
     ap.add_argument("--control", choices=("replan", "ensemble"), default="replan", help="deploy: re-planning")
@@ -188,8 +188,15 @@ def main() -> None:
     ap.add_argument("--perception", choices=("stereo", "depth", "privileged"),
                     help="deploy perception (default: stereo for extracted data, depth for ground truth)")
     ap.add_argument("--tag", default="", help="a suffix for the checkpoint folder (a second training setup)")
-    ap.add_argument("--start", choices=("rest", "demo-mean"), default="rest",
+    ap.add_argument("--start", choices=("rest", "demo-mean"), default="demo-mean",
                     help="deploy: start at rest, or first move to the fine-tuning demonstrations' mean first hand")
+    ap.add_argument("--hand-noise", type=float, default=0.05,
+                    help="training: std of the noise on the hand input tokens, normalisation units (0: none, as before)")
+    ap.add_argument("--idle-m", type=float, default=0.001,
+                    help="training: metres per frame under which the hand rests; a pause's frames but its last start no sample (0: off)")
+    ap.add_argument("--hand-history", choices=("fk", "commanded"), default="fk",
+                    help="deploy: the hand token from the robot's FK (paper) or from the commanded keypoints")
+    ap.add_argument("--lr", type=float, default=5e-4, help="training: AdamW learning rate (default 5e-4)")
     ap.add_argument("--eval-only", action="store_true",
                     help="deploy the checkpoints an earlier run left in --work (another control setting on the same seeds)")
     args = ap.parse_args()
@@ -215,7 +222,7 @@ def main() -> None:
     steps_pre = steps_ft = args.steps or (100 if q else 800)
     cells = tuple(int(c) for c in args.cells.split(",")) if args.cells else ((0,) if q else (0, 1, 2, 3))
     trials = args.trials or 1
-    timeout = args.timeout or (10.0 if q else 15.0)
+    timeout = args.timeout or (20.0 if q else 30.0)
     speed = args.replay_speed
     archs = [a for a in args.archs.split(",") if a and a != "none"]
     bad = [a for a in archs if a not in ARCHS]
@@ -224,7 +231,8 @@ def main() -> None:
     variants = [v for v in args.variants.split(",") if v]
     objects = tuple(o for o in args.objects.split(",") if o)
     sizes = dict(n_layer=2, n_head=2, n_embd=64, pointnet_width=64, horizon=16)
-    opt = dict(batch_size=32, lr=5e-4, warmup_steps=50, checkpoint_every=10**6, val_samples=64, seed=0)
+    opt = dict(batch_size=32, lr=args.lr, warmup_steps=50, checkpoint_every=10**6, val_samples=64, seed=0,
+               hand_noise=args.hand_noise, idle_m=args.idle_m)
     work = Path(args.work or tempfile.mkdtemp(prefix="dppipe-bench-deploy-"))
     load = os.getloadavg()[0]
     t_all = time.perf_counter()
@@ -349,14 +357,18 @@ def main() -> None:
     perception = args.perception or ("stereo" if extracted else "depth")
     cfg = DeployConfig(timeout_s=timeout, policy_fps=args.policy_fps or 30.0 * speed, perception=perception,
                        observe="target+container" if extracted else "target", resolution=res, control=args.control,
-                       replan_every=args.replan_every, start_keypoints=start)
+                       replan_every=args.replan_every, start_keypoints=start, hand_history=args.hand_history,
+                       start="rest" if args.start == "rest" else "demonstrations")
     rows = {}
     runs = [(a, "pick-place", a) for a in archs] + [("dpp", v, f"dpp-{v}") for v in variants]
     for arch, task, row in runs:
         proto = Protocol(task=task, objects=objects, cells=cells, trials_per_cell=trials, seed=0)
         t1 = time.perf_counter()
         names = list(kin.joint_names) if arch == "joint-space" else None
-        ev = evaluate(PolicyRunner(load_policy(ckpts[arch]), embed, joint_names=names), proto, cfg)
+        runner = PolicyRunner.load(ckpts[arch], embed=embed)  # with the checkpoint's frame stride and start hand
+        if names is not None:
+            runner.joint_names = names
+        ev = evaluate(runner, proto, cfg)
         wall = time.perf_counter() - t1
         counts = ev.counts()
         rows[row] = counts
@@ -366,7 +378,8 @@ def main() -> None:
                       resolution=list(res), control=cfg.control, replan_every=cfg.replan_every, start=args.start,
                       model=sizes,
                       steps_pretrain=steps_pre if arch in ("dpp", "no-ar") else 0, steps_finetune=steps_ft,
-                      batch_size=opt["batch_size"], lr=opt["lr"], demos_finetune=len(demos),
+                      batch_size=opt["batch_size"], lr=opt["lr"], hand_noise=opt["hand_noise"], idle_m=opt["idle_m"],
+                      hand_history=cfg.hand_history, demos_finetune=len(demos),
                       demos_pretrain=len(diverse) if arch in ("dpp", "no-ar") else 0,
                       s_per_trial=round(wall / len(ev.success), 1), load_avg_start=round(load, 1),
                       demos_per_object=n_per_object, **data_notes)

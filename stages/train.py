@@ -25,6 +25,7 @@ A killed run resumes from its last state (`<store>/.resume/train/<key>/`) with i
 
 from __future__ import annotations
 
+import os
 import shutil
 import tempfile
 from pathlib import Path
@@ -72,6 +73,18 @@ class Params(Frozen):
         None, description="BCE positive-class weight per finger; default negatives/positives in the labels."
     )
 
+    # --- robustness of the rollout (not in the paper; 0 turns each off) ---
+    hand_noise: float = Field(
+        0.0, ge=0, description="Std of Gaussian noise on the hand input tokens (observed and teacher-forced), in "
+        "normalisation units (about 9 cm on pick and place); targets stay clean, so the model learns to return "
+        "to the demonstrated motion from a perturbed hand instead of compounding its own errors."
+    )
+    idle_m: float = Field(
+        0.0, ge=0, description="Metres per frame under which the hand rests: frames inside a pause, except its "
+        "last, start no sample (a policy seeing one hand frame cannot know how long it has rested, and learns to "
+        "stay where a demonstration paused)."
+    )
+
     # --- bookkeeping ---
     checkpoint_every: int = Field(500, ge=1, description="Steps between resumable states.")
     val_samples: int = Field(512, ge=1, description="Held-out samples for the final val metrics.")
@@ -115,9 +128,17 @@ class Train(Stage):
         work = _resume_dir(ds, ctx)
         kw = p.model_dump(exclude={"stage", "arch", *SIZE_FIELDS})
         language = ds.attrs.get("language", "minilm")
-        res = train(arrays, work, stage=p.stage, arch=p.arch, init=init, sizes=p.sizes(), progress=ctx.progress,
-                    log_every=max(1, min(50, p.steps // 100)), language=language,
-                    joint_names=ds.attrs.get("joint_names"), **kw)
+        import torch
+
+        threads = torch.get_num_threads()
+        if not torch.cuda.is_available():  # small batches on a shared CPU: threads only wait on each other
+            torch.set_num_threads(int(os.environ.get("DPPIPE_TRAIN_THREADS", "1")))
+        try:
+            res = train(arrays, work, stage=p.stage, arch=p.arch, init=init, sizes=p.sizes(), progress=ctx.progress,
+                        log_every=max(1, min(50, p.steps // 100)), language=language,
+                        joint_names=ds.attrs.get("joint_names"), **kw)
+        finally:
+            torch.set_num_threads(threads)
         # move the results out of the resume folder (into the run's scratch) and drop it
         keep = Path(ctx.scratch or tempfile.mkdtemp(prefix="dppipe-train-"))
         files = {}

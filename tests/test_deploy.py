@@ -261,3 +261,63 @@ def test_replay_demo_sets_the_scene_from_ground_truth(tmp_path):
     assert res.reason == "demo-end" and not res.success and res.tracking_mm < 5.0
     with pytest.raises(ConfigError, match="not a synthesized ground truth"):
         load_demo(tmp_path / "nothing")
+
+
+# --- the hand token and the start ------------------------------------------------------------------------
+
+
+class _Recorder:
+    """A policy stand-in: records the hand it is shown and asks to move the hand 2 cm along x per chunk."""
+
+    def __init__(self, start_hand=None):
+        self.cfg = PolicyConfig(**TINY)
+        self.start_hand = start_hand
+        self.hands = []
+
+    def predict(self, *, hand, **_):
+        from dppipe.policy.inference import Chunk
+
+        self.hands.append(np.array(hand[-1]))
+        H = self.cfg.horizon
+        step = np.linspace(0.005, 0.02, H)[:, None, None] * np.array([1.0, 0.0, 0.0])
+        return Chunk((hand[-1][None] + step).astype(np.float32), np.zeros((H, 5), np.float32))
+
+
+def test_hand_history_commanded_feeds_the_plan_and_fk_the_robot():
+    cfgs = {h: DeployConfig(timeout_s=0.6, resolution=RES, policy_fps=20.0, hand_history=h, start="rest")
+            for h in ("fk", "commanded")}
+    seen = {}
+    for h, cfg in cfgs.items():
+        pol = _Recorder()
+        env = RobotEnv("pick-place", "ball", cell=0, seed=2, resolution=RES)
+        run_trial(pol, env, cfg, seed=2)
+        seen[h] = np.stack(pol.hands)  # (calls, 6, 3)
+    assert len(seen["fk"]) == len(seen["commanded"]) == 3
+    np.testing.assert_allclose(seen["fk"][0], seen["commanded"][0])  # both start from the robot's FK at rest
+    # commanded: each call sees exactly where the last chunk ended (2 cm further along x every call)
+    np.testing.assert_allclose(np.diff(seen["commanded"][:, :, 0], axis=0), 0.02, atol=1e-6)
+    # fk: the robot's own keypoints, which lag the plan and do not keep its shape exactly
+    assert not np.allclose(seen["fk"][1:], seen["commanded"][1:], atol=1e-3)
+
+
+def test_start_demonstrations_homes_to_the_checkpoints_first_hand():
+    from dppipe.sim.deploy import start_pose
+
+    env = RobotEnv("pick-place", "ball", cell=0, seed=6, resolution=RES)
+    goal = env.keypoints() + np.array([0.04, -0.03, 0.02])
+    pol = _Recorder(start_hand=goal)
+    assert start_pose(pol, DeployConfig(resolution=RES, start="rest")) is None
+    np.testing.assert_allclose(start_pose(pol, DeployConfig(resolution=RES)), goal)  # the default
+    assert start_pose(_Recorder(start_hand=np.zeros(7)), DeployConfig(resolution=RES)) is None  # joint angles: rest
+    cfg = DeployConfig(resolution=RES, timeout_s=0.2, policy_fps=20.0, hand_history="commanded")
+    run_trial(pol, env, cfg, seed=6)
+    np.testing.assert_allclose(pol.hands[0], goal)  # the first hand token is the start hand itself
+    assert np.linalg.norm(env.keypoints()[0] - goal[0]) < 0.03  # and the robot went there
+
+
+def test_frame_stride_of_the_checkpoint_stretches_the_chunk():
+    pol = _Recorder()
+    pol.frame_stride = 2  # each chunk step is 2 demonstration frames: 4 steps span 8 frames at 20 fps
+    env = RobotEnv("pick-place", "ball", cell=1, seed=3, resolution=RES)
+    res = run_trial(pol, env, DeployConfig(timeout_s=1.0, resolution=RES, policy_fps=20.0, start="rest"), seed=3)
+    assert res.policy_calls == 3  # re-plan every 8 control steps instead of 4

@@ -157,3 +157,93 @@ def test_runner_on_raw_observations_matches_the_dataset_batch(pretrained, data):
     ref = runner.model.denormalise_hand(runner.model.generate(b)["hand"])[0].numpy()
     np.testing.assert_allclose(chunk.keypoints, ref, atol=1e-5)
     assert chunk.keypoints.shape == (8, 6, 3) and chunk.contact_prob is None
+
+
+# --- rollout robustness: pauses, input noise, the frame stride, the start hand -------------------------
+
+
+def test_idle_frames_are_a_pause_but_its_last_frame():
+    from dppipe.policy.dataset import idle_frames
+
+    x = np.array([0, 0, 0, 0, 1, 2, 3, 3, 3, 4, 4, 4], np.float64) * 0.01  # metres along x, two episodes
+    kp = np.zeros((12, 6, 3))
+    kp[:, :, 0] = x[:, None]
+    idle = idle_frames(kp, np.array([6, 12]), idle_m=0.001)
+    # episode 1: frames 0-2 rest and 3 is the pause's last; episode 2: 6-7 rest (8 moves on), 9-11 rest to the end
+    assert idle.tolist() == [True, True, True, False, False, False, True, True, False, True, True, False]
+    ds_all = PolicyDataset({**make_arrays(n=2, T=12, val_fraction=0.0)[0]}, split="all")
+    assert len(ds_all) == 24
+
+
+def test_dataset_skips_pause_starts_and_spaces_steps_by_the_stride():
+    arrays = make_arrays(n=2, T=30, val_fraction=0.0)[0]
+    kp = np.array(arrays["keypoints"])
+    kp[5:15] = kp[5]  # episode 0 rests over frames 5..14
+    arrays = {**arrays, "keypoints": kp}
+    ds = PolicyDataset(arrays, split="all", idle_m=0.001)
+    assert set(range(5, 14)).isdisjoint(ds.index) and 14 in ds.index and len(ds) == 60 - 9
+    s = PolicyDataset(arrays, split="all", horizon=4, n_obs=2, stride=3)
+    b, t = s.batch(np.array([20]))  # frame 20 of episode 0 (frames 0..29)
+    norm = lambda f: (kp[f].reshape(-1) - np.tile(s.mean, 6)) / s.scale  # noqa: E731
+    np.testing.assert_allclose(b["hand_obs"][0].numpy(), np.stack([norm(17), norm(20)]), atol=1e-5)
+    np.testing.assert_allclose(t["hand_fut"][0].numpy(), np.stack([norm(f) for f in (23, 26, 29, 29)]), atol=1e-5)
+
+
+def test_hand_noise_perturbs_the_inputs_only(data):
+    from dppipe.policy.train import add_hand_noise
+
+    b, t = _batch(data)
+    obs, fut = b["hand_obs"].clone(), t["hand_fut"].clone()
+    add_hand_noise(b, t, 0.1, np.random.default_rng(0))
+    assert torch.equal(t["hand_fut"], fut)  # the targets stay clean
+    d_obs, d_in = (b["hand_obs"] - obs).std().item(), (t["hand_fut_in"] - fut).std().item()
+    assert 0.07 < d_obs < 0.13 and 0.07 < d_in < 0.13
+    b2, t2 = _batch(data)
+    add_hand_noise(b2, t2, 0.1, np.random.default_rng(0))
+    assert torch.equal(b2["hand_obs"], b["hand_obs"]) and torch.equal(t2["hand_fut_in"], t["hand_fut_in"])
+    with pytest.raises(ConfigError, match="hand_noise must be >= 0"):
+        train(data, "unused", steps=1, hand_noise=-1.0)
+
+
+def test_noise_trained_rollout_tracks_its_demonstration_across_chunks(tmp_path):
+    """A tiny dpp overfit on one trajectory with a pause, run autoregressively over whole chunks on its
+    own predictions (the deploy loop's replanning without the robot): it must not stall in the pause and
+    must end near the demonstration's end. Trained without hand noise and pause skipping, the same model
+    drifts off or stays (the cause of the hovering robot)."""
+    from dppipe.policy.inference import PolicyRunner
+    from dppipe.policy.language import hashed_embed
+    from dppipe.policy.synthetic import make_episodes
+    from dppipe.policy.tokenize import tokenize
+
+    ep = make_episodes(1, seed=3, T=48)[0]
+    kp = np.array(ep.keypoints)
+    kp = np.concatenate([kp[:1].repeat(8, 0), kp])  # rest 8 frames before moving, as the demonstrations do
+    pts = np.concatenate([ep.points[:1].repeat(8, 0), ep.points])
+    con = np.concatenate([ep.contacts[:1].repeat(8, 0), ep.contacts])
+    import dataclasses
+
+    ep = dataclasses.replace(ep, keypoints=kp, points=pts, obj_valid=np.ones(pts.shape[:2], bool), contacts=con)
+    arrays, _ = tokenize([ep], embed=hashed_embed, val_fraction=0.0)
+    sizes = dict(n_layer=2, n_head=2, n_embd=32, pointnet_width=32, horizon=8)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # a tiny model: a second thread only waits
+    try:
+        r = train(arrays, tmp_path / "m", stage="finetune", arch="dpp", sizes=sizes, steps=int(os.environ.get("T_STEPS", 200)),
+                  batch_size=32, lr=2e-3, warmup_steps=20, checkpoint_every=10**6, val_samples=16,
+                  hand_noise=float(os.environ.get("T_NOISE", 0.05)), idle_m=float(os.environ.get("T_IDLE", 0.001)))
+    finally:
+        torch.set_num_threads(threads)
+    pol = PolicyRunner.load(r.weights, embed=hashed_embed)
+    np.testing.assert_allclose(pol.start_hand, kp[0], atol=1e-5)  # the checkpoint carries its first hand
+    hand, c, t, path = kp[0], con[0], 0, [kp[0]]
+    while t < len(kp) - 1:
+        ch = pol.predict(instruction=ep.instruction, obj_names=ep.obj_names, obj_points=pts[t], hand=hand[None],
+                         contacts=c[None])
+        n = min(8, len(kp) - 1 - t)
+        path += list(ch.keypoints[:n])
+        hand, c, t = ch.keypoints[n - 1], (ch.contact_prob[n - 1] > 0.5).astype(np.uint8), t + n
+    path = np.stack(path)
+    # every demonstrated wrist position is passed within 2 cm, and the rollout ends within 2 cm of the end
+    gap = np.linalg.norm(kp[:, None, 0] - path[None, :, 0], axis=-1).min(1)
+    assert gap.max() < 0.02, gap.max()
+    assert np.linalg.norm(path[-1, 0] - kp[-1, 0]) < 0.02

@@ -1,13 +1,18 @@
 """Training samples from a tokenized dataset (see `dppipe.policy.tokenize` for its arrays).
 
 A sample is one frame t of one episode: the observation (instruction, the objects at t, the extrinsics
-at t, the hand at t-n+1 .. t) and the targets (the hand at t+1 .. t+H). Steps before the episode start
+at t, the hand at t-n+1 .. t) and the targets (the hand at t+1 .. t+H); with `stride` k the steps are k
+frames apart (t-(n-1)k .. t, t+k .. t+Hk: a chunk spans k times as long; deploy reads the stride from
+the checkpoint). Steps before the episode start
 repeat its first frame; steps after its end repeat its last (the hand holds still), as in
 diffusion_policy's replay buffer. Targets at frames the tracker did not see are masked out of the loss.
 
 `action="joints"` (the joint-space baseline) uses the IK-retargeted joint angles (`joints`, (N, A)) as the
 hand token and target instead of the keypoints, normalised per joint (`joint_mean`, `joint_scale`);
 frames IK could not reach (`joints_valid` false) are neither sample starts nor supervised targets.
+
+`idle_m` > 0: frames inside a pause of the hand (no keypoint moving more than idle_m per frame), except
+its last, start no sample (see `idle_frames`; not in the paper).
 """
 
 from __future__ import annotations
@@ -25,6 +30,24 @@ REQUIRED = ("keypoints", "hand_valid", "points", "obj_valid", "obj_text", "text"
 JOINT_ARRAYS = ("joints", "joints_valid", "joint_mean", "joint_scale")  # the joint-space baseline's
 
 
+def idle_frames(keypoints: np.ndarray, episode_ends: np.ndarray, idle_m: float) -> np.ndarray:
+    """(N,) bool: frame t is idle when no keypoint moves more than `idle_m` metres from t to t+1: it is
+    inside a pause and not its last frame, from which the hand moves on (an episode's last frame is never
+    idle; nor is a frame without a hand).
+
+    A policy that sees only the current hand (n_obs 1) cannot tell how long the hand has rested: the
+    frames of a pause are the same observation with different futures (rest k more frames, then go), and
+    the L1-optimal prediction from it is to rest, so in the closed loop the robot stays there for good.
+    Starting samples only at a pause's last frame teaches it to go on; the targets keep their pauses."""
+    kp = np.asarray(keypoints, np.float64).reshape(len(keypoints), -1, 3)
+    step = np.linalg.norm(np.diff(kp, axis=0), axis=-1).max(-1)  # (N-1,) largest keypoint move to the next frame
+    still = np.zeros(len(kp), bool)
+    still[:-1] = step < idle_m  # np.nan < x is False: a frame without a hand is never idle
+    ends = np.asarray(episode_ends, np.int64)
+    still[ends - 1] = False  # no frame after an episode's last
+    return still
+
+
 class PolicyDataset:
     """Index of samples of one split, and a `batch(indices)` that gathers them as torch tensors.
 
@@ -34,7 +57,7 @@ class PolicyDataset:
 
     def __init__(self, arrays: Mapping[str, np.ndarray], *, split: str = "train", n_obs: int = 1,
                  horizon: int = 16, mean=None, scale=None, action: str = "keypoints",
-                 joint_mean=None, joint_scale=None):
+                 joint_mean=None, joint_scale=None, idle_m: float = 0.0, stride: int = 1):
         missing = [k for k in REQUIRED if k not in arrays]
         if missing:
             raise ConfigError(f"tokenized dataset lacks arrays {missing}; it has {sorted(arrays)}")
@@ -48,7 +71,9 @@ class PolicyDataset:
         if split not in ("train", "val", "all"):
             raise ConfigError(f"split '{split}' is not one of train, val, all")
         self.a = {k: np.asarray(v) for k, v in arrays.items()}  # views, no copies
-        self.n_obs, self.horizon = n_obs, horizon
+        if int(stride) < 1:
+            raise ConfigError(f"stride must be >= 1 frames, got {stride}")
+        self.n_obs, self.horizon, self.stride = n_obs, horizon, int(stride)
         self.mean = np.asarray(arrays["norm_mean"] if mean is None else mean, np.float32).reshape(3)
         self.scale = float(np.asarray(arrays["norm_scale"] if scale is None else scale).reshape(-1)[0])
         ends = np.asarray(arrays["episode_ends"], np.int64)
@@ -65,6 +90,8 @@ class PolicyDataset:
             keep &= ~is_val
         elif split == "val":
             keep &= is_val
+        if idle_m > 0:  # of each run of idle frames only the last (where the motion resumes) starts a sample
+            keep &= ~idle_frames(np.asarray(arrays["keypoints"]), ends, idle_m)
         self.index = np.flatnonzero(keep)  # frames that start a sample
         # normalised copies, made once
         if action == "joints":
@@ -107,9 +134,9 @@ class PolicyDataset:
 
         t = self.index[np.asarray(idx, np.int64)]  # (B,)
         s, e = self.ep_start[t], self.ep_end[t]
-        n, H = self.n_obs, self.horizon
-        hist = np.clip(t[:, None] + np.arange(-n + 1, 1), s[:, None], e[:, None] - 1)  # (B, n)
-        fut = np.clip(t[:, None] + np.arange(1, H + 1), s[:, None], e[:, None] - 1)  # (B, H)
+        n, H, k = self.n_obs, self.horizon, self.stride
+        hist = np.clip(t[:, None] + k * np.arange(-n + 1, 1), s[:, None], e[:, None] - 1)  # (B, n)
+        fut = np.clip(t[:, None] + k * np.arange(1, H + 1), s[:, None], e[:, None] - 1)  # (B, H)
         a = self.a
         obj_text = a["obj_text"][self.ep[t]]  # (B, K), -1 = empty
         pts = (a["points"][t].astype(np.float32) - self.mean) / self.scale  # (B, K, 128, 3)

@@ -33,11 +33,15 @@ class Chunk:
 
 
 class PolicyRunner:
-    def __init__(self, model, embed: Callable[[Sequence[str]], np.ndarray], joint_names: Sequence[str] | None = None):
+    def __init__(self, model, embed: Callable[[Sequence[str]], np.ndarray], joint_names: Sequence[str] | None = None,
+                 start_hand: np.ndarray | None = None, frame_stride: int = 1):
         self.model = model.eval()
         self.embed = embed
         self.cfg = model.cfg
         self.joint_names = None if joint_names is None else list(joint_names)
+        # the training episodes' mean first hand ((6, 3) keypoints, or (A,) joints), None if unknown
+        self.start_hand = None if start_hand is None else np.asarray(start_hand, np.float64)
+        self.frame_stride = int(frame_stride)  # demonstration frames per policy step (history and chunk)
 
     @property
     def joint_space(self) -> bool:
@@ -60,7 +64,8 @@ class PolicyRunner:
             embed = {"minilm": language.embed, "hashed": language.hashed_embed}.get(backend)
             if embed is None:
                 raise ConfigError(f"{file}: trained with language backend '{backend}', which this version lacks")
-        return cls(model, embed, extra.get("joint_names"))
+        return cls(model, embed, extra.get("joint_names"), extra.get("start_hand"),
+                   int((extra.get("train") or {}).get("frame_stride", 1)))
 
     def batch(self, *, instruction: str, obj_names: Sequence[str], obj_points: np.ndarray | None,
               hand: np.ndarray, contacts: np.ndarray | None = None, T_world_from_cam: np.ndarray | None = None,

@@ -219,7 +219,8 @@ class PointPolicy(nn.Module):
     (A = action_dim: 18 keypoint coordinates, or the joint angles of joint-space),
     contact_obs (B, n, 5) float {0, 1}.
     Targets: hand_fut (B, H, 18) normalised, fut_mask (B, H) bool, and for the contact loss
-    contact_fut (B, H, 5) with contact_mask (B, H) bool.
+    contact_fut (B, H, 5) with contact_mask (B, H) bool; optionally hand_fut_in (B, H, 18), the
+    teacher-forced inputs when they differ from hand_fut (training with input noise).
     """
 
     def __init__(self, cfg: PolicyConfig):
@@ -348,7 +349,8 @@ class PointPolicy(nn.Module):
         obs = self.embed_hand(batch["hand_obs"], batch.get("contact_obs"))  # (B, n, C)
         if cfg.causal:
             if targets is not None:
-                fut_in = targets["hand_fut"][:, : H - 1]  # (B, H-1, 18): teacher forcing
+                # teacher forcing: the ground truth, or a noised copy of it (`hand_fut_in`, training noise)
+                fut_in = targets.get("hand_fut_in", targets["hand_fut"])[:, : H - 1]  # (B, H-1, 18)
                 c_in = targets.get("contact_fut")
                 c_in = None if c_in is None else c_in[:, : H - 1]
             else:

@@ -56,6 +56,17 @@ class TrainConfig:
     log_every: int = 10
     eval_every: int = 0  # 0: only at the end
     val_samples: int = 512
+    # Gaussian noise on the hand input tokens (the observed hand and, for the causal archs, the
+    # teacher-forced future hands), std in normalisation units (the keypoint scale, ~9 cm on pick and
+    # place; joint-space: per-joint scale); the targets stay clean, so the model learns to pull a
+    # perturbed hand back onto the demonstrated motion instead of extrapolating its own errors (not in the paper)
+    hand_noise: float = 0.0
+    # metres per frame under which the hand rests: frames inside a pause, but its last, start no sample
+    # (a policy seeing one hand frame cannot tell how long it has rested; see dataset.idle_frames); 0: off
+    idle_m: float = 0.0
+    # frames between the policy's steps (history and chunk): k > 1 makes a chunk of H steps span k times
+    # the demonstration time (the deploy loop reads it from the checkpoint); 1: the demonstrations' rate
+    frame_stride: int = 1
 
     def __post_init__(self):
         if self.stage not in STAGES:
@@ -68,6 +79,12 @@ class TrainConfig:
             raise ConfigError(f"precision '{self.precision}' is not one of auto, bf16, fp32")
         if self.steps < 0 or self.batch_size < 1:
             raise ConfigError(f"steps ({self.steps}) must be >= 0 and batch_size ({self.batch_size}) >= 1")
+        if self.frame_stride < 1:
+            raise ConfigError(f"frame_stride must be >= 1 frames, got {self.frame_stride}")
+        if not self.idle_m >= 0:
+            raise ConfigError(f"idle_m must be >= 0 metres per frame, got {self.idle_m}")
+        if not self.hand_noise >= 0:
+            raise ConfigError(f"hand_noise must be >= 0 (a std in normalisation units), got {self.hand_noise}")
         if self.contact_pos_weight is not None and len(self.contact_pos_weight) != 5:
             raise ConfigError(f"contact_pos_weight needs 5 values, got {self.contact_pos_weight}")
 
@@ -211,6 +228,18 @@ def evaluate(model, ds, *, n_samples: int = 512, batch_size: int = 128, device="
 # --- the loop ----------------------------------------------------------------------------------------
 
 
+def add_hand_noise(batch: dict, targets: dict, std: float, rng: np.random.Generator) -> None:
+    """Noise the hand inputs of one training batch in place (new tensors, the dataset is untouched):
+    batch["hand_obs"] += N(0, std^2); targets["hand_fut_in"] = hand_fut + N(0, std^2), the teacher-forced
+    inputs of the causal archs. Targets (hand_fut) stay clean. Seeded by `rng`."""
+    import torch
+
+    for src, dst, where in (("hand_obs", "hand_obs", batch), ("hand_fut", "hand_fut_in", targets)):
+        x = batch[src] if where is batch else targets[src]
+        noise = torch.from_numpy(rng.standard_normal(tuple(x.shape)).astype(np.float32) * std).to(x.device)
+        where[dst] = x + noise
+
+
 def build_model(tc: TrainConfig, sizes: Mapping[str, Any], init: str | Path | None, ds_stats, joint_stats=None):
     """The model to train: fresh (`init` None) or from a pretrained checkpoint, with the contact channel
     added for fine-tuning. Returns (model, normalisation (mean, scale)). A joint-space model takes its
@@ -297,7 +326,7 @@ def train(
     model, (mean, scale) = build_model(tc, sizes, init, stats, joint_stats)
     model.to(device)
     cfg = model.cfg
-    ds_kw = dict(n_obs=cfg.n_obs, horizon=cfg.horizon, mean=mean, scale=scale)
+    ds_kw = dict(n_obs=cfg.n_obs, horizon=cfg.horizon, mean=mean, scale=scale, idle_m=tc.idle_m, stride=tc.frame_stride)
     if cfg.joint_space:
         ds_kw.update(action="joints", joint_mean=model.act_mean.cpu().numpy(), joint_scale=model.act_scale.cpu().numpy())
     train_ds = PolicyDataset(arrays, split="train", **ds_kw)
@@ -363,6 +392,8 @@ def train(
         idx = rng.integers(0, len(train_ds), tc.batch_size)[rank::world]
         torch.manual_seed(tc.seed * 1_000_003 + step)
         batch, tgt = train_ds.batch(idx, device)
+        if tc.hand_noise > 0:
+            add_hand_noise(batch, tgt, tc.hand_noise, np.random.default_rng([tc.seed, step, 1]))
         with torch.autocast(device.type, dtype=ac_dtype or torch.float32, enabled=ac_dtype is not None):
             _, losses = ddp_model(batch, tgt)
         opt.zero_grad(set_to_none=True)
@@ -421,14 +452,40 @@ def train(
                "normalisation": _norm_doc(model, mean, scale),
                "metrics": metrics}
         doc["language"] = language
+        doc["start_hand"] = first_hand(arrays, joints=cfg.joint_space)
         if cfg.joint_space:
             doc["joint_names"] = None if joint_names is None else list(joint_names)
         save_policy(model, out / WEIGHTS, {"train": doc["train"], "normalisation": doc["normalisation"],
-                                           "language": language, "joint_names": doc.get("joint_names")})
+                                           "language": language, "joint_names": doc.get("joint_names"),
+                                           "start_hand": doc["start_hand"]})
         (out / CONFIG).write_text(json.dumps(doc, indent=2, sort_keys=True, default=str))
     if world > 1:
         dist.barrier()
     return TrainResult(out, out / WEIGHTS, doc, metrics, history)
+
+
+def first_hand(arrays: Mapping[str, np.ndarray], joints: bool = False) -> list | None:
+    """The mean first hand of the training episodes (each one's first frame with a hand): six keypoints
+    [[x, y, z] x 6] in the world frame, or the joint angles for `joints`; None without one. Deploy can
+    start the robot there (`DeployConfig.start: demonstrations`), where the policy's first hand token is in
+    its training distribution."""
+    ends = np.asarray(arrays["episode_ends"], np.int64)
+    is_val = np.asarray(arrays["is_val"], bool)
+    valid = np.asarray(arrays["hand_valid"], bool)
+    key = "joints" if joints else "keypoints"
+    if key not in arrays:
+        return None
+    x = np.asarray(arrays[key], np.float64)
+    if joints and "joints_valid" in arrays:
+        valid = valid & np.asarray(arrays["joints_valid"], bool)
+    firsts = []
+    for e, (b, end) in enumerate(zip(np.r_[0, ends[:-1]], ends)):
+        ok = np.flatnonzero(valid[b:end])
+        if ok.size and not is_val[e]:
+            firsts.append(x[b + int(ok[0])])
+    if not firsts:
+        return None
+    return np.mean(firsts, axis=0).round(6).tolist()
 
 
 def _norm_doc(model, mean, scale) -> dict:

@@ -12,8 +12,10 @@ The closed loop (paper, "Deployment"), once per policy call:
    each object's name embedding and points (target first), identity extrinsics, the robot's six
    keypoints from forward kinematics of the current joint state as the hand token, and the last contact
    bits (the grip bits in force).
-   With `start_keypoints` (e.g. the training demonstrations' mean first frame) the robot first moves
-   there from rest, so its first hand token lies where the demonstrations' do.
+   With `start: demonstrations` (the default) the robot first moves from rest to the training episodes'
+   mean first hand (carried by the checkpoint), or to `start_keypoints` when given, so its first hand
+   token lies where the demonstrations' do. With `hand_history: commanded` the hand token is the
+   keypoints last commanded (the policy's own plan) instead of the FK (a deviation; see DeployConfig).
 3. The policy predicts a chunk of H future keypoint sets (and contact probabilities); each step of the
    chunk is one frame at `policy_fps` after the observation.
 4. At every control step (20 Hz; physics at 2 ms, 25 steps per control period) the keypoint target for
@@ -102,7 +104,21 @@ class DeployConfig(Frozen):
         None, description="Home pose as six keypoints (camera frame), e.g. the training demonstrations' mean "
         "first frame: before the trial the robot moves there from rest (hand open, not timed). None: start at rest."
     )
-    home_s: float = Field(1.5, gt=0, description="Seconds of the move to start_keypoints.")
+    start: Literal["rest", "demonstrations"] = Field(
+        "demonstrations", description="Where a trial starts when start_keypoints is None: rest, the robot's rest "
+        "pose; demonstrations, the training episodes' mean first hand that the checkpoint carries (its first "
+        "hand token then lies where the demonstrations' do; the robot at rest is 10-14 cm from them, and a policy "
+        "started there closes its hand and acts out the carry). Rest where the checkpoint has none (joint-space)."
+    )
+    home_s: float = Field(1.5, gt=0, description="Seconds of the move to the start keypoints.")
+
+    # --- the hand token ---
+    hand_history: Literal["fk", "commanded"] = Field(
+        "fk", description="The hand the policy observes: fk, the robot's keypoints from forward kinematics of its "
+        "joint state (paper); commanded, the keypoints it was last commanded to (its own plan, human-shaped: the "
+        "robot hand cannot take the human hand's shape, so its FK is outside the training distribution), from "
+        "start_keypoints (or the FK at rest) before the first command. A joint-space policy: its joint targets."
+    )
 
     @model_validator(mode="after")
     def _check_control(self):
@@ -540,14 +556,27 @@ def home(env, robot: "_Robot", keypoints: np.ndarray, seconds: float) -> None:
     robot.residuals.clear()
 
 
+def start_pose(policy, cfg: DeployConfig) -> np.ndarray | None:
+    """The six keypoints (6, 3) a trial first moves to, or None to start at rest: `start_keypoints` when
+    given, else with `start: demonstrations` the policy's `start_hand` when it is six keypoints."""
+    if cfg.start_keypoints is not None:
+        return np.asarray(cfg.start_keypoints, np.float64)
+    if cfg.start == "demonstrations":
+        hand = getattr(policy, "start_hand", None)
+        if hand is not None and np.shape(hand) == (6, 3) and np.isfinite(hand).all():
+            return np.asarray(hand, np.float64)
+    return None
+
+
 def run_trial(policy, env, cfg: DeployConfig = DeployConfig(), *, seed: int = 0, record: bool = False,
               kin=None, progress: Callable[[float, str], None] | None = None) -> TrialResult:
     """One closed-loop trial of `policy` in `env` (freshly reset) until success, a drop or the timeout."""
     from dppipe.sim import world as W
     dt = 1.0 / CONTROL_HZ
     robot = _Robot(env, cfg, kin)
-    if cfg.start_keypoints is not None:
-        home(env, robot, np.asarray(cfg.start_keypoints, np.float64), cfg.home_s)
+    start = start_pose(policy, cfg)
+    if start is not None:
+        home(env, robot, start, cfg.home_s)
     joint_space = bool(getattr(policy.cfg, "joint_space", False))
     if joint_space:
         names_q = getattr(policy, "joint_names", None)
@@ -560,10 +589,18 @@ def run_trial(policy, env, cfg: DeployConfig = DeployConfig(), *, seed: int = 0,
     names = observed_objects(env, cfg.observe)
     perceive = Perception(env, cfg.perception, cfg.z_range_m, seed=seed, names=names)
     n_steps = int(round(cfg.timeout_s * CONTROL_HZ))
+    step_fps = cfg.policy_fps / int(getattr(policy, "frame_stride", 1) or 1)  # the policy's steps per second
     every = cfg.replan_every or (1 if cfg.control == "ensemble" else None)
     hold = max(1, int(round(cfg.success_hold_s * CONTROL_HZ)))
     # per control step, at its start: the hand token (keypoints, or the joint state of a joint-space policy)
-    hist_kp, hist_c = [env.qpos() if joint_space else env.keypoints()], [np.zeros(5, np.uint8)]
+    commanded = cfg.hand_history == "commanded"
+    if joint_space:
+        first = robot.q.copy() if commanded else env.qpos()
+    elif commanded and start is not None:
+        first = start
+    else:
+        first = env.keypoints()
+    hist_kp, hist_c = [first], [np.zeros(5, np.uint8)]
     chunks: list[_Chunk] = []
     frames = [] if record else None
     last_call, calls, ok_run, reason, step = -10**9, 0, 0, "timeout", 0
@@ -576,13 +613,13 @@ def run_trial(policy, env, cfg: DeployConfig = DeployConfig(), *, seed: int = 0,
         if due:
             pts, valid = perceive()
             # the hand history at the policy's frame spacing (repeat the first frame before the start)
-            back = [max(0, step - int(round(k * CONTROL_HZ / cfg.policy_fps))) for k in range(policy.cfg.n_obs - 1, -1, -1)]
+            back = [max(0, step - int(round(k * CONTROL_HZ / step_fps))) for k in range(policy.cfg.n_obs - 1, -1, -1)]
             hand = np.stack([hist_kp[b] for b in back])
             con = np.stack([hist_c[b] for b in back])
             chunk = policy.predict(instruction=env.instruction, obj_names=names, obj_points=pts, obj_valid=valid,
                                    hand=hand, contacts=con)
             act = chunk.joints if joint_space else chunk.keypoints
-            chunks.append(_Chunk(t, cfg.policy_fps, hist_kp[step], act.astype(np.float64), chunk.contact_prob))
+            chunks.append(_Chunk(t, step_fps, hist_kp[step], act.astype(np.float64), chunk.contact_prob))
             if cfg.control == "replan":
                 chunks = chunks[-1:]
             last_call, calls = step, calls + 1
@@ -602,7 +639,10 @@ def run_trial(policy, env, cfg: DeployConfig = DeployConfig(), *, seed: int = 0,
             ctrl = robot.targets(target, bits=None if prob is None else prob > cfg.contact_threshold)
         env.step(ctrl)
         kp = robot.after_step()
-        hist_kp.append(env.qpos() if joint_space else kp)
+        if commanded:
+            hist_kp.append(robot.q.copy() if joint_space else np.asarray(target, np.float64).copy())
+        else:
+            hist_kp.append(env.qpos() if joint_space else kp)
         hist_c.append(robot.inject.grip.astype(np.uint8))
         p_obj = W.object_position(env.model, env.data, env.target)
         closest = min(closest, float(np.linalg.norm(W.to_cam(env.T_cam_from_mj, p_obj[None])[0] - kp[1:3].mean(0))))

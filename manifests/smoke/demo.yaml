@@ -7,7 +7,8 @@ sources:
 synth:
   pretrain: {task: pick-place, diverse: true, episodes: 6, seed: 100, resolution: [320, 180],
              objects: [bottle, box, ball, towel, teddy]}
-  task: {task: pick-place, episodes: 5, seed: 0, resolution: [320, 180],
+  # two per object: episode i starts in cell (i // 5) % 4, so cells 0 and 1 (the cells deploy tries)
+  task: {task: pick-place, episodes: 10, seed: 0, resolution: [320, 180],
          objects: [bottle, box, ball, towel, teddy]}
 steps:
   # --- pretraining corpus: extraction without contacts, then pretrain
@@ -20,7 +21,8 @@ steps:
     inputs: {objects: depth_lift_pre, hand: hand_track_pre, source: ingest_pre}
   - id: pretrain
     stage: train
-    params: {stage: pretrain, steps: 200, batch_size: 32, warmup_steps: 20}
+    params: {stage: pretrain, steps: 800, batch_size: 32, lr: 5.0e-4, warmup_steps: 50, hand_noise: 0.05, idle_m: 0.001,
+             n_layer: 2, n_head: 2, n_embd: 64, pointnet_width: 64}
     inputs: {dataset: tokenize_pre}
     ref: demo/pretrain
   # --- task demonstrations: extraction, automatic contacts, fine-tuning with the contact channel
@@ -35,12 +37,15 @@ steps:
   - {id: tokenize, stage: tokenize}
   - id: finetune
     stage: train
-    params: {stage: finetune, steps: 200, batch_size: 32, warmup_steps: 20}
+    # hand_noise and idle_m: the rollout's robustness (see stages/train.py and docs/BENCHMARKS.md, "Deploy")
+    params: {stage: finetune, steps: 1500, batch_size: 32, lr: 5.0e-4, warmup_steps: 50, hand_noise: 0.05, idle_m: 0.001}
     inputs: {dataset: tokenize, init: pretrain}
     ref: demo/finetune
   # --- the robot in simulation, the paper's protocol at a small size
   - id: deploy
     stage: deploy
-    params: {cells: [0, 3], trials_per_cell: 1, timeout_s: 20, resolution: [320, 180], videos: 2}
+    # the demonstrations at half speed (policy_fps 15 for 30 fps videos: the arm tracks them better), so 30 s
+    # per trial; the robot first moves to the demonstrations' mean first hand (start: demonstrations)
+    params: {cells: [0, 1], trials_per_cell: 1, timeout_s: 30, policy_fps: 15, resolution: [320, 180], videos: 2}
     inputs: {policy: finetune}
     ref: demo/deploy
