@@ -111,7 +111,7 @@ class Params(Frozen):
         "other hand by more than this chirality score (see dppipe.vision.handmodel.chirality_score; a curled hand "
         "scores 1-2) is MediaPipe's mirror confusion (the back of a curled hand taken for the other hand's palm: "
         "thumb and pinky change sides) and stays invalid. None: such frames are fitted as they are. On synthesized "
-        "demos 25% of the valid frames were such, with 37 mm median six-keypoint error against 15; on the real clips none.",
+        "demos a quarter of the frames were such, at 37 mm median six-keypoint error against 15; on the real clips none.",
     )
     mirror_left: bool = Field(True, description="vitra-import: mirror a left hand into a right-hand frame (camera x -> -x).")
 
