@@ -143,8 +143,10 @@ def test_params_are_checked_before_anything_runs():
         parse(Params, {"off_m": 0.01}, "params")
     with pytest.raises(ConfigError, match="mode 'auto' takes no 'labels' or 'proposal'"):
         parse(Params, {"labels": {"index": [[0, 2]]}}, "params")
-    with pytest.raises(ConfigError, match=r"unknown key 'thresh'; valid keys: back, carry_hand_tol, carry_moved_m, finger_m, follow, grasp"):
+    with pytest.raises(ConfigError, match=r"unknown key 'thresh'; valid keys: ") as err:
         parse(Params, {"thresh": 0.1}, "params")
+    listed = str(err.value).split("valid keys: ", 1)[1].split(", ")
+    assert listed == sorted(Params.model_fields) and {"on_m", "off_m", "mode", "labels"} <= set(listed)
     p = parse(Params, {"mode": "import", "labels": {"index": [[5, 8], [0, 5]]}}, "params")
     assert p.labels["index"] == [(0, 8)] and p.labels["thumb"] == []
 
