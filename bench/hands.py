@@ -7,7 +7,7 @@ Figures (one JSON line each):
 - `kp6_error_median_mm`, `kp6_error_p90_mm`: six-keypoint error (camera frame, mm) of the mediapipe
   backend + fixed-shape fit against the synthesizer's ground truth joints, over valid frames;
   `hand_detection_rate`: share of frames where the left view found the hand (`hand_valid_rate` in the
-  settings: share that came out valid).
+  settings: share that came out valid; `mirrored_rate`: share rejected as the other hand's geometry).
 - `bone_cv_raw_<clip>`, `bone_cv_fit_<clip>` for clips `hand_video` and `vitra`: coefficient of
   variation of each of the 20 bone lengths within the sequence, mean over bones, of MediaPipe's own 3D
   world landmarks (raw) and of our fitted joints (fit: one shape per sequence, so 0 by construction).
@@ -148,7 +148,7 @@ def demo_figures(demos: list[Path], task: Path, store_dir: Path):
     from stages.ingest import discover
 
     store = Store(store_dir)
-    errs, det, val, n = [], 0, 0, 0
+    errs, det, val, n, mirrored = [], 0, 0, 0, 0.0
     depths, confs = [], []
     for ep in discover(demos[0].parent):
         if demos[0].parent / ep.name not in demos:
@@ -166,6 +166,7 @@ def demo_figures(demos: list[Path], task: Path, store_dir: Path):
         confs.append(art.array("confidence")[:T][valid[:T]])
         depths.append(gt_kp[:T, 0, 2])
         det += art.manifest.metrics["detection_rate"] * T
+        mirrored += art.manifest.metrics.get("mirrored_fraction", 0.0) * T
         val += valid[:T].sum()
         n += T
     if not n:
@@ -173,7 +174,7 @@ def demo_figures(demos: list[Path], task: Path, store_dir: Path):
     per_kp = np.concatenate(errs) * 1000 if errs else np.zeros((0, 6))
     e = per_kp.ravel()
     z = np.concatenate(depths)
-    s = {"episodes": len(demos), "frames": n, "hand_valid_rate": val / n, "wrist_depth_m": [float(z.min()), float(z.max())],
+    s = {"episodes": len(demos), "frames": n, "hand_valid_rate": val / n, "mirrored_rate": mirrored / n, "wrist_depth_m": [float(z.min()), float(z.max())],
          "resolution": "640x360 stereo", "backend": "mediapipe + skeleton fit",
          "median_mm_per_keypoint": np.median(per_kp, 0).round(1).tolist() if len(per_kp) else None,
          "p90_mm_per_keypoint": np.percentile(per_kp, 90, 0).round(1).tolist() if len(per_kp) else None}  # fmt: skip
