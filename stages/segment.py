@@ -160,7 +160,10 @@ def _hand_masks(hand, src, p: Params, T: int) -> _HandMasks | None:
 @register
 class Segment(Stage):
     name = "segment"
-    version = "3"  # 3: the hand input; 2: the prompted tracker's drop guard, static shortcut and blob re-acquisition
+    # 4: re-acquisition picks the nearest blob whose colours match, the background model keeps the prompt
+    # frame's surroundings, no 0.2 colour gate on GrabCut's result; 3: the hand input; 2: the prompted
+    # tracker's drop guard, static shortcut and blob re-acquisition
+    version = "4"
     Params = Params
     mode = "episode"
     doc = "Masks (T, K, H, W) of up to four task objects, target first, with per-frame validity."

@@ -272,3 +272,52 @@ def test_a_static_object_keeps_its_mask_without_a_new_cut_and_is_refined_again_w
     assert len(calls) == 1 + 1  # the prompt's cut, then none while static, one when the bar arrives
     assert all(np.array_equal(res.masks[t], res.masks[0]) for t in range(5))
     assert not np.array_equal(res.masks[5], res.masks[0])  # the bar changed the picture: cut again
+
+
+def test_the_background_model_keeps_the_prompt_frames_surroundings():
+    from dppipe.vision.segment import ColourModel
+
+    obj, table, skin = 40, 900, 1500  # colour bins: the object's, the table's (a few of the object's too), the hand's
+    idx = np.array([obj] * 90 + [table] * 10 + [table] * 3000)
+    fg = np.arange(len(idx)) < 100
+    for keep, table_is_background in ((0.3, True), (0.0, False)):
+        model = ColourModel(idx, fg, ~fg, keep=keep)
+        assert model.posterior(np.array([table]))[0] < 0.5
+        for _ in range(30):  # the hand fills the object's surroundings for a second
+            model.update_background(np.full(3000, skin), 0.3)
+        assert (model.posterior(np.array([table]))[0] < 0.5) == table_is_background
+        assert model.posterior(np.array([skin]))[0] < 0.5 and model.posterior(np.array([obj]))[0] > 0.5
+
+
+def _carried_away_scene():
+    """A four-coloured disc seen for 4 frames, hidden for 3 (carried off), then seen again far to the right,
+    turned by 45 degrees; from frame 4 on a red patch (one of its four colours) lies nearer its last place."""
+    import cv2
+
+    Wc, Hc = 200, 120
+    rng = np.random.default_rng(2)
+    bg = rng.integers(100, 150, (Hc, Wc, 1)).repeat(3, 2).astype(np.uint8)
+    colours = ((210, 40, 40), (40, 190, 40), (40, 60, 210), (230, 210, 40))
+    frames, gts = [], []
+    for t in range(14):
+        img = bg.copy()
+        gt = np.zeros((Hc, Wc), bool)
+        if t >= 4:
+            cv2.circle(img, (92, 62), 9, colours[0], -1)
+        if t < 4 or t >= 7:
+            cx, cy, turn = (40, 60, 0) if t < 4 else (165, 58, 45)
+            for q, c in enumerate(colours):
+                cv2.ellipse(img, (cx, cy), (13, 13), turn + 90 * q, 0, 90, c, -1)
+            cv2.circle(gt.view(np.uint8), (cx, cy), 13, 1, -1)
+        frames.append(img)
+        gts.append(gt)
+    return frames, np.stack(gts), (Wc, Hc)
+
+
+def test_a_lost_object_carried_away_is_found_by_its_colours_not_at_the_nearest_lookalike():
+    frames, gt, size = _carried_away_scene()
+    res = segment_prompted(enumerate(frames), len(frames), size, [PromptSpec("toy", box=(24, 44, 56, 76))])
+    assert res.valid[:4, 0].all() and not res.valid[4:7, 0].any()
+    found = [t for t in range(7, 14) if res.valid[t, 0]]
+    assert found and found[0] <= 10, res.valid[:, 0]
+    assert all(mask_iou(res.masks[t, 0], gt[t]) > 0.8 for t in found)

@@ -15,8 +15,8 @@ its prompt frame: GrabCut inside a region around the prompt gives the first mask
 3. the result is accepted only if it agrees with the colour model, overlaps the warped mask and keeps a
    plausible area; otherwise the object is *lost* in that frame: its mask is empty and `valid` is False.
    A lost object is searched for again (colour back-projection in a window growing around its last
-   position, at stricter thresholds when a blob is merged with a similar neighbour; then its prompt-frame
-   appearance) and picked up when a candidate passes the same tests, or, when GrabCut cannot refine it,
+   position: the nearest blob whose colours match the object's, at stricter thresholds when a blob is
+   merged with a similar neighbour; then its prompt-frame appearance) and picked up when a candidate passes the same tests, or, when GrabCut cannot refine it,
    a colour blob whose histogram matches the object's.
 
 A frame that failed to decode gives every object an invalid, empty mask; tracking resumes from the last
@@ -82,9 +82,14 @@ class TrackerConfig:
     search_growth: float = 1.6  # search window growth per lost frame (re-acquisition)
     bg_ring_px: tuple[int, int] = (4, 16)  # background colours are learnt in this ring around the mask
     bg_rate: float = 0.3  # how fast the background model follows the surroundings
+    bg_keep: float = 0.3  # share of the prompt frame's surroundings kept in the background model for good
+    colour_gate: float = 0.0  # GrabCut's pixels with P(object | colour) at or below this are dropped (0: only
+    # colours the object never showed; 0.2 dropped many of its edge pixels, whose colours are mixed with the
+    # background's: mask IoU 0.845 against 0.852 on 20 synthesized demos)
     exclude_skin: bool = True  # skin-coloured pixels are never the object, unless the object is skin-coloured
     search_colour: tuple[float, ...] = (0.6, 0.8, 0.9)  # re-acquisition: P(object | colour) thresholds tried
     accept_blob: bool = True  # re-acquisition: a colour blob GrabCut cannot refine is taken as it is
+    blob_candidates: int = 8  # re-acquisition: the nearest blobs whose colours are compared with the object's
     min_similarity: float = 0.6  # re-acquisition: colour-histogram similarity a candidate needs
     min_template_score: float = 0.6  # re-acquisition by appearance: normalised correlation needed
     keep_colour: float = 0.5  # P(object | colour) of the pixels a refinement may not drop en masse
@@ -180,13 +185,19 @@ class ColourModel:
     gets a floor of one count per bin, so a colour seen in neither counts as background, not object. The
     object's histogram stays the prompt frame's (no drift); the background's follows what surrounds the
     object (`update_background`), so a hand that comes close is learnt as background before it covers
-    the object."""
+    the object. A share `keep` of it stays the prompt frame's surroundings: the table is still there
+    while the hand fills the object's surroundings, and a background that forgot it (0.7 per frame at
+    `bg_rate` 0.3) lets a table that shares some of the object's colours become the object's when it
+    is lost and searched for."""
 
     _MODE = ("wrap", "nearest", "nearest")  # hue is circular
 
-    def __init__(self, idx: np.ndarray, fg: np.ndarray, bg: np.ndarray):
+    def __init__(self, idx: np.ndarray, fg: np.ndarray, bg: np.ndarray, keep: float = 0.0):
         self.hf = self._density(idx[fg], floor=0.0)
         self.hb = self._density(idx[bg], floor=1.0)
+        self.keep = keep
+        self._hb0 = self.hb  # the prompt frame's surroundings
+        self._recent = self.hb  # what surrounded the object lately
         self._update()
 
     @classmethod
@@ -203,7 +214,8 @@ class ColourModel:
     def update_background(self, values: np.ndarray, rate: float) -> None:
         if values.size < 50:
             return
-        self.hb = (1 - rate) * self.hb + rate * self._density(values, floor=1.0)
+        self._recent = (1 - rate) * self._recent + rate * self._density(values, floor=1.0)
+        self.hb = self.keep * self._hb0 + (1 - self.keep) * self._recent
         self._update()
 
     def posterior(self, idx: np.ndarray) -> np.ndarray:
@@ -382,7 +394,7 @@ class _Track:
         ring = ~_dilate(fg, 3)
         if self._hand_wide is not None and self.cfg.hand_cut:  # the hand is neither the object's colours nor its surroundings'
             ring &= ~self._hand_wide[ry0:ry1, rx0:rx1]
-        self.colour = ColourModel(idx, fg, ring)
+        self.colour = ColourModel(idx, fg, ring, keep=self.cfg.bg_keep)
         self.skip_skin = self.cfg.exclude_skin and float(skin_mask(crop)[fg].mean()) < 0.05
         bx0, by0, bx1, by1 = _bbox(full)
         self.template = (gray[by0:by1, bx0:bx1].copy(), full[by0:by1, bx0:bx1].copy())
@@ -535,8 +547,8 @@ class _Track:
             gc[skin] = cv2.GC_BGD
         crop_rgb = self._hide_hand(rgb, gc, (x0, y0, x1, y1))
         fg = _grabcut(crop_rgb, gc, self.cfg.grabcut_iters_track, self.cfg.grabcut_max_px)
-        fg &= post > 0.2  # GrabCut's own model can keep background the colour model rules out
-        # and its 5-component GMMs can drop at once a face that shares the table's colours (a box's shaded
+        fg &= post > self.cfg.colour_gate  # GrabCut's own model can keep background the colour model rules out
+        # GrabCut's 5-component GMMs can drop at once a face that shares the table's colours (a box's shaded
         # side), which then never comes back: when a large part of the warped mask that the object's colour
         # model favours is dropped, it stays
         hand = self._hand[y0:y1, x0:x1] if self._hand is not None and self.cfg.hand_cut else None
@@ -627,9 +639,12 @@ class _Track:
         return None
 
     def _colour_blob(self, rgb, win) -> np.ndarray | None:
-        """The blob of the object's colours nearest its last place, with a plausible area. A blob merged
-        with a similar-coloured neighbour (a green bottle over a green bowl) is too large at the first
-        threshold; stricter ones split it."""
+        """The blob of the object's colours nearest its last place, with a plausible area, among the
+        `blob_candidates` nearest those whose colour histogram matches the object's (`min_similarity`),
+        else the nearest: a lost object is often carried away by the hand, and the nearest blob is then
+        a patch of table or shadow sharing a few of its colours. A blob merged with a similar-coloured
+        neighbour (a green bottle over a green bowl) is too large at the first threshold; stricter ones
+        split it."""
         import cv2
 
         x0, y0, x1, y1 = win
@@ -647,13 +662,14 @@ class _Track:
                 cand &= ~self._hand_wide[y0:y1, x0:x1]
             cand = cv2.morphologyEx(cand.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
             n, lab, stats, cents = cv2.connectedComponentsWithStats(cand, connectivity=8)
-            best, best_d = None, np.inf
-            for i in range(1, n):
-                if not (lo <= stats[i, cv2.CC_STAT_AREA] / max(self.ref_area, 1.0) <= hi):
-                    continue
-                d = float(np.linalg.norm(cents[i] - last_c))
-                if d < best_d:
-                    best, best_d = i, d
+            fit = [i for i in range(1, n) if lo <= stats[i, cv2.CC_STAT_AREA] / max(self.ref_area, 1.0) <= hi]
+            fit.sort(key=lambda i: float(np.linalg.norm(cents[i] - last_c)))
+            best = fit[0] if fit else None
+            if len(fit) > 1:
+                idx = _hsv_index(rgb[y0:y1, x0:x1])
+                like = [i for i in fit[: self.cfg.blob_candidates]
+                        if self.colour.similarity(idx[lab == i]) >= self.cfg.min_similarity]
+                best = like[0] if like else best
             if best is not None:
                 guess = np.zeros((h, w), bool)
                 guess[y0:y1, x0:x1] = lab == best
