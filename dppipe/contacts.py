@@ -414,6 +414,10 @@ def enforce_durations(labels: np.ndarray, min_on_frames: int = 1, min_off_frames
     return lab
 
 
+LOST_HAND_FRAMES = 15
+"""grasp_contacts: frames either side of a grasp that judge a finger the hand tracker lost all through it."""
+
+
 def grasp_contacts(
     distance: np.ndarray,
     carried: list[tuple[int, int]],
@@ -438,8 +442,10 @@ def grasp_contacts(
     `off_m` on the `fingers`-th smallest of the five distances: one fingertip brushing past is no
     grasp), or the object moves (`carried` runs: only a hand moves it); a grasp ends only once the
     distance has stayed beyond `off_m` for `gap_frames` frames, breaks shorter than `gap_frames` are
-    closed and grasps shorter than `min_frames` dropped. Each finger then touches
-    through the whole grasp if its median distance over the grasp is below `finger_m`, unless it is
+    closed and grasps shorter than `min_frames` dropped (a carry is a grasp even with the hand lost all
+    through it; its fingers are then judged on `LOST_HAND_FRAMES` frames either side as well). Each
+    finger then touches through the whole grasp if its median distance over the grasp is below
+    `finger_m`, unless it is
     curled in: its median `curl` (T, F) over the grasp (`finger_curl`: the fingertip's distance from
     the wrist over its usual, extended one) below `curl_below` while its median distance is not below
     `on_m`. A fingertip folded into the palm holds nothing but what lies in the palm, and a finger
@@ -470,11 +476,14 @@ def grasp_contacts(
     out = np.zeros((T, F), bool)
     for s, e in _runs(phase):
         for f in range(F):
-            x = d[s:e, f][np.isfinite(d[s:e, f])]
+            a, b = s, e
+            if np.isfinite(d[s:e, f]).sum() < 3:  # the hand lost all through the grasp: how it came and went
+                a, b = max(0, s - LOST_HAND_FRAMES), min(T, e + LOST_HAND_FRAMES)
+            x = d[a:b, f][np.isfinite(d[a:b, f])]
             if not len(x) or float(np.median(x)) >= finger_m:
                 continue
             if curl is not None and curl_below > 0 and float(np.median(x)) >= on_m:
-                c = curl[s:e, f][np.isfinite(curl[s:e, f])]
+                c = curl[a:b, f][np.isfinite(curl[a:b, f])]
                 if len(c) and float(np.median(c)) < curl_below:
                     continue
             out[s:e, f] = True

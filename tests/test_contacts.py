@@ -380,6 +380,16 @@ def test_a_finger_folded_into_the_palm_takes_no_part_in_the_grasp():
     assert np.allclose(c[:50], 1.0) and np.isclose(c[60, 4], 0.08 / 0.18) and np.allclose(c[60, :4], 1.0)
 
 
+def test_a_carry_with_the_hand_lost_throughout_judges_the_fingers_by_how_it_came_and_went():
+    T = 100
+    d = np.full((T, 5), 0.12)
+    d[25:40, :3] = 0.02  # thumb, index, middle arrive at the object...
+    d[40:70] = np.nan  # ...the tracker loses the hand while it carries the object...
+    d[70:80, :3] = 0.02  # ...and finds it again as it lets go
+    on = C.grasp_contacts(d, [(45, 65)], 0.01, 0.03, 0.05, fingers=3)  # too far for a proximity grasp
+    assert on[45:65, :3].all() and not on[:, 3:].any() and not on[:45].any() and not on[65:].any()
+
+
 def test_points_that_jump_away_and_back_are_dropped():
     T = 60
     t = np.arange(T)[:, None, None]
