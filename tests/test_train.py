@@ -206,10 +206,10 @@ def test_hand_noise_perturbs_the_inputs_only(data):
 
 
 def test_noise_trained_rollout_tracks_its_demonstration_across_chunks(tmp_path):
-    """A tiny dpp overfit on one trajectory with a pause, run autoregressively over whole chunks on its
-    own predictions (the deploy loop's replanning without the robot): it must not stall in the pause and
-    must end near the demonstration's end. Trained without hand noise and pause skipping, the same model
-    drifts off or stays (the cause of the hovering robot)."""
+    """A tiny dpp overfit on one trajectory that starts with a pause, with the deploy defaults' hand noise
+    and pause skipping, run autoregressively over whole chunks on its own predictions (the deploy loop's
+    re-planning without the robot): it must pass every demonstrated wrist position within 2 cm, not stall
+    in the pause, and end within 2 cm of the demonstration's end; and its checkpoint carries the start hand."""
     from dppipe.policy.inference import PolicyRunner
     from dppipe.policy.language import hashed_embed
     from dppipe.policy.synthetic import make_episodes
