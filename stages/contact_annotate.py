@@ -149,7 +149,7 @@ class Params(Frozen):
 @register
 class ContactAnnotate(Stage):
     name = "contact_annotate"
-    version = "3"
+    version = "4"
     Params = Params
     mode = "episode"
     doc = "Per-frame fingertip contact with the target object: proposed from proximity, or labelled by a person."
