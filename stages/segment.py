@@ -161,8 +161,8 @@ def _hand_masks(hand, src, p: Params, T: int) -> _HandMasks | None:
 class Segment(Stage):
     name = "segment"
     # 4: re-acquisition picks the nearest blob whose colours match, the background model keeps the prompt
-    # frame's surroundings, no 0.2 colour gate on GrabCut's result; 3: the hand input; 2: the prompted
-    # tracker's drop guard, static shortcut and blob re-acquisition
+    # frame's surroundings, the colour gate on GrabCut's result spares the object's edge pixels; 3: the
+    # hand input; 2: the prompted tracker's drop guard, static shortcut and blob re-acquisition
     version = "4"
     Params = Params
     mode = "episode"

@@ -321,3 +321,23 @@ def test_a_lost_object_carried_away_is_found_by_its_colours_not_at_the_nearest_l
     found = [t for t in range(7, 14) if res.valid[t, 0]]
     assert found and found[0] <= 10, res.valid[:, 0]
     assert all(mask_iou(res.masks[t, 0], gt[t]) > 0.8 for t in found)
+
+
+def test_the_colour_gate_drops_background_grabcut_kept_but_spares_the_objects_edge_pixels():
+    from dppipe.vision.segment import gate_by_colour
+
+    obj = np.zeros((40, 60), bool)
+    obj[10:30, 10:30] = True
+    inner = np.zeros_like(obj)
+    inner[11:29, 11:29] = True
+    table = np.zeros_like(obj)
+    table[12:28, 30:50] = True  # background GrabCut kept, attached to the object's right side
+    post = np.where(inner, 0.9, 0.05).astype(np.float32)
+    post[obj & ~inner] = 0.15  # the object's outer pixels mix its colour with the table's
+    out = gate_by_colour(obj | table, post, 0.2, 1)
+    assert not (out & table).any()
+    assert out[obj & ~inner].mean() > 0.9 and not (out & ~obj).any()  # the edge stays (but for corners)
+    bare = gate_by_colour(obj | table, post, 0.2, 0)
+    assert np.array_equal(bare, inner)
+    post[obj] = 0.9  # a crisp edge: only the table's pixels next to the object stay
+    assert np.array_equal(gate_by_colour(obj | table, post, 0.2, 1) & table, table & (np.arange(60) == 30)[None, :])

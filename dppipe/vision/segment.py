@@ -83,9 +83,8 @@ class TrackerConfig:
     bg_ring_px: tuple[int, int] = (4, 16)  # background colours are learnt in this ring around the mask
     bg_rate: float = 0.3  # how fast the background model follows the surroundings
     bg_keep: float = 0.3  # share of the prompt frame's surroundings kept in the background model for good
-    colour_gate: float = 0.0  # GrabCut's pixels with P(object | colour) at or below this are dropped (0: only
-    # colours the object never showed; 0.2 dropped many of its edge pixels, whose colours are mixed with the
-    # background's: mask IoU 0.845 against 0.852 on 20 synthesized demos)
+    colour_gate: float = 0.2  # GrabCut's pixels with P(object | colour) at or below this are dropped ...
+    gate_edge_px: int = 1  # ... unless within this many pixels of one the colour model accepts (see `gate_by_colour`)
     exclude_skin: bool = True  # skin-coloured pixels are never the object, unless the object is skin-coloured
     search_colour: tuple[float, ...] = (0.6, 0.8, 0.9)  # re-acquisition: P(object | colour) thresholds tried
     accept_blob: bool = True  # re-acquisition: a colour blob GrabCut cannot refine is taken as it is
@@ -547,7 +546,7 @@ class _Track:
             gc[skin] = cv2.GC_BGD
         crop_rgb = self._hide_hand(rgb, gc, (x0, y0, x1, y1))
         fg = _grabcut(crop_rgb, gc, self.cfg.grabcut_iters_track, self.cfg.grabcut_max_px)
-        fg &= post > self.cfg.colour_gate  # GrabCut's own model can keep background the colour model rules out
+        fg = gate_by_colour(fg, post, self.cfg.colour_gate, self.cfg.gate_edge_px)
         # GrabCut's 5-component GMMs can drop at once a face that shares the table's colours (a box's shaded
         # side), which then never comes back: when a large part of the warped mask that the object's colour
         # model favours is dropped, it stays
@@ -704,6 +703,19 @@ class _Track:
         guess = np.zeros(gray.shape, bool)
         guess[y0 + ly : y0 + ly + m.shape[0], x0 + lx : x0 + lx + m.shape[1]] = m
         return guess
+
+
+def gate_by_colour(fg: np.ndarray, post: np.ndarray, thr: float, edge_px: int) -> np.ndarray:
+    """GrabCut's foreground `fg` without the pixels whose P(object | colour) `post` is at or below `thr`
+    (GrabCut's own colour mixtures can keep background that the object's colour model rules out), except
+    those within `edge_px` of a pixel that passes: the object's edge pixels mix its colour with the
+    background's and fail the colour test although they are the object's (a gate without that allowance
+    cut the masks' outer pixel: mask IoU 0.845 against 0.856 with it, and 0.852 without any gate, on 20
+    synthesized demos). A background region GrabCut kept loses all but that rim."""
+    kept = fg & (post > thr)
+    if edge_px > 0:
+        kept |= fg & _dilate(kept, edge_px)
+    return kept
 
 
 def _dilate(mask: np.ndarray, r: int) -> np.ndarray:
