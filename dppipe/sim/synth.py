@@ -324,7 +324,7 @@ class _StereoRenderer:
 
 
 class Closing:
-    """Fingers that close on the object until they touch it, as a person's do, and lift clear if they find nothing.
+    """Fingers that close on the object until they touch it, as a person's do, and curl clear if they find nothing.
 
     A person's fingers closing on an object stop where they meet it and press; a position-controlled
     finger whose scripted target happens to stop short hovers millimetres from the surface, and one
@@ -335,9 +335,10 @@ class Closing:
     when the closing segment ends goes on closing at `RATE` rad/s (all its flexion joints, up to their
     limits) for up to `SEARCH_S`; one that still finds nothing (the index past the edge of a ball, the
     pinky under a teddy's belly) does not take part in the grasp and stays curled in, clear of the
-    object (2-4 cm from it) rather than hovering millimetres from it. Which fingers take
-    part is therefore decided per grasp by the geometry of the hand and the object. From the release
-    segment on (`Segment.soften`) the fingers open from wherever they are to the release posture.
+    object (2-4 cm from it) rather than hovering millimetres from it. Which fingers take part is
+    therefore decided per grasp by the geometry of the hand and the object. Through the release segment
+    (`Segment.soften`) the fingers open from wherever they are to the release posture; after it they
+    follow the script.
     """
 
     PRESS = 0.15
