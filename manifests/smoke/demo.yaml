@@ -38,7 +38,7 @@ steps:
   - id: finetune
     stage: train
     # hand_noise and idle_m: the rollout's robustness (see stages/train.py and docs/BENCHMARKS.md, "Deploy")
-    params: {stage: finetune, steps: 1500, batch_size: 32, lr: 5.0e-4, warmup_steps: 50, hand_noise: 0.05, idle_m: 0.001}
+    params: {stage: finetune, steps: 4000, batch_size: 32, lr: 5.0e-4, warmup_steps: 50, hand_noise: 0.05, idle_m: 0.001}
     inputs: {dataset: tokenize, init: pretrain}
     ref: demo/finetune
   # --- the robot in simulation, the paper's protocol at a small size
