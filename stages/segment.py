@@ -163,7 +163,7 @@ class Segment(Stage):
     # 4: re-acquisition picks the nearest blob whose colours match, the background model keeps the prompt
     # frame's surroundings, the colour gate on GrabCut's result spares the object's edge pixels; 3: the
     # hand input; 2: the prompted tracker's drop guard, static shortcut and blob re-acquisition
-    version = "4"
+    version = "5"
     Params = Params
     mode = "episode"
     doc = "Masks (T, K, H, W) of up to four task objects, target first, with per-frame validity."

@@ -341,3 +341,22 @@ def test_the_colour_gate_drops_background_grabcut_kept_but_spares_the_objects_ed
     assert np.array_equal(bare, inner)
     post[obj] = 0.9  # a crisp edge: only the table's pixels next to the object stay
     assert np.array_equal(gate_by_colour(obj | table, post, 0.2, 1) & table, table & (np.arange(60) == 30)[None, :])
+
+
+def test_box_prompt_on_an_object_coloured_like_the_table_still_starts():
+    """A brown teddy on a brown table, cut from a synthesized demonstration (320x180, its first frame and
+    ground-truth mask): GrabCut from the box alone lets the background model take every pixel, so the
+    tracker used to find the target in no frame and the episode failed. Holding the box's centre as sure
+    foreground gives it a mask."""
+    from pathlib import Path
+
+    import cv2
+
+    assets = Path(__file__).parent / "assets"
+    rgb = cv2.cvtColor(cv2.imread(str(assets / "teddy_on_brown_table.png")), cv2.COLOR_BGR2RGB)
+    truth = cv2.imread(str(assets / "teddy_on_brown_table_mask.png"), cv2.IMREAD_GRAYSCALE) > 0
+    prompt = PromptSpec(name="teddy", box=(36.5, 30.3, 61.6, 68.0))
+    frames = [(i, rgb) for i in range(3)]
+    res = segment_prompted(frames, len(frames), (rgb.shape[1], rgb.shape[0]), [prompt])
+    assert res.valid[:, 0].all()
+    assert mask_iou(res.masks[0, 0], truth) > 0.6

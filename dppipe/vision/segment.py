@@ -369,7 +369,16 @@ class _Track:
         _disc(gc, pts, cv2.GC_FGD, 3, (x0, y0))
         _disc(gc, prompt.negative_points, cv2.GC_BGD, 3, (x0, y0))
         crop_rgb = self._hide_hand(rgb, gc, (x0, y0, x1, y1))
-        fg = _grabcut(crop_rgb, gc, self.cfg.grabcut_iters_init)
+        core_r = max(2, min(box[2] - box[0], box[3] - box[1]) // 6)
+        bx = ((box[0] + box[2]) // 2, (box[1] + box[3]) // 2)
+        fg = _grabcut(crop_rgb, gc.copy(), self.cfg.grabcut_iters_init)
+        if np.count_nonzero(fg) < self.cfg.min_area_px and not len(pts):
+            # GrabCut collapsed to nothing: an object coloured like its surroundings (a brown teddy on a
+            # brown table) lets the background model take every pixel of a box-only prompt. A box is
+            # drawn round the object, so its centre is the object's: hold that core as sure foreground
+            # and cut again.
+            _disc(gc, [bx], cv2.GC_FGD, core_r, (x0, y0))
+            fg = _grabcut(crop_rgb, gc, self.cfg.grabcut_iters_init)
         full = np.zeros((h, w), bool)
         full[y0:y1, x0:x1] = fg
         hidden = None
@@ -380,8 +389,7 @@ class _Track:
         if len(pts):
             _disc(seed.view(np.uint8), pts, 1, 2)
         else:
-            bx = ((box[0] + box[2]) // 2, (box[1] + box[3]) // 2)
-            _disc(seed.view(np.uint8), [bx], 1, max(2, min(box[2] - box[0], box[3] - box[1]) // 6))
+            _disc(seed.view(np.uint8), [bx], 1, core_r)
         full = _keep_components(full, seed)
         full = _close(full)
         if np.count_nonzero(full) < self.cfg.min_area_px:
