@@ -236,7 +236,10 @@ def realtime_figure(demos: list[Path], models: Path, store_dir: Path):
 
     if not demos:
         return
-    seconds = sum(zarr.open_group(str(d / "ground_truth.zarr"), mode="r")["timestamps"].shape[0] / 30.0 for d in demos)
+    # the pipeline runs every episode of the demos' folder (a reused --demos folder may hold more than the
+    # accuracy figures use), so the video seconds are counted over all of them
+    ran = sorted(p for p in demos[0].parent.iterdir() if (p / "ground_truth.zarr").is_dir())
+    seconds = sum(zarr.open_group(str(d / "ground_truth.zarr"), mode="r")["timestamps"].shape[0] / 30.0 for d in ran)
     env = dict(os.environ, DPPIPE_MODELS=str(models))
     manifest = store_dir.parent / "extract_bench.yaml"
     manifest.write_text(
@@ -253,7 +256,7 @@ def realtime_figure(demos: list[Path], models: Path, store_dir: Path):
              f"{(proc.stderr or proc.stdout)[-1500:]}")  # fmt: skip
         return
     figure("extract_realtime_factor", seconds / wall, "video s per wall s", ">= 1 (640x360 stereo, 2 workers)",
-           episodes=len(demos), video_seconds=seconds, wall_s=wall, workers=2)  # fmt: skip
+           episodes=len(ran), video_seconds=seconds, wall_s=wall, workers=2)  # fmt: skip
 
 
 def main():
