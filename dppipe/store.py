@@ -160,7 +160,11 @@ class Store:
         return Artifact(self, stage, key, self.manifest(stage, key))
 
     def stages(self) -> list[str]:
-        return [d for d in self._listdir(self.root) if not d.startswith(".") and d not in ("refs", "failures", "index")]
+        """The stage folders of the root (a file there, such as the default store's README.md, is none)."""
+        names = [d for d in self._listdir(self.root) if not d.startswith(".") and d not in ("refs", "failures", "index")]
+        if self.local:
+            return [d for d in names if os.path.isdir(os.path.join(self.root, d))]
+        return [d for d in names if self.fs.isdir(self._join(d))]
 
     def iter_keys(self, stage: str | None = None) -> Iterator[tuple[str, str]]:
         """(stage, key) for every directory that looks like an artifact (with or without manifest)."""

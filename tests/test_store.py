@@ -251,3 +251,19 @@ def test_status_flags_code_changed_without_a_version_bump(tmp_path):
     path.write_text(json.dumps(doc))
     r = CliRunner().invoke(app, ["status", "--store", store])
     assert "stage code that has changed since" in r.output and key[:12] in r.output
+
+
+def test_a_file_in_the_store_root_is_no_stage(tmp_path):
+    """The default store (`cache/`) keeps a README.md in its root: finding a key by prefix, listing and
+    `dppipe show` look past it (they used to list it as a stage folder and crash)."""
+    store = Store(tmp_path / "s")
+    spec = _spec()
+    with store.writer(spec) as w:
+        w.write_array("x", np.ones(2))
+    (tmp_path / "s" / "README.md").write_text("the store\n")
+    assert store.stages() == ["t_double"]
+    assert store.resolve(spec.key[:10]) == ("t_double", spec.key)
+    assert [k for _, k in store.iter_keys()] == [spec.key]
+    res = CliRunner().invoke(app, ["show", spec.key[:12], "--store", str(tmp_path / "s")])
+    assert res.exit_code == 0, res.output
+    assert spec.key in res.output
