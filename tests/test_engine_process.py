@@ -161,3 +161,19 @@ def test_pool_workers_get_a_thread_budget_and_keep_user_settings(monkeypatch):
     assert threads_per_worker(10_000) == 1
     monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
     assert limit_threads(2)["OPENBLAS_NUM_THREADS"] == "2"
+
+
+def test_importing_dppipe_sets_the_environment_defaults_a_user_has_not_set():
+    """A script that uses dppipe without the CLI (e.g. `dppipe.demo.run_demo` from Python) renders
+    offscreen too: without MUJOCO_GL=egl its deploy step failed with MuJoCo's 'gladLoadGL error'."""
+    import os
+    import subprocess
+    import sys
+
+    code = "import os, dppipe; print(os.environ['MUJOCO_GL'], os.environ['HF_HUB_OFFLINE'])"
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "HF_HUB_OFFLINE")}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["egl", "1"]
+    env["MUJOCO_GL"] = "osmesa"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["osmesa", "1"]
