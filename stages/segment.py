@@ -160,7 +160,8 @@ def _hand_masks(hand, src, p: Params, T: int) -> _HandMasks | None:
 @register
 class Segment(Stage):
     name = "segment"
-    # 4: re-acquisition picks the nearest blob whose colours match, the background model keeps the prompt
+    # 5: a box prompt whose GrabCut collapses to nothing is cut again around the box's centre held as sure
+    # foreground; 4: re-acquisition picks the nearest blob whose colours match, the background model keeps the prompt
     # frame's surroundings, the colour gate on GrabCut's result spares the object's edge pixels; 3: the
     # hand input; 2: the prompted tracker's drop guard, static shortcut and blob re-acquisition
     version = "5"

@@ -657,7 +657,8 @@ class _Track:
         x0, y0, x1, y1 = win
         h, w = rgb.shape[:2]
         bx = self.last_box
-        post = self.colour.posterior(_hsv_index(rgb[y0:y1, x0:x1]))
+        idx = _hsv_index(rgb[y0:y1, x0:x1])
+        post = self.colour.posterior(idx)
         skin = skin_mask(rgb[y0:y1, x0:x1]) if self.skip_skin else None
         lo, hi = self.cfg.area_ratio
         last_c = np.array([(bx[0] + bx[2]) / 2 - x0, (bx[1] + bx[3]) / 2 - y0])
@@ -673,7 +674,6 @@ class _Track:
             fit.sort(key=lambda i: float(np.linalg.norm(cents[i] - last_c)))
             best = fit[0] if fit else None
             if len(fit) > 1:
-                idx = _hsv_index(rgb[y0:y1, x0:x1])
                 like = [i for i in fit[: self.cfg.blob_candidates]
                         if self.colour.similarity(idx[lab == i]) >= self.cfg.min_similarity]
                 best = like[0] if like else best
