@@ -234,10 +234,11 @@ def add_hand_noise(batch: dict, targets: dict, std: float, rng: np.random.Genera
     inputs of the causal archs. Targets (hand_fut) stay clean. Seeded by `rng`."""
     import torch
 
-    for src, dst, where in (("hand_obs", "hand_obs", batch), ("hand_fut", "hand_fut_in", targets)):
-        x = batch[src] if where is batch else targets[src]
-        noise = torch.from_numpy(rng.standard_normal(tuple(x.shape)).astype(np.float32) * std).to(x.device)
-        where[dst] = x + noise
+    def noised(x):
+        return x + torch.from_numpy(rng.standard_normal(tuple(x.shape)).astype(np.float32) * std).to(x.device)
+
+    batch["hand_obs"] = noised(batch["hand_obs"])
+    targets["hand_fut_in"] = noised(targets["hand_fut"])
 
 
 def build_model(tc: TrainConfig, sizes: Mapping[str, Any], init: str | Path | None, ds_stats, joint_stats=None):
