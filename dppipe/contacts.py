@@ -414,6 +414,78 @@ def enforce_durations(labels: np.ndarray, min_on_frames: int = 1, min_off_frames
     return lab
 
 
+def rest_object(points: np.ndarray, frames: Iterable[int], camera: np.ndarray | None = None) -> np.ndarray:
+    """The object at rest as seen in `frames` of (T, N, 3) points, its back side mirrored
+    (`complete_back`): (M, 3) finite points (M = 0 if none)."""
+    idx = list(frames)
+    if not idx:
+        return np.zeros((0, 3))
+    pts = np.asarray(points, dtype=np.float64)[idx]
+    cam = None if camera is None else _cams(camera, np.asarray(points).shape[0])[idx]
+    r = complete_back(pts, cam).reshape(-1, 3)
+    return r[np.isfinite(r).all(1)]
+
+
+def hold_interval(
+    keypoints: np.ndarray,
+    points: np.ndarray,
+    hand_valid: np.ndarray | None = None,
+    camera: np.ndarray | None = None,
+    *,
+    fingers: int = 2,
+    k: int = 4,
+    arrive_m: float = 0.01,
+    reach_m: float = 0.06,
+    moved_m: float = 0.03,
+    rest_frames: int = 5,
+    min_points: int = 30,
+) -> tuple[int, int] | None:
+    """The pick-and-place grasp from where the hand meets the object at rest until it puts it down.
+
+    An object stays where it lies until a hand takes it, and lies where the hand put it afterwards; both
+    resting views are seen well (at the start and the end of the episode, the hand away). The hand is
+    often lost while it holds the object, and the object hidden or its mask slid onto the hand, but the
+    hand is usually seen as it arrives. So: the object as first seen (`rest_frames` well-seen frames,
+    at least `min_points` points each, back side mirrored) and as last seen; per frame the
+    `fingers`-th nearest fingertip's k-nearest distance to each. The grasp starts at the first frame
+    the hand comes within `arrive_m` of its closest approach to the first view, and ends at the first
+    frame (10 or more after that) it comes within `arrive_m` of its closest approach to the last view.
+
+    Returns half-open (start, stop), or None where this does not describe the episode: the object did
+    not move (its views' centres within `moved_m`), the hand never came within `reach_m` of it, or the
+    views are missing.
+    """
+    kp = np.asarray(keypoints, dtype=np.float64)
+    pts = np.asarray(points, dtype=np.float64)
+    T = kp.shape[0]
+    good = np.flatnonzero(np.isfinite(pts).all(-1).sum(1) >= min_points)
+    if len(good) < 2 * rest_frames:
+        return None
+    first = rest_object(pts, good[:rest_frames], camera)
+    last = rest_object(pts, good[-rest_frames:], camera)
+    if len(first) < k or len(last) < k:
+        return None
+    c0 = np.median(pts[good[:rest_frames]].reshape(-1, 3)[np.isfinite(pts[good[:rest_frames]].reshape(-1, 3)).all(1)], 0)
+    c1 = np.median(pts[good[-rest_frames:]].reshape(-1, 3)[np.isfinite(pts[good[-rest_frames:]].reshape(-1, 3)).all(1)], 0)
+    if np.linalg.norm(c1 - c0) < moved_m:
+        return None
+
+    def near(view: np.ndarray) -> np.ndarray:
+        d = fingertip_distances(kp, np.broadcast_to(view, (T,) + view.shape), None, hand_valid, k=k)
+        return np.sort(np.where(np.isfinite(d), d, np.inf), axis=1)[:, min(fingers, 5) - 1]
+
+    d0 = near(first)
+    if not np.isfinite(d0).any() or d0.min() > reach_m:
+        return None
+    start = int(np.argmax(d0 <= d0.min() + arrive_m))
+    d1 = near(last)
+    d1[: min(T, start + 10)] = np.inf
+    if not np.isfinite(d1).any() or d1.min() > 2 * reach_m:
+        return None
+    stop = int(np.argmax(d1 <= d1.min() + arrive_m))
+    return (start, stop) if stop > start else None
+
+
 LOST_HAND_FRAMES = 15
 """grasp_contacts: frames either side of a grasp that judge a finger the hand tracker lost all through it."""
 
@@ -473,16 +545,40 @@ def grasp_contacts(
     for s, e in carried:
         phase[s:e] = True
     phase = enforce_durations(phase[:, None], min_on_frames=min_frames, min_off_frames=gap_frames)[:, 0]
+    return finger_decisions(d, _runs(phase), finger_m, on_m, curl, curl_below)
+
+
+def finger_decisions(
+    distance: np.ndarray,
+    grasps: list[tuple[int, int]],
+    finger_m: float,
+    on_m: float,
+    curl: np.ndarray | None = None,
+    curl_below: float = 0.0,
+    trusted: np.ndarray | None = None,
+) -> np.ndarray:
+    """Which fingers take part in each grasp, from the evidence pooled over it (see `grasp_contacts`):
+    a finger touches through the whole grasp if its median distance over the grasp's frames where it is
+    seen is below `finger_m`, unless it is curled in (median `curl` below `curl_below`) short of `on_m`.
+    A finger never seen in a grasp is judged on `LOST_HAND_FRAMES` frames either side; never seen there
+    either, it is taken to touch (most fingers of a grasping hand do).
+
+    distance: (T, F) NaN where unknown; grasps: half-open frame runs. Returns (T, F) bool.
+    """
+    d = np.asarray(distance, dtype=np.float64)
+    T, F = d.shape
+    if trusted is not None:
+        d = np.where(np.asarray(trusted, bool)[:, None], d, np.nan)
     out = np.zeros((T, F), bool)
-    for s, e in _runs(phase):
+    for s, e in grasps:
         for f in range(F):
             a, b = s, e
             if np.isfinite(d[s:e, f]).sum() < 3:  # the hand lost all through the grasp: how it came and went
                 a, b = max(0, s - LOST_HAND_FRAMES), min(T, e + LOST_HAND_FRAMES)
             x = d[a:b, f][np.isfinite(d[a:b, f])]
-            if not len(x) or float(np.median(x)) >= finger_m:
+            if len(x) and float(np.median(x)) >= finger_m:
                 continue
-            if curl is not None and curl_below > 0 and float(np.median(x)) >= on_m:
+            if len(x) and curl is not None and curl_below > 0 and float(np.median(x)) >= on_m:
                 c = curl[a:b, f][np.isfinite(curl[a:b, f])]
                 if len(c) and float(np.median(c)) < curl_below:
                     continue
@@ -536,7 +632,15 @@ def propose_contacts(
     follow: bool = True,
     moved_m: float = 0.02,
     back: bool = True,
+    hold: bool = True,
+    hold_arrive_m: float = 0.01,
+    hold_reach_m: float = 0.06,
+    hold_moved_m: float = 0.03,
+    onset_lag_frames: int = 0,
+    release_lag_frames: int = 0,
+    finger_confidence: float = 0.9,
     camera: np.ndarray | None = None,
+    hand_confidence: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Contact proposals for one episode and one target object.
 
@@ -595,7 +699,18 @@ def propose_contacts(
     if back:
         obj = complete_back(obj, camera)
     dist = fingertip_distances(kp, obj, None, hand_valid, k=min(k, obj.shape[1]))
-    if grasp:
+    held = None
+    if grasp and hold:
+        held = hold_interval(kp, pts, hand_valid, camera, fingers=2, k=k, arrive_m=hold_arrive_m,
+                             reach_m=hold_reach_m, moved_m=hold_moved_m)
+    if held is not None:
+        s0, e0 = max(0, held[0] + onset_lag_frames), min(T, held[1] + release_lag_frames)
+        trusted = None
+        if hand_confidence is not None and finger_confidence > 0:
+            trusted = np.nan_to_num(np.asarray(hand_confidence, np.float64), nan=0.0) >= finger_confidence
+        on = finger_decisions(dist, [(s0, e0)] if e0 > s0 else [], finger_m, grasp_on_m,
+                              finger_curl(kp, hand_valid), curl_below, trusted)
+    elif grasp:
         good = np.isfinite(whole).all(-1, keepdims=True)  # (T, M, 1)
         n = good.sum(1)
         centres = np.where(n > 0, np.where(good, whole, 0.0).sum(1) / np.maximum(n, 1), np.nan)  # (T, 3)

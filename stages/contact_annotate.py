@@ -37,6 +37,7 @@ PROPOSAL_PARAMS = (
     "grasp", "grasp_on_m", "grasp_off_m", "grasp_fingers", "finger_m", "grasp_gap_frames", "grasp_min_frames",
     "carry_moved_m", "carry_hand_tol", "curl_below", "jump_m", "on_m", "off_m", "k", "min_on_frames", "min_off_frames", "max_gap_frames", "max_hidden_frames",
     "occluded_below", "occluded_hold", "template", "follow", "moved_m", "back",
+    "hold", "hold_arrive_m", "hold_reach_m", "hold_moved_m", "onset_lag_frames", "release_lag_frames", "finger_confidence",
 )
 """The Params that `dppipe.contacts.propose_contacts` takes (mode auto)."""
 
@@ -113,6 +114,29 @@ class Params(Frozen):
     back: bool = Field(
         True, description="Mirror the visible object points to the unseen back side first (depth-lifted points cover one side)."
     )
+    hold: bool = Field(
+        True, description="grasp: find the pick-and-place grasp from the resting object instead (dppipe.contacts.hold_interval): "
+        "from the hand's arrival at the object as first seen to its arrival where the object ends up; the hand may be lost "
+        "in between (those frames take the grasp's labels and are flagged in `inferred`). Falls back to the per-grasp "
+        "detection where the object did not move or the hand never reached it."
+    )
+    hold_arrive_m: float = Field(
+        0.01, gt=0, description="hold: the hand has arrived where its 2nd-nearest fingertip is within this (m) of its closest "
+        "approach to the resting object."
+    )
+    hold_reach_m: float = Field(
+        0.06, gt=0, description="hold: the hand must come this close (m) to the object as first seen (twice this to where it ends up)."
+    )
+    hold_moved_m: float = Field(
+        0.03, gt=0, description="hold: the object's first and last resting views must be this far apart (m), else no pick-and-place."
+    )
+    onset_lag_frames: int = Field(0, description="hold: frames added to the hand's arrival at the object (contact onset).")
+    release_lag_frames: int = Field(0, description="hold: frames added to the hand's arrival at the place (contact end).")
+    finger_confidence: float = Field(
+        0.9, ge=0, le=1, description="hold: frames whose hand confidence (the hand artifact's `confidence`) is below this are "
+        "no evidence of which fingers take part; a finger without such evidence in the grasp is taken to touch (0 = every "
+        "tracked frame counts)."
+    )
     target: str | None = Field(None, description="Object name to test contact against; default the first of `names`.")
 
     # --- labels (modes manual and import) ---
@@ -149,7 +173,7 @@ class Params(Frozen):
 @register
 class ContactAnnotate(Stage):
     name = "contact_annotate"
-    version = "4"
+    version = "5"
     Params = Params
     mode = "episode"
     doc = "Per-frame fingertip contact with the target object: proposed from proximity, or labelled by a person."
@@ -164,6 +188,9 @@ class ContactAnnotate(Stage):
             "contacts": ArraySpec("uint8", ("T", 5), doc="1 where the fingertip touches the target"),
             "distance": ArraySpec(
                 "float32", ("T", 5), optional=True, doc="auto: k-nearest fingertip-target distance (m), NaN where unseen"
+            ),
+            "inferred": ArraySpec(
+                "uint8", ("T",), optional=True, doc="auto: 1 on contact frames without a tracked hand (labels inferred from the grasp)"
             ),
         }
 
@@ -206,8 +233,14 @@ class ContactAnnotate(Stage):
                 hand_valid,
                 **{name: getattr(p, name) for name in PROPOSAL_PARAMS},
                 camera=self._camera_centres(ctx.inputs.get("source"), T),
+                hand_confidence=hand.array("confidence") if hand.has("confidence") else None,
             )
             arrays["distance"] = dist.astype(np.float32)
+            # contact frames without a tracked hand: their labels come from the grasp around them
+            tracked = np.isfinite(np.asarray(keypoints, np.float64)).all((1, 2))
+            if hand_valid is not None:
+                tracked &= np.asarray(hand_valid, bool)
+            arrays["inferred"] = (contacts.any(1) & ~tracked).astype(np.uint8)
         else:
             try:
                 contacts = C.from_intervals(p.labels, T, where=f"episode {ctx.episode} labels")
@@ -220,4 +253,7 @@ class ContactAnnotate(Stage):
         arrays["contacts"] = contacts
         metrics = {f"contact_fraction_{f}": float(contacts[:, i].mean()) if T else 0.0 for i, f in enumerate(C.FINGERS)}
         metrics["contacts"] = int(sum(len(v) for v in C.to_intervals(contacts).values()))
+        if "inferred" in arrays:
+            on = contacts.any(1)
+            metrics["inferred_fraction"] = float(arrays["inferred"].sum() / on.sum()) if on.any() else 0.0
         return Outputs(arrays=arrays, attrs=attrs, metrics=metrics, derived=derived)

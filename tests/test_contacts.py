@@ -416,7 +416,7 @@ def test_proposal_finds_a_grasp_the_hand_hides():
         kp[:, f + 1] = centre + d * (0.03 + gap)[:, None]
     kp[:, 0] = hand + [0, -0.05, 0]
     pv = seen.copy()
-    for mode in (dict(grasp=False), dict(grasp=True, grasp_fingers=2, finger_m=0.03)):
+    for mode in (dict(grasp=False), dict(grasp=True, hold=False, grasp_fingers=2, finger_m=0.03)):
         without, _ = C.propose_contacts(kp, pts, pv, follow=False, max_hidden_frames=0, **mode)
         with_follow, _ = C.propose_contacts(kp, pts, pv, **mode)
         assert C.f1_scores(with_follow, truth)["all"] >= 0.95, mode
@@ -449,7 +449,7 @@ def test_stage_params_cover_every_proposal_option_with_the_same_defaults():
     from stages.contact_annotate import PROPOSAL_PARAMS, Params
 
     options = {n: p.default for n, p in inspect.signature(propose_contacts).parameters.items()
-               if p.kind is inspect.Parameter.KEYWORD_ONLY and n != "camera"}
+               if p.kind is inspect.Parameter.KEYWORD_ONLY and n not in ("camera", "hand_confidence")}
     assert set(PROPOSAL_PARAMS) == set(options)
     defaults = Params()
     assert {n: getattr(defaults, n) for n in options} == options
