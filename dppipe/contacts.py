@@ -439,6 +439,7 @@ def hold_interval(
     moved_m: float = 0.03,
     rest_frames: int = 5,
     min_points: int = 30,
+    release_cues: bool = True,
 ) -> tuple[int, int] | None:
     """The pick-and-place grasp from where the hand meets the object at rest until it puts it down.
 
@@ -458,6 +459,9 @@ def hold_interval(
     kp = np.asarray(keypoints, dtype=np.float64)
     pts = np.asarray(points, dtype=np.float64)
     T = kp.shape[0]
+    hand_ok = np.isfinite(kp).all((1, 2))
+    if hand_valid is not None:
+        hand_ok &= np.asarray(hand_valid, bool)
     good = np.flatnonzero(np.isfinite(pts).all(-1).sum(1) >= min_points)
     if len(good) < 2 * rest_frames:
         return None
@@ -482,8 +486,39 @@ def hold_interval(
     d1[: min(T, start + 10)] = np.inf
     if not np.isfinite(d1).any() or d1.min() > 2 * reach_m:
         return None
-    stop = int(np.argmax(d1 <= d1.min() + arrive_m))
+    stops = [int(np.argmax(d1 <= d1.min() + arrive_m))]
+    if release_cues:
+        stops += _release_cues(pts, hand_ok, start, c1, moved_m, camera)
+    stop = int(round(float(np.median(stops))))
     return (start, stop) if stop > start else None
+
+
+def _release_cues(pts: np.ndarray, hand_ok: np.ndarray, start: int, c_last: np.ndarray, moved_m: float,
+                  camera: np.ndarray | None) -> list[int]:
+    """Two more frames where a hand lets go of an object it put down (see `hold_interval`): where the hand,
+    lost while it held the object (its closed fingers hide it), is seen again for 3 frames or more (an open
+    hand is easy to see), and just after the last frame the object is well seen away from where it ends up."""
+    T = pts.shape[0]
+    out = []
+    lost = 0
+    for f in range(start + 10, T):
+        if not hand_ok[f]:
+            lost += 1
+        elif lost >= 5 and hand_ok[f : f + 3].all():
+            out.append(f)
+            break
+    ext = visible_extent(pts, camera)
+    size = np.sqrt(np.prod(ext, axis=1))
+    seen = np.isfinite(size)
+    if seen.any():
+        well = seen & (np.nan_to_num(size) >= 0.5 * float(np.percentile(size[seen], 90)))
+        good = np.isfinite(pts).all(-1)
+        away = np.zeros(T, bool)
+        for f in np.flatnonzero(well[start:]) + start:
+            away[f] = np.linalg.norm(np.median(pts[f][good[f]], axis=0) - c_last) > moved_m + 0.01
+        if away.any():
+            out.append(int(np.flatnonzero(away)[-1]) + 1)
+    return out
 
 
 LOST_HAND_FRAMES = 15
