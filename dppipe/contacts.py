@@ -462,15 +462,26 @@ def hold_interval(
     hand_ok = np.isfinite(kp).all((1, 2))
     if hand_valid is not None:
         hand_ok &= np.asarray(hand_valid, bool)
-    good = np.flatnonzero(np.isfinite(pts).all(-1).sum(1) >= min_points)
+    typical = typical_views(pts, camera, min_points)
+    good = np.flatnonzero(typical)
     if len(good) < 2 * rest_frames:
         return None
-    first = rest_object(pts, good[:rest_frames], camera)
-    last = rest_object(pts, good[-rest_frames:], camera)
+    cent = np.full((T, 3), np.nan)
+    for t in good:
+        cent[t] = np.median(pts[t][np.isfinite(pts[t]).all(-1)], axis=0)
+    # where the object ends up: where most of the later half of its views put it (a mask that slides onto
+    # the retreating hand in the last frames is no final view)
+    late = good[len(good) // 2 :]
+    size = float(np.median(np.nanmax(np.abs(pts[good] - cent[good][:, None]), axis=(1, 2))))
+    placed = late[np.linalg.norm(cent[late] - np.median(cent[late], axis=0), axis=1) <= max(0.02, size)]
+    first_frames, last_frames = good[:rest_frames], placed[-rest_frames:]
+    if len(last_frames) < rest_frames:
+        return None
+    first = rest_object(pts, first_frames, camera)
+    last = rest_object(pts, last_frames, camera)
     if len(first) < k or len(last) < k:
         return None
-    c0 = np.median(pts[good[:rest_frames]].reshape(-1, 3)[np.isfinite(pts[good[:rest_frames]].reshape(-1, 3)).all(1)], 0)
-    c1 = np.median(pts[good[-rest_frames:]].reshape(-1, 3)[np.isfinite(pts[good[-rest_frames:]].reshape(-1, 3)).all(1)], 0)
+    c0, c1 = np.median(cent[first_frames], axis=0), np.median(cent[last_frames], axis=0)
     if np.linalg.norm(c1 - c0) < moved_m:
         return None
 
@@ -488,16 +499,31 @@ def hold_interval(
         return None
     stops = [int(np.argmax(d1 <= d1.min() + arrive_m))]
     if release_cues:
-        stops += _release_cues(pts, hand_ok, start, c1, moved_m, camera)
+        stops += _release_cues(pts, hand_ok, start, c1, moved_m, typical)
     stop = int(round(float(np.median(stops))))
     return (start, stop) if stop > start else None
 
 
+def typical_views(points: np.ndarray, camera: np.ndarray | None = None, min_points: int = 30) -> np.ndarray:
+    """(T,) bool: frames where the object is seen as it usually is: at least `min_points` points and both
+    half-extents across the line of sight within 0.5-1.5 times their medians over the episode. A mask that
+    slid onto the hand or the table, or a view the hand half hides, is none."""
+    pts = np.asarray(points, dtype=np.float64)
+    ok = np.isfinite(pts).all(-1).sum(1) >= min_points
+    if not ok.any():
+        return ok
+    ext = visible_extent(np.where(ok[:, None, None], pts, np.nan), camera)
+    usual = np.median(ext[ok], axis=0)
+    with np.errstate(invalid="ignore"):
+        return ok & (ext >= 0.5 * usual).all(1) & (ext <= 1.5 * usual).all(1)
+
+
 def _release_cues(pts: np.ndarray, hand_ok: np.ndarray, start: int, c_last: np.ndarray, moved_m: float,
-                  camera: np.ndarray | None) -> list[int]:
+                  well: np.ndarray) -> list[int]:
     """Two more frames where a hand lets go of an object it put down (see `hold_interval`): where the hand,
     lost while it held the object (its closed fingers hide it), is seen again for 3 frames or more (an open
-    hand is easy to see), and just after the last frame the object is well seen away from where it ends up."""
+    hand is easy to see), and the first `well` view of the object at its final place (within `moved_m` +
+    1 cm of `c_last`) from which 80% or more of the later views are there too."""
     T = pts.shape[0]
     out = []
     lost = 0
@@ -507,17 +533,14 @@ def _release_cues(pts: np.ndarray, hand_ok: np.ndarray, start: int, c_last: np.n
         elif lost >= 5 and hand_ok[f : f + 3].all():
             out.append(f)
             break
-    ext = visible_extent(pts, camera)
-    size = np.sqrt(np.prod(ext, axis=1))
-    seen = np.isfinite(size)
-    if seen.any():
-        well = seen & (np.nan_to_num(size) >= 0.5 * float(np.percentile(size[seen], 90)))
-        good = np.isfinite(pts).all(-1)
-        away = np.zeros(T, bool)
-        for f in np.flatnonzero(well[start:]) + start:
-            away[f] = np.linalg.norm(np.median(pts[f][good[f]], axis=0) - c_last) > moved_m + 0.01
-        if away.any():
-            out.append(int(np.flatnonzero(away)[-1]) + 1)
+    good = np.isfinite(pts).all(-1)
+    frames = np.flatnonzero(well[start + 10 :]) + start + 10
+    there = np.array([np.linalg.norm(np.median(pts[f][good[f]], axis=0) - c_last) <= moved_m + 0.01 for f in frames], bool)
+    # the first view at the final place after which (nearly) every view is there too
+    later = np.cumsum(there[::-1])[::-1] / np.arange(len(there), 0, -1) if len(there) else there
+    settled = there & (later >= 0.8)
+    if settled.any():
+        out.append(int(frames[np.argmax(settled)]))
     return out
 
 
