@@ -17,6 +17,9 @@ Backends:
   model is fitted (`dppipe.vision.handmodel`): one shape per sequence — bone lengths as the median of
   the per-frame metric estimates — and per frame the wrist transform and joint angles, minimising the
   reprojection error in every view plus depth, bone-direction, smoothness and joint-limit terms.
+  A refined fingertip landmark is the end of the finger's outline, not the tip keypoint: the fit compares it
+  with where the model's rounded fingertip (`tip_radius_m`) ends in that view, which for a finger pointing
+  away from the camera lies up to that radius nearer the camera than the keypoint.
   Mono video without depth takes its metric scale from MediaPipe's world landmarks, a learned prior of
   hand size (attrs `scale_source: "prior"`): the 3D is then right only as far as the hand matches it.
 - `vitra-import`: a VITRA-1M episode annotation's joints as given (camera frame, mapped into this
@@ -117,16 +120,29 @@ class Params(Frozen):
 
     # --- the fit (residual / sigma for each term; see dppipe.vision.handmodel.FitWeights) ---
     w_reproj: float = Field(1.0, ge=0, description="Weight of the 2D reprojection term (all views).")
-    sigma_px: float = Field(3.0, gt=0, description="Reprojection scale in pixels (Cauchy loss).")
+    sigma_px: float = Field(3.0, gt=0, description="Reprojection scale in pixels (Cauchy loss), mono and RGB-D.")
+    sigma_px_stereo: float = Field(
+        1.5, gt=0,
+        description="The same with stereo, where two views' landmarks fix each joint (synthesized demos, seed 100: "
+        "six-keypoint median 10.4 mm at 1.5 against 10.6 at 3; mono keeps 3, its depth comes from the shape alone).",
+    )
     w_depth: float = Field(1.0, ge=0, description="Weight of the joint-depth term (triangulated or sensor depth).")
     sigma_depth_m: float = Field(0.015, gt=0, description="Depth scale in metres.")
     w_bone_dir: float = Field(1.0, ge=0, description="Weight of the bone-direction term (detector's 3D landmarks), mono and RGB-D.")
     w_bone_dir_stereo: float = Field(
-        0.2, ge=0,
+        0.0, ge=0,
         description="The same with stereo, where triangulation fixes the 3D better than the detector's own landmarks "
-        "(on synthesized demos 0.2 gave 16.4 mm six-keypoint median error against 19.6 mm at 1.0).",
+        "(synthesized demos, seed 100, 4 episodes: six-keypoint median 10.4 mm at 0 against 10.6 at 0.2; at 1.0 it was "
+        "worse still in an earlier session, 19.6 against 16.4 at 0.2).",
     )
     sigma_dir: float = Field(0.15, gt=0, description="Bone-direction scale (unit-vector difference).")
+    tip_radius_m: float | None = Field(
+        None, ge=0, le=0.02,
+        description="Radius of the rounded fingertip in the fit's model of a refined tip landmark (the outline's end, "
+        "nearer the camera than the tip keypoint when the finger points away; see dppipe.vision.handmodel._silhouette_tips). "
+        "Default: 0.008 (half an adult distal finger breadth, ~16 mm) where tip_refine is on, else 0 (MediaPipe's own tip "
+        "is no outline end).",
+    )
     w_smooth: float = Field(1.0, ge=0, description="Weight of the temporal-smoothness term (joint accelerations).")
     sigma_accel_m: float = Field(
         0.0025, gt=0,
@@ -164,11 +180,12 @@ class Params(Frozen):
         from dppipe.vision.handmodel import FitWeights
 
         return FitWeights(
-            reproj=self.w_reproj, sigma_px=self.sigma_px, depth=self.w_depth, sigma_depth_m=self.sigma_depth_m,
+            reproj=self.w_reproj, sigma_px=self.sigma_px_stereo if stereo else self.sigma_px, depth=self.w_depth, sigma_depth_m=self.sigma_depth_m,
             bone_dir=self.w_bone_dir_stereo if stereo else self.w_bone_dir, sigma_dir=self.sigma_dir, smooth=self.w_smooth,
             sigma_accel_m=self.sigma_accel_m, prior=self.w_prior,
             iterations=self.iterations if self.iterations is not None else (8 if stereo else 25),
             max_norm_error=self.max_norm_error,
+            tip_radius_m=self.tip_radius_m if self.tip_radius_m is not None else (0.008 if self.refine_tips(stereo) else 0.0),
         )  # fmt: skip
 
 
@@ -187,7 +204,7 @@ def _vitra_files(p: Params) -> list[Path]:
 @register
 class HandTrack(Stage):
     name = "hand_track"
-    version = "2"  # 2: mirrored detections invalid, fist-safe initial angles
+    version = "3"  # 2: mirrored detections invalid, fist-safe initial angles; 3: stereo fit models refined tips as outline ends (tip_radius_m), sigma_px_stereo 1.5, no stereo bone-direction term
     Params = Params
     mode = "episode"
     doc = "Six hand keypoints (T, 6, 3) and 21 joints in the world frame from a fixed-shape hand model."

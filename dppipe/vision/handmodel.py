@@ -402,6 +402,10 @@ class FitWeights:
     shape's scale, converges more slowly (hand_video wrist-depth jitter 4.5 mm after 8, 3.3 after 25)."""
     max_norm_error: float = 0.35
     """A frame whose RMS reprojection error exceeds this fraction of its palm length in pixels is invalid."""
+    tip_radius_m: float = 0.0
+    """> 0: the fingertip landmarks are outline ends (`hands.refine_tips`), not the tip keypoint itself:
+    each view sees a rounded fingertip of this radius end where its outline ends (`_silhouette_tips`).
+    0: the landmarks are compared with the tip keypoint."""
 
 
 @dataclasses.dataclass
@@ -506,6 +510,36 @@ def _single_threaded():
         torch.set_num_threads(n)
 
 
+TIP_JOINTS = (4, 8, 12, 16, 20)
+
+
+def _silhouette_tips(J, T_view_from_ref, radius: float):
+    """Joints (B, 21, 3) torch with each fingertip replaced by where one view sees the finger's outline end.
+
+    A fingertip is rounded: a sphere of `radius` around `c = tip - radius * u` (u: the distal segment's
+    direction) ends on the skin at the tip keypoint. In an image its outline ends, along the finger, at
+    `c + radius * e`, e being u made orthogonal to the view's ray through c: the tip keypoint itself when
+    the finger lies across the view, up to `radius` nearer the camera when it points away (a curled
+    finger seen from above), which is where `hands.refine_tips` puts the landmark. Where u is nearly
+    along the ray (|e| < 0.2) the offset fades to 0."""
+    import torch
+
+    Tm = torch.as_tensor(T_view_from_ref, dtype=J.dtype)
+    centre = -(Tm[:3, :3].T @ Tm[:3, 3])  # the view's camera centre in the reference frame
+    tips, dips = list(TIP_JOINTS), [t - 1 for t in TIP_JOINTS]
+    u = J[:, tips] - J[:, dips]
+    u = u / u.norm(dim=-1, keepdim=True).clamp(min=1e-9)
+    c = J[:, tips] - radius * u
+    ray = c - centre
+    ray = ray / ray.norm(dim=-1, keepdim=True).clamp(min=1e-9)
+    e = u - (u * ray).sum(-1, keepdim=True) * ray  # |e| = sin(angle between finger and ray)
+    n = e.norm(dim=-1, keepdim=True)
+    e = e / n.clamp(min=0.2) * (n / 0.2).clamp(max=1.0)
+    out = J.clone()
+    out[:, tips] = c + radius * e
+    return out
+
+
 def _rotvec_to_matrix(v: np.ndarray) -> np.ndarray:
     from scipy.spatial.transform import Rotation
 
@@ -570,13 +604,17 @@ class _LM:
         J = loc @ Rm.transpose(1, 2) + tr[:, None, :]
         w, d = self.w, self.data
         robust, quad = [], []
-        for uv, ok, K, Tm in zip(d.uv, d.uv_ok, d.Ks, d.Tv):
-            Jc = J @ Tm[:3, :3].T + Tm[:3, 3]
+        J_seen = J  # what the depth term compares: with tip_radius_m, the reference view's outline tips
+        for v, (uv, ok, K, Tm) in enumerate(zip(d.uv, d.uv_ok, d.Ks, d.Tv)):
+            Jv = _silhouette_tips(J, Tm, w.tip_radius_m) if w.tip_radius_m > 0 else J
+            if v == 0:
+                J_seen = Jv
+            Jc = Jv @ Tm[:3, :3].T + Tm[:3, 3]
             zc = Jc[..., 2].clamp(min=1e-3)
             proj = torch.stack([K[0, 0] * Jc[..., 0] / zc + K[0, 2], K[1, 1] * Jc[..., 1] / zc + K[1, 2]], -1)
             robust.append((w.reproj, (proj - uv[rows]) / w.sigma_px * ok[rows][..., None]))
         if d.z is not None:
-            r = (J[..., 2] - d.z[rows]) / w.sigma_depth_m * d.z_ok[rows]
+            r = (J_seen[..., 2] - d.z[rows]) / w.sigma_depth_m * d.z_ok[rows]
             robust.append((w.depth, r[..., None]))
         if d.dirs is not None:
             b = J[:, self.child] - J[:, self.parent]
@@ -808,7 +846,12 @@ def fit_sequence(
     nerr = np.zeros(idx.size)
     for u, v in zip(obs.uv, views):
         ppx = np.nan_to_num(np.linalg.norm(u[idx, 9] - u[idx, 0], axis=-1), nan=1.0)  # palm length, px
-        Jc = J @ v.T_view_from_ref[:3, :3].T + v.T_view_from_ref[:3, 3]
+        Jv = J
+        if weights.tip_radius_m > 0:  # the landmarks are outline ends: compare them with those
+            import torch
+
+            Jv = _silhouette_tips(torch.as_tensor(J), v.T_view_from_ref, weights.tip_radius_m).numpy()
+        Jc = Jv @ v.T_view_from_ref[:3, :3].T + v.T_view_from_ref[:3, 3]
         proj = (Jc @ v.K.T)[..., :2] / Jc[..., 2:3]
         e = np.linalg.norm(proj - u[idx], axis=-1)  # (N, 21), NaN where not seen
         seen = np.isfinite(e).all(-1)
