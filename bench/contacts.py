@@ -306,6 +306,7 @@ def bench_f1_synth(n: int, seed: int, quick: bool, synth_dir: Path | None, store
         store, keys = extract_and_propose(synth_dir, store_dir, workers)
         gt = load_synthesized(dirs, seed)
         names, truths, preds, gt_preds, mixed_hand, mixed_pts, per_episode = [], [], [], [], [], [], {}
+        inferred = [0, 0]  # proposed contact frames without a tracked hand, proposed contact frames
         for d, (kp_gt, pts_gt, pv_gt, hv_gt, truth) in zip(dirs, gt):
             k = keys.get(d.name, {})
             if "contact_annotate" not in k:
@@ -313,7 +314,11 @@ def bench_f1_synth(n: int, seed: int, quick: bool, synth_dir: Path | None, store
                 pred = np.zeros_like(truth)
                 kp_x = pts_x = None
             else:
-                pred = np.asarray(store.open("contact_annotate", k["contact_annotate"]).array("contacts"))
+                art = store.open("contact_annotate", k["contact_annotate"])
+                pred = np.asarray(art.array("contacts"))
+                if art.has("inferred"):
+                    inferred[0] += int(np.asarray(art.array("inferred")).astype(bool).sum())
+                    inferred[1] += int(pred.any(1).sum())
                 kp_x, pts_x, pv_x, hv_x = extracted_inputs(store, k)
             g_pred, _ = C.propose_contacts(kp_gt, pts_gt, pv_gt, hv_gt, **kw)
             names.append(d.name)
@@ -341,7 +346,8 @@ def bench_f1_synth(n: int, seed: int, quick: bool, synth_dir: Path | None, store
     settings = {**base, "inputs": "extracted: manifests/pick_place.yaml ingest, segment, depth_lift, hand_track, "
                 "contact_annotate (defaults) through the engine", "per_episode_f1": per_episode,
                 "f1_extracted_hand_gt_points": round(_f1_of(mixed_hand, truths)["all"], 4),
-                "f1_gt_hand_extracted_points": round(_f1_of(mixed_pts, truths)["all"], 4)}
+                "f1_gt_hand_extracted_points": round(_f1_of(mixed_pts, truths)["all"], 4),
+                "inferred_contact_frames": round(inferred[0] / inferred[1], 4) if inferred[1] else None}
     ok = [i for i, n in enumerate(names) if per_episode[n]["demo_succeeded"]]
     if ok and len(ok) < len(names):  # a failed demonstration (the object slipped) has odd contacts
         settings["f1_successful_demos_only"] = round(_f1_of([preds[i] for i in ok], [truths[i] for i in ok])["all"], 4)

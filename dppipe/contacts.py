@@ -16,11 +16,22 @@ The proposal:
    is added (`complete_back`), or fingertips on the hidden parts would never touch it;
 2. distance: per frame and fingertip, the mean distance to its k nearest object points, so one stray
    point from a noisy mask cannot make a contact on its own;
-3. grasps (the default, `grasp_contacts`): a grasp is where three fingertips are near the object or
-   the object moves (only a hand moves it); a finger touches through a grasp if its median distance
-   over the grasp is small and it is not folded into the palm (a finger that takes no part in a grasp
-   is curled out of the way, often still near the object). Fingertip keypoints are worst exactly while they touch (the hand hides
-   them), so one decision per finger and grasp is steadier than one per frame;
+3. the grasp of a pick-and-place (the default, `hold_interval`): an object lies still until a hand
+   takes it and where the hand put it afterwards, and both resting views are seen well while the hand
+   is away; the hand is usually seen as it arrives, though often lost while it holds (its closed
+   fingers hide it). The grasp runs from the hand's arrival at the object as first seen to its
+   arrival where the object ends up (the median of that and two more release cues: the hand seen
+   again, the object settled at its place), whatever the tracker did in between; frames inside it
+   without a tracked hand take its labels (the stage flags them as `inferred`). Where this does not
+   describe the episode (the object did not move, the hand never reached it), grasps are found as
+   before (`grasp_contacts`): where three fingertips are near the object or the object moves with the
+   hand;
+   either way a finger touches through a grasp if its median distance over the grasp is small and it is
+   not folded into the palm (a finger that takes no part in a grasp is curled out of the way, often
+   still near the object), judged on the frames where the hand tracker is confident
+   (`finger_confidence`); a finger without such frames is taken to touch. Fingertip keypoints are
+   worst exactly while they touch (the hand hides them), so one decision per finger and grasp is
+   steadier than one per frame;
 4. or frame by frame (`grasp: false`, for well-tracked hands): hysteresis (contact starts below
    `on_m`, ends above `off_m`), gaps without the hand or the object held for a while (`hysteresis`),
    short contacts and breaks removed (`enforce_durations`).
@@ -715,7 +726,10 @@ def propose_contacts(
     the object moves with the hand (`carried_runs` with `carry_moved_m`, `carry_hand_tol`; None: any
     move counts); each finger touches through the grasp if its median distance over it is below
     `finger_m` and it is not curled into the palm (`finger_curl` below `curl_below`, 0 = no such check)
-    short of `grasp_on_m` from the object. Without `grasp`, contacts frame by frame: per finger
+    short of `grasp_on_m` from the object. `hold` (the default with `grasp`): the grasp is first looked
+    for as a pick-and-place from the resting object (`hold_interval` with `hold_arrive_m`, `hold_reach_m`,
+    `hold_moved_m`; `onset_lag_frames` / `release_lag_frames` shift its ends), the fingers judged on
+    frames whose `hand_confidence` (T,) is at least `finger_confidence` (all tracked frames without it). Without `grasp`, contacts frame by frame: per finger
     hysteresis with `on_m` / `off_m` (`occluded_hold`: in occluded frames a contact ends only once the
     fingertip is an object diameter further away than `off_m`), then `enforce_durations`.
     Both: frames without the hand hold the state for up to `max_gap_frames`, frames with the hand but

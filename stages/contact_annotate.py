@@ -8,9 +8,13 @@ demonstration, and notes it can be inferred from fingertip-object proximity. Thi
   (`dppipe.contacts.propose_contacts`: frames whose points jump away and back dropped, the object as
   first seen carried along by ICP, put where it must be while the hand hides it (at rest, or carried
   with the hand), its unseen back side mirrored from the visible points; mean distance from each
-  fingertip to the k nearest points; by default one decision per finger and grasp, a grasp being where
-  three fingertips are near the object or the object moves, and a finger touching through it if it is
-  near and not folded into the palm; or frame by frame with an on and a larger off threshold). The target is the object to be
+  fingertip to the k nearest points; by default one decision per finger and grasp, the grasp of a
+  pick-and-place running from the hand's arrival at the resting object to its arrival where the object
+  ends up (robust to the hand lost while it holds; elsewhere a grasp is where three fingertips are near
+  the object or the object moves), and a finger touching through it if it is near and not folded into
+  the palm on the frames the tracker is confident of, or where there are none; or frame by frame with
+  an on and a larger off threshold). Contact frames without a tracked hand are flagged in `inferred`:
+  their labels come from the grasp around them, not from what was seen. The target is the object to be
   grasped: the first of the objects artifact's `names` (they come target-first from the instruction).
 - `mode: manual` stores labels a person made in the annotator (`dppipe annotate-contacts --serve`), and
   `mode: import` labels made elsewhere (`--import FILE`, CSV or JSON intervals). The labels live in the
