@@ -197,6 +197,8 @@ def main() -> None:
     ap.add_argument("--hand-history", choices=("fk", "commanded"), default="fk",
                     help="deploy: the hand token from the robot's FK (paper) or from the commanded keypoints")
     ap.add_argument("--lr", type=float, default=5e-4, help="training: AdamW learning rate (default 5e-4)")
+    ap.add_argument("--frame", choices=("world", "target", "target+world"), default="world",
+                    help="policy frame of the keypoint archs: world (paper), target (relative to the target's start), target+world")
     ap.add_argument("--eval-only", action="store_true",
                     help="deploy the checkpoints an earlier run left in --work (another control setting on the same seeds)")
     args = ap.parse_args()
@@ -311,7 +313,8 @@ def main() -> None:
         if arrays is None:
             raise SystemExit(f"bench/deploy.py --eval-only: no checkpoint at {out}")
         t1 = time.perf_counter()
-        r = train(arrays, out, sizes=sizes, progress=None, language=language, **opt, **kw)
+        sz = dict(sizes, frame="world" if kw.get("arch") == "joint-space" else args.frame)
+        r = train(arrays, out, sizes=sz, progress=None, language=language, **opt, **kw)
         note(f"train {name}: {time.perf_counter() - t1:.0f}s, final L1 {r.metrics.get('final_l1')}")
         return r.weights
 
@@ -376,7 +379,7 @@ def main() -> None:
         common = dict(task=task, training_data=args.data, trials_per_object=len(cells) * trials, cells=list(cells),
                       timeout_s=timeout, policy_fps=cfg.policy_fps, perception=cfg.perception, observe=cfg.observe,
                       resolution=list(res), control=cfg.control, replan_every=cfg.replan_every, start=args.start,
-                      model=sizes,
+                      model=dict(sizes, frame=runner.cfg.frame),
                       steps_pretrain=steps_pre if arch in ("dpp", "no-ar") else 0, steps_finetune=steps_ft,
                       batch_size=opt["batch_size"], lr=opt["lr"], hand_noise=opt["hand_noise"], idle_m=opt["idle_m"],
                       hand_history=cfg.hand_history, demos_finetune=len(demos),

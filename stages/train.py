@@ -38,7 +38,7 @@ from dppipe.errors import StageError
 from dppipe.manifest import Frozen
 from dppipe.stage import ArraySpec, Context, Outputs, Slot, Stage, register
 
-SIZE_FIELDS = ("n_layer", "n_head", "n_embd", "pointnet_width", "horizon", "n_obs", "dropout")
+SIZE_FIELDS = ("n_layer", "n_head", "n_embd", "pointnet_width", "horizon", "n_obs", "dropout", "frame")
 
 
 class Params(Frozen):
@@ -59,6 +59,12 @@ class Params(Frozen):
     horizon: int | None = Field(None, ge=1, description="H, future steps per chunk (default 16, paper).")
     n_obs: int | None = Field(None, ge=1, description="Observed hand steps incl. the current one (default 1, paper).")
     dropout: float | None = Field(None, ge=0.0, lt=1.0, description="Dropout (default 0).")
+    frame: Literal["world", "target", "target+world"] | None = Field(
+        None, description="Coordinates the policy works in (default world, the paper's): target = relative to where "
+        "the target stood at the episode's start, so a scene moved on the table gives the same motion moved; "
+        "target+world = that, and each hand token also embeds its world position (see dppipe.policy.model). "
+        "Not for joint-space."
+    )
 
     # --- optimisation (paper: AdamW 1e-4 / 1e-4, warm-up 1k from 0.01, clip 1.0) ---
     steps: int = Field(2000, ge=0, description="Optimizer steps (paper: 100k pretraining, 400k fine-tuning).")

@@ -24,9 +24,9 @@ RES = (128, 72)
 TINY = dict(n_layer=1, n_head=2, n_embd=16, pointnet_width=16, horizon=4)
 
 
-def tiny_model(arch="dpp", contact=True, seed=0):
+def tiny_model(arch="dpp", contact=True, seed=0, frame="world"):
     torch.manual_seed(seed)
-    m = PointPolicy(PolicyConfig(arch=arch, use_contact=contact, **TINY))
+    m = PointPolicy(PolicyConfig(arch=arch, use_contact=contact, frame=frame, **TINY))
     m.set_normalisation([0.0, 0.05, 0.55], [0.15])
     return m.eval()
 
@@ -91,6 +91,31 @@ def test_short_episode_runs_with_a_tiny_policy():
     assert len(res.frames) == 20 and res.frames[0].shape == (RES[1], RES[0], 3)
     assert not np.allclose(env.qpos(), q0)  # the IK targets moved the robot
     assert 0 < res.closest_mm < 1000 and res.lift_mm > -5  # graded progress: the approach, the lift
+
+
+def test_target_frame_policy_gets_the_first_observations_target_centroid():
+    from dppipe.errors import ConfigError
+    from dppipe.policy.dataset import scene_origin
+
+    seen = []
+
+    class Spy(PolicyRunner):
+        def predict(self, **obs):
+            seen.append((obs["origin"], obs["obj_points"], obs["obj_valid"]))
+            return super().predict(**obs)
+
+    pol = Spy(tiny_model(frame="target"), hashed_embed)
+    assert pol.needs_origin and not tiny_policy().needs_origin
+    env = RobotEnv("pick-place", "ball", cell=2, seed=4, resolution=RES)
+    cfg = DeployConfig(timeout_s=0.6, resolution=RES, policy_fps=20.0, perception="privileged")
+    res = run_trial(pol, env, cfg, seed=4)
+    assert res.policy_calls == len(seen) == 3
+    first = scene_origin(seen[0][1], seen[0][2])
+    assert first is not None and np.linalg.norm(first - env.keypoints()[0]) > 0.02  # the ball, not the hand
+    for o, _, _ in seen:  # one origin for the whole trial
+        np.testing.assert_array_equal(o, first)
+    with pytest.raises(ConfigError, match="frame 'target'.*pass origin"):
+        pol.batch(instruction="pick the ball", obj_names=["ball"], obj_points=seen[0][1][:1], hand=env.keypoints())
 
 
 def test_same_seed_same_result_and_ensemble():

@@ -123,3 +123,104 @@ def test_config_is_validated_with_a_message():
         PolicyConfig(arch="point-policy", use_contact=True)
     with pytest.raises(ValueError, match="unknown PolicyConfig keys \\['n_embed'\\]"):
         PolicyConfig.from_dict({"n_embed": 3})
+
+
+# --- the target frame ------------------------------------------------------------------------------
+
+
+def _shifted(b, t, d):
+    """The same scene moved by d (normalised units): hand, points, camera position and origin."""
+    d = torch.as_tensor(d, dtype=torch.float32)
+    b = dict(b, hand_obs=b["hand_obs"] + d.repeat(6), obj_pts=b["obj_pts"] + d, origin=b["origin"] + d)
+    extr = b["extr"].clone()
+    extr[:, 3::4] += d
+    b["extr"] = extr
+    return b, dict(t, hand_fut=t["hand_fut"] + d.repeat(6))
+
+
+def _frame_model(arch, frame, seed=0):
+    torch.manual_seed(seed)
+    contact = arch != "point-policy"
+    return PointPolicy(PolicyConfig(arch=arch, use_contact=contact, n_obs=2, frame=frame, **TINY)).eval()
+
+
+@pytest.mark.parametrize("arch", [a for a in ARCHS if a != "joint-space"])
+def test_target_frame_moves_the_prediction_with_the_scene(batch, arch):
+    b, t = batch
+    d = [0.7, -0.4, 0.25]
+    m = _frame_model(arch, "target")
+    with torch.no_grad():
+        out, loss = m(b, t)
+        out2, loss2 = m(*_shifted(b, t, d))
+    torch.testing.assert_close(out2["hand"], out["hand"] + torch.tensor(d).repeat(6), atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(loss2["l1"], loss["l1"], atol=1e-6, rtol=1e-5)
+    if out["contact_logits"] is not None:
+        torch.testing.assert_close(out2["contact_logits"], out["contact_logits"], atol=1e-5, rtol=1e-5)
+    gen, gen2 = m.generate(b), m.generate(_shifted(b, t, d)[0])
+    torch.testing.assert_close(gen2["hand"], gen["hand"] + torch.tensor(d).repeat(6), atol=1e-5, rtol=1e-5)
+    w = _frame_model(arch, "world")  # the paper's frame reads absolute positions: the same move changes it
+    with torch.no_grad():
+        for p in w.parameters():  # weights of a trained size, not the init's near-zero output
+            p.add_(0.1 * torch.randn_like(p))
+        a, a2 = w(b, t)[0]["hand"], w(*_shifted(b, t, d))[0]["hand"]
+    assert (a2 - a - torch.tensor(d).repeat(6)).abs().max() > 1e-3
+
+
+@pytest.mark.parametrize("frame", ["target", "target+world"])
+def test_target_frame_teacher_forcing_equals_rollout_fed_ground_truth(batch, frame):
+    b, t = batch
+    m = _frame_model("dpp", frame)
+    with torch.no_grad():
+        tf, _ = m(b, t)
+    for use_cache in (True, False):
+        ar = m.generate(b, use_cache=use_cache, teacher=t)
+        torch.testing.assert_close(ar["hand"], tf["hand"], atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("arch", [a for a in ARCHS if a != "joint-space"])
+def test_target_plus_world_frame_also_sees_the_hands_world_position(batch, arch):
+    """Moving only the hand's world position (not its offset from the target) changes a target+world
+    policy's step and leaves a target policy's unchanged."""
+    b, t = batch
+    d = [0.5, 0.2, -0.3]
+    for frame, moves in (("target", False), ("target+world", True)):
+        m = _frame_model(arch, frame)
+        with torch.no_grad():
+            for p in m.parameters():
+                p.add_(0.1 * torch.randn_like(p))
+            out = m(b, t)[0]["hand"]
+            b2, t2 = _shifted(b, t, d)
+            out2 = m(b2, t2)[0]["hand"] - torch.tensor(d).repeat(6)
+        assert ((out2 - out).abs().max() > 1e-3) == moves, frame
+
+
+def test_target_frame_needs_an_origin_and_no_joint_space(batch):
+    b, t = batch
+    m = _frame_model("dpp", "target")
+    with pytest.raises(ValueError, match="needs batch\\['origin'\\]"):
+        m({k: v for k, v in b.items() if k != "origin"}, t)
+    with pytest.raises(ValueError, match="frame 'side' is not one of world, target"):
+        PolicyConfig(frame="side")
+    with pytest.raises(ValueError, match="joint-space.*frame must be 'world'"):
+        PolicyConfig(arch="joint-space", action_dim=7, frame="target")
+
+
+def test_episode_origin_is_the_targets_first_seen_centroid():
+    from dppipe.policy.dataset import episode_origins, scene_origin
+
+    arrays, _ = make_arrays(n=3, T=24)
+    arrays = {k: np.array(v) for k, v in arrays.items()}
+    ends = arrays["episode_ends"]
+    b1 = int(ends[0])  # episode 1: its target unseen for the first 5 frames
+    arrays["obj_valid"][b1:b1 + 5, 0] = False
+    b2 = int(ends[1])  # episode 2: its target never seen -> its first wrist
+    arrays["obj_valid"][b2:, 0] = False
+    o = episode_origins(arrays)
+    np.testing.assert_allclose(o[0], arrays["points"][0, 0].mean(0), atol=1e-6)
+    np.testing.assert_allclose(o[1], arrays["points"][b1 + 5, 0].mean(0), atol=1e-6)
+    np.testing.assert_allclose(o[2], arrays["keypoints"][b2, 0], atol=1e-6)
+    assert scene_origin(np.full((1, 4, 3), np.nan), [True]) is None  # non-finite points are no origin
+    ds = PolicyDataset(arrays, split="all")
+    bt, _ = ds.batch(np.arange(len(ds)))
+    want = (o[ds.ep[ds.index]] - ds.mean) / ds.scale
+    np.testing.assert_allclose(bt["origin"].numpy(), want, atol=1e-5)

@@ -159,6 +159,40 @@ def test_runner_on_raw_observations_matches_the_dataset_batch(pretrained, data):
     assert chunk.keypoints.shape == (8, 6, 3) and chunk.contact_prob is None
 
 
+def test_target_frame_trains_saves_and_runs_on_raw_observations(data, tmp_path):
+    """A target+world policy: the frame survives the checkpoint and fine-tuning, and the runner, given the
+    episode's start centroid of the target as its origin, predicts what the dataset batch gives."""
+    from dppipe.policy.dataset import episode_origins, scene_origin
+    from dppipe.policy.inference import PolicyRunner
+    from dppipe.policy.language import hashed_embed
+
+    pre = train(data, tmp_path / "pre", stage="pretrain", arch="dpp", sizes=dict(TINY, frame="target+world"),
+                steps=10, **FAST)
+    ft = train(data, tmp_path / "ft", stage="finetune", arch="dpp", init=pre.weights, sizes={}, steps=5, **FAST)
+    assert ft.config["model"]["frame"] == "target+world"
+    runner = PolicyRunner(load_policy(ft.weights), hashed_embed)
+    texts = make_arrays(n=4, T=24, val_fraction=0.25)[1]["texts"]
+    ds = PolicyDataset(data, split="all", horizon=8)
+    i = 9
+    t = ds.index[i]
+    e = ds.ep[t]
+    b0 = 0 if e == 0 else int(data["episode_ends"][e - 1])
+    origin = scene_origin(data["points"][b0], data["obj_valid"][b0])
+    np.testing.assert_allclose(origin, episode_origins(data)[e], atol=1e-6)
+    names = [texts[j] for j in data["obj_text"][e] if j >= 0]
+    obs = dict(instruction=texts[data["text"][t]], obj_names=names, obj_points=data["points"][t, : len(names)],
+               hand=data["keypoints"][t], contacts=data["contacts"][t], T_world_from_cam=data["T_world_from_cam"][t])
+    chunk = runner.predict(origin=origin, **obs)
+    b, _ = ds.batch(np.array([i]))
+    ref = runner.model.denormalise_hand(runner.model.generate(b)["hand"])[0].numpy()
+    np.testing.assert_allclose(chunk.keypoints, ref, atol=1e-5)
+    with pytest.raises(ConfigError, match="frame 'target\\+world'.*pass origin"):
+        runner.predict(**obs)
+    with pytest.raises(ConfigError, match="sizes differ"):
+        train(data, tmp_path / "ft2", stage="finetune", arch="dpp", init=pre.weights, sizes={"frame": "world"},
+              steps=1, **FAST)
+
+
 # --- rollout robustness: pauses, input noise, the frame stride, the start hand -------------------------
 
 

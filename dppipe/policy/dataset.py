@@ -11,6 +11,9 @@ diffusion_policy's replay buffer. Targets at frames the tracker did not see are 
 hand token and target instead of the keypoints, normalised per joint (`joint_mean`, `joint_scale`);
 frames IK could not reach (`joints_valid` false) are neither sample starts nor supervised targets.
 
+Every batch carries `origin` (B, 3), normalised: the episode's origin for a policy with a frame other than "world",
+where its target (slot 1) stood at the start (`episode_origins`); a world-frame policy ignores it.
+
 `idle_m` > 0: frames inside a pause of the hand (no keypoint moving more than idle_m per frame), except
 its last, start no sample (see `idle_frames`; not in the paper).
 """
@@ -46,6 +49,40 @@ def idle_frames(keypoints: np.ndarray, episode_ends: np.ndarray, idle_m: float) 
     ends = np.asarray(episode_ends, np.int64)
     still[ends - 1] = False  # no frame after an episode's last
     return still
+
+
+def scene_origin(points: np.ndarray, valid, wrist=None) -> np.ndarray | None:
+    """The origin of a target-frame policy from one observation: the centroid of the target's points
+    (slot 0 of `points` (K, N, 3), metres, where `valid` (K,) says it was seen and its points are finite);
+    without a target, the `wrist` (3,) given, else None. Training and deploy both call this."""
+    p = np.asarray(points, np.float64)
+    if len(p) and bool(np.asarray(valid).reshape(-1)[0]) and np.isfinite(p[0]).all():
+        return p[0].mean(axis=0)
+    if wrist is not None and np.isfinite(np.asarray(wrist, np.float64)).all():
+        return np.asarray(wrist, np.float64).reshape(3)
+    return None
+
+
+def episode_origins(arrays: Mapping[str, np.ndarray]) -> np.ndarray:
+    """(E, 3) metres: each episode's origin, `scene_origin` at its first frame where the target was seen
+    (else at its first frame with a hand, the wrist; else zeros)."""
+    ends = np.asarray(arrays["episode_ends"], np.int64)
+    pts, ov = arrays["points"], np.asarray(arrays["obj_valid"], bool)
+    has_target = np.asarray(arrays["obj_text"])[:, 0] >= 0  # (E,)
+    kp = np.asarray(arrays["keypoints"])
+    hv = np.asarray(arrays["hand_valid"], bool).reshape(len(kp), -1)
+    out = np.zeros((len(ends), 3))
+    for e, (b, end) in enumerate(zip(np.r_[0, ends[:-1]], ends)):
+        seen = np.flatnonzero(ov[b:end, 0]) if has_target[e] else np.zeros(0, np.int64)
+        hands = np.flatnonzero(hv[b:end].all(axis=1))
+        o = None
+        if seen.size:
+            o = scene_origin(pts[b + seen[0]], [True])
+        if o is None and hands.size:
+            o = scene_origin(pts[b + hands[0]], [False], wrist=kp[b + hands[0], 0])
+        if o is not None:
+            out[e] = o
+    return out
 
 
 class PolicyDataset:
@@ -110,6 +147,7 @@ class PolicyDataset:
         extr = X[:, :3, :4].copy()  # (N, 3, 4)
         extr[:, :, 3] = (extr[:, :, 3] - self.mean) / self.scale
         self.extr = extr.reshape(-1, 12)
+        self.origins = ((episode_origins(arrays) - self.mean) / self.scale).astype(np.float32)  # (E, 3)
 
     def __len__(self) -> int:
         return len(self.index)
@@ -151,6 +189,7 @@ class PolicyDataset:
             "extr": self.extr[t],  # (B, 12)
             "hand_obs": self.kp[hist],  # (B, n, 18) or (B, n, A)
             "contact_obs": contacts[hist].astype(np.float32),  # (B, n, 5)
+            "origin": self.origins[self.ep[t]],  # (B, 3)
         }
         targets = {
             "hand_fut": self.kp[fut],  # (B, H, 18) or (B, H, A)

@@ -6,6 +6,9 @@
     chunk.keypoints   # (H, 6, 3) metres, world frame
     chunk.contact_prob  # (H, 5) sigmoid of the contact logits, or None without a contact channel
 
+A policy with frame "target" or "target+world" also takes `origin` (3,) metres, where the target stood at the trial's start:
+`scene_origin` (dppipe.policy.dataset) of the first observation, as training computes it.
+
 A joint-space policy takes `hand` as the robot's last n joint states (n, A) radians and returns
 `chunk.joints` (H, A) radians (`chunk.keypoints` is None); `runner.joint_names` is their order.
 
@@ -44,6 +47,10 @@ class PolicyRunner:
         self.frame_stride = int(frame_stride)  # demonstration frames per policy step (history and chunk)
 
     @property
+    def needs_origin(self) -> bool:
+        return getattr(self.cfg, "frame", "world") != "world"
+
+    @property
     def joint_space(self) -> bool:
         return self.cfg.joint_space
 
@@ -69,13 +76,13 @@ class PolicyRunner:
 
     def batch(self, *, instruction: str, obj_names: Sequence[str], obj_points: np.ndarray | None,
               hand: np.ndarray, contacts: np.ndarray | None = None, T_world_from_cam: np.ndarray | None = None,
-              obj_valid: np.ndarray | None = None) -> dict:
+              obj_valid: np.ndarray | None = None, origin: np.ndarray | None = None) -> dict:
         """One observation -> a batch of one, as `PolicyDataset.batch` builds it.
 
         hand (n, 6, 3) or (6, 3): the last n_obs hand keypoints (oldest first; fewer repeat the oldest);
         a joint-space policy: (n, A) or (A,), the last n_obs joint states (radians);
         contacts (n, 5) or (5,): the contact state at those steps (default zeros); obj_points (K, 128, 3)
-        with K <= 4 (NaN-free where obj_valid)."""
+        with K <= 4 (NaN-free where obj_valid); origin (3,) metres, required unless the policy's frame is "world"."""
         import torch
 
         cfg = self.cfg
@@ -119,6 +126,11 @@ class PolicyRunner:
             "extr": extr.reshape(1, 12), "hand_obs": hand_norm(hand).reshape(1, cfg.n_obs, A).astype(np.float32),
             "contact_obs": c[None],
         }
+        if self.needs_origin:
+            if origin is None:
+                raise ConfigError(f"this policy works relative to the target's start (frame '{cfg.frame}'): pass "
+                                  "origin, dppipe.policy.dataset.scene_origin of the trial's first observation")
+            b["origin"] = ((np.asarray(origin, np.float32).reshape(3) - mean) / scale).reshape(1, 3)
         device = self.model.norm_mean.device
         return {k: torch.from_numpy(np.ascontiguousarray(v)).to(device) for k, v in b.items()}
 

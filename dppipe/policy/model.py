@@ -28,6 +28,17 @@ Keypoints enter and leave the model normalised: (x - mean) / scale with a per-ax
 scale, the same transform for hand and object points (they share the world frame). Joint angles
 (joint-space) have their own per-joint mean and scale (`act_mean`, `act_scale`). The statistics are
 stored as buffers, so a checkpoint maps normalised predictions back to metres (or radians) on its own.
+
+Frames (`frame`; "world" is the paper's, the others are not in the paper):
+- "target": the model subtracts a per-episode origin, `batch["origin"]`, where the target (object slot
+  1) stood at the episode's start, the centroid of its points there (`dppipe.policy.dataset.scene_origin`).
+  The hand, the object points and the camera's position enter relative to it and the predicted hands get
+  it back: a scene moved on the table gives the same motion moved (a translation-equivariant policy). It
+  reaches for the object where it is, not where the demonstrations' objects were on average; but where a
+  place in the world is the goal (the container), it must work that out from the camera's position in
+  the extrinsics token, and it carries less precisely.
+- "target+world": as "target", and each hand token's embedding adds a projection of its world position,
+  so the reach reads the hand's offset from the target and the carry reads where the hand is in the room.
 """
 
 from __future__ import annotations
@@ -42,6 +53,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 ARCHS = ("dpp", "no-ar", "point-policy", "joint-space")
+FRAMES = ("world", "target", "target+world")
 CAUSAL = ("dpp", "joint-space")
 HAND_DIM = 18  # 6 keypoints x 3
 CONTACT_DIM = 5  # thumb, index, middle, ring, pinky
@@ -62,6 +74,7 @@ class PolicyConfig:
     dropout: float = 0.0
     use_contact: bool = False  # the fine-tuning contact channel (input projector + output head)
     action_dim: int = HAND_DIM  # per hand token: 18 (6 keypoints x 3), or the robot's joints (joint-space)
+    frame: str = "world"  # world (paper) | target | target+world: relative to the target's start (see above)
 
     def __post_init__(self):
         if self.arch not in ARCHS:
@@ -74,6 +87,10 @@ class PolicyConfig:
             raise ValueError("arch 'joint-space' has no contact channel (use_contact must be false)")
         if self.arch != "joint-space" and self.action_dim != HAND_DIM:
             raise ValueError(f"arch '{self.arch}' acts on the six keypoints: action_dim must be {HAND_DIM}, got {self.action_dim}")
+        if self.frame not in FRAMES:
+            raise ValueError(f"frame '{self.frame}' is not one of {', '.join(FRAMES)}")
+        if self.arch == "joint-space" and self.frame != "world":
+            raise ValueError("arch 'joint-space' acts on joint angles, which no translation moves: frame must be 'world'")
         if self.action_dim < 1:
             raise ValueError(f"action_dim must be >= 1, got {self.action_dim}")
         if self.horizon < 1 or self.n_obs < 1:
@@ -217,7 +234,7 @@ class PointPolicy(nn.Module):
     lang (B, 384), obj_sem (B, K, 384), obj_pts (B, K, 128, 3) normalised, obj_valid (B, K) bool,
     extr (B, 12) = T_world_from_cam[:3, :4] with normalised translation, hand_obs (B, n, A) normalised
     (A = action_dim: 18 keypoint coordinates, or the joint angles of joint-space),
-    contact_obs (B, n, 5) float {0, 1}.
+    contact_obs (B, n, 5) float {0, 1}; origin (B, 3) normalised, read by the frames other than "world".
     Targets: hand_fut (B, H, 18) normalised, fut_mask (B, H) bool, and for the contact loss
     contact_fut (B, H, 5) with contact_mask (B, H) bool; optionally hand_fut_in (B, H, 18), the
     teacher-forced inputs when they differ from hand_fut (training with input noise).
@@ -233,8 +250,12 @@ class PointPolicy(nn.Module):
         self.extr_proj = nn.Linear(12, C)
         if cfg.arch == "point-policy":
             self.kp_proj = nn.Linear(3 * cfg.n_obs, C)  # one token per keypoint: its last n positions
+            if cfg.frame == "target+world":  # the keypoint's world positions too, added to its embedding
+                self.kp_world_proj = nn.Linear(3 * cfg.n_obs, C)
         else:
             self.hand_proj = nn.Linear(cfg.action_dim, C)  # hand projector 18 (or n joints) -> d
+            if cfg.frame == "target+world":  # the hand's world position too, added to its embedding
+                self.hand_world_proj = nn.Linear(cfg.action_dim, C)
         self.wpe = nn.Embedding(cfg.block_size, C)
         self.drop = nn.Dropout(cfg.dropout) if cfg.dropout > 0 else nn.Identity()
         self.h = nn.ModuleList([Block(cfg) for _ in range(cfg.n_layer)])
@@ -302,9 +323,11 @@ class PointPolicy(nn.Module):
         extr = self.extr_proj(batch["extr"])[:, None]  # (B, 1, C)
         return torch.cat([lang, objs, extr], dim=1)  # (B, P, C)
 
-    def embed_hand(self, hand, contact=None) -> torch.Tensor:
+    def embed_hand(self, hand, contact=None, o18=None) -> torch.Tensor:
         """hand (B, n, 18), contact (B, n, 5) -> (B, n, C); the contact embedding is ADDED."""
         x = self.hand_proj(hand)  # (B, n, C)
+        if self.cfg.frame == "target+world":
+            x = x + self.hand_world_proj(hand + o18[:, None])
         if self.cfg.use_contact and contact is not None:
             x = x + self.contact_proj(contact)
         return x
@@ -331,10 +354,46 @@ class PointPolicy(nn.Module):
         logits = self.contact_head(h.detach()) if cfg.use_contact else None  # (B, H, 5)
         return hand, logits
 
+    # --- the frame ------------------------------------------------------------------------------------
+    def origin(self, batch) -> torch.Tensor | None:
+        """(B, 18): the frame's origin tiled over the six keypoints (normalised), None in the world frame."""
+        if self.cfg.frame == "world":
+            return None
+        o = batch.get("origin")
+        if o is None:
+            raise ValueError(f"a frame '{self.cfg.frame}' policy needs batch['origin'] (B, 3): the target's start centroid")
+        return o.to(batch["hand_obs"].dtype).repeat(1, 6)  # (B, 18)
+
+    @staticmethod
+    def to_frame(batch, o18: torch.Tensor) -> dict:
+        """The observation with the origin subtracted from the hand, the points and the camera position."""
+        o = o18[:, :3]  # (B, 3)
+        b = dict(batch)
+        b["hand_obs"] = batch["hand_obs"] - o18[:, None]  # (B, n, 18)
+        b["obj_pts"] = batch["obj_pts"] - o[:, None, None]  # (B, K, N, 3); empty slots are masked anyway
+        extr = batch["extr"].clone()
+        extr[:, 3::4] -= o  # the translation column of the flattened (3, 4)
+        b["extr"] = extr
+        return b
+
     # --- training -------------------------------------------------------------------------------------
     def forward(self, batch, targets=None):
         """Teacher-forced pass. Returns ({"hand": (B, H, 18), "contact_logits": (B, H, 5) | None}, loss).
-        `loss` is None without targets, else a dict with "total", "l1" and (with contacts) "bce"."""
+        `loss` is None without targets, else a dict with "total", "l1" and (with contacts) "bce". Hands in
+        and out are in the normalised world frame whatever `frame` is."""
+        o18 = self.origin(batch)
+        if o18 is None:
+            return self._forward(batch, targets)
+        batch = self.to_frame(batch, o18)
+        if targets is not None:
+            targets = dict(targets)
+            for k in ("hand_fut", "hand_fut_in"):
+                if k in targets:
+                    targets[k] = targets[k] - o18[:, None]
+        out, loss = self._forward(batch, targets, o18)  # the L1 is the same in either frame
+        return dict(out, hand=out["hand"] + o18[:, None]), loss
+
+    def _forward(self, batch, targets=None, o18=None):
         cfg = self.cfg
         n, H = cfg.n_obs, cfg.horizon
         prefix = self.embed_prefix(batch)  # (B, P, C)
@@ -342,11 +401,14 @@ class PointPolicy(nn.Module):
         if cfg.arch == "point-policy":
             B = prefix.size(0)
             kp = batch["hand_obs"].view(B, n, 6, 3).transpose(1, 2).reshape(B, 6, 3 * n)  # (B, 6, 3n)
-            h = self.backbone(torch.cat([prefix, self.kp_proj(kp)], dim=1), causal=False)[:, -6:]  # (B, 6, C)
+            kp_tok = self.kp_proj(kp)  # (B, 6, C)
+            if cfg.frame == "target+world":
+                kp_tok = kp_tok + self.kp_world_proj(kp + o18[:, None, :3].repeat(1, 1, n))
+            h = self.backbone(torch.cat([prefix, kp_tok], dim=1), causal=False)[:, -6:]  # (B, 6, C)
             hand, logits = self.heads(h, cur)
             out = {"hand": hand, "contact_logits": logits}
             return (out, None) if targets is None else (out, self.loss(out, targets))
-        obs = self.embed_hand(batch["hand_obs"], batch.get("contact_obs"))  # (B, n, C)
+        obs = self.embed_hand(batch["hand_obs"], batch.get("contact_obs"), o18)  # (B, n, C)
         if cfg.causal:
             if targets is not None:
                 # teacher forcing: the ground truth, or a noised copy of it (`hand_fut_in`, training noise)
@@ -355,7 +417,7 @@ class PointPolicy(nn.Module):
                 c_in = None if c_in is None else c_in[:, : H - 1]
             else:
                 raise ValueError(f"arch '{cfg.arch}' needs targets for a teacher-forced pass; use generate() instead")
-            tok = torch.cat([prefix, obs, self.embed_hand(fut_in, c_in)], dim=1)  # (B, P + n + H-1, C)
+            tok = torch.cat([prefix, obs, self.embed_hand(fut_in, c_in, o18)], dim=1)  # (B, P + n + H-1, C)
             h = self.backbone(tok, causal=True)[:, -H:]  # (B, H, C): outputs at hand_t .. hand_{t+H-1}
             hand_in = torch.cat([cur, fut_in], dim=1)  # (B, H, 18)
         else:  # no-ar: H learned queries, decoded in parallel
@@ -395,14 +457,25 @@ class PointPolicy(nn.Module):
         dpp rolls out H steps, feeding each predicted hand (and, with the contact channel, its predicted
         contact bits) back as the next token, with a KV cache unless `use_cache` is false. `teacher`
         ({"hand_fut", "contact_fut"}) feeds the ground truth instead, for testing against `forward`.
-        The baselines decode the chunk in one pass.
+        The baselines decode the chunk in one pass. Hands in and out are in the normalised world frame.
         """
         cfg = self.cfg
         if not cfg.causal:
             return self.forward(batch)[0]
+        o18 = self.origin(batch)
+        if o18 is None:
+            return self._generate(batch, use_cache, teacher)
+        batch = self.to_frame(batch, o18)
+        if teacher is not None:
+            teacher = dict(teacher, hand_fut=teacher["hand_fut"] - o18[:, None])
+        out = self._generate(batch, use_cache, teacher, o18)
+        return dict(out, hand=out["hand"] + o18[:, None])
+
+    def _generate(self, batch, use_cache: bool, teacher, o18=None):
+        cfg = self.cfg
         H = cfg.horizon
         prefix = self.embed_prefix(batch)  # (B, P, C)
-        obs = self.embed_hand(batch["hand_obs"], batch.get("contact_obs"))  # (B, n, C)
+        obs = self.embed_hand(batch["hand_obs"], batch.get("contact_obs"), o18)  # (B, n, C)
         hand_in = batch["hand_obs"][:, -1]  # (B, 18)
         cache = KVCache(cfg.n_layer) if use_cache else None
         seq = torch.cat([prefix, obs], dim=1)  # (B, P + n, C)
@@ -422,7 +495,7 @@ class PointPolicy(nn.Module):
             else:
                 hand_in = hand[:, 0]  # (B, 18)
                 c = None if logit is None else (logit > 0).to(hand.dtype)  # sigmoid > 0.5
-            tok = self.embed_hand(hand_in[:, None], c)  # (B, 1, C)
+            tok = self.embed_hand(hand_in[:, None], c, o18)  # (B, 1, C)
             if use_cache:
                 h = self.backbone(tok, causal=True, cache=cache)  # (B, 1, C)
             else:

@@ -16,6 +16,8 @@ The closed loop (paper, "Deployment"), once per policy call:
    mean first hand (carried by the checkpoint), or to `start_keypoints` when given, so its first hand
    token lies where the demonstrations' do. With `hand_history: commanded` the hand token is the
    keypoints last commanded (the policy's own plan) instead of the FK (a deviation; see DeployConfig).
+   A policy with frame "target" gets its origin from the trial's first observation (the target's
+   centroid, `scene_origin`, as training takes it from each demonstration's first frame), kept to the end.
 3. The policy predicts a chunk of H future keypoint sets (and contact probabilities); each step of the
    chunk is one frame at `policy_fps` after the observation.
 4. At every control step (20 Hz; physics at 2 ms, 25 steps per control period) the keypoint target for
@@ -571,6 +573,7 @@ def start_pose(policy, cfg: DeployConfig) -> np.ndarray | None:
 def run_trial(policy, env, cfg: DeployConfig = DeployConfig(), *, seed: int = 0, record: bool = False,
               kin=None, progress: Callable[[float, str], None] | None = None) -> TrialResult:
     """One closed-loop trial of `policy` in `env` (freshly reset) until success, a drop or the timeout."""
+    from dppipe.policy.dataset import scene_origin
     from dppipe.sim import world as W
     dt = 1.0 / CONTROL_HZ
     robot = _Robot(env, cfg, kin)
@@ -604,6 +607,7 @@ def run_trial(policy, env, cfg: DeployConfig = DeployConfig(), *, seed: int = 0,
     chunks: list[_Chunk] = []
     frames = [] if record else None
     last_call, calls, ok_run, reason, step = -10**9, 0, 0, "timeout", 0
+    origin = None  # a target-frame policy's origin, from the first observation
     z0 = float(W.object_position(env.model, env.data, env.target)[2])
     closest, lift = np.inf, 0.0
     for step in range(n_steps):
@@ -616,8 +620,13 @@ def run_trial(policy, env, cfg: DeployConfig = DeployConfig(), *, seed: int = 0,
             back = [max(0, step - int(round(k * CONTROL_HZ / step_fps))) for k in range(policy.cfg.n_obs - 1, -1, -1)]
             hand = np.stack([hist_kp[b] for b in back])
             con = np.stack([hist_c[b] for b in back])
+            extra = {}
+            if getattr(policy, "needs_origin", False):  # frame "target": where the target stood at the start
+                if origin is None:
+                    origin = scene_origin(pts, valid, wrist=None if joint_space else hist_kp[step][0])
+                extra["origin"] = origin
             chunk = policy.predict(instruction=env.instruction, obj_names=names, obj_points=pts, obj_valid=valid,
-                                   hand=hand, contacts=con)
+                                   hand=hand, contacts=con, **extra)
             act = chunk.joints if joint_space else chunk.keypoints
             chunks.append(_Chunk(t, step_fps, hist_kp[step], act.astype(np.float64), chunk.contact_prob))
             if cfg.control == "replan":
