@@ -177,7 +177,7 @@ class Params(Frozen):
 @register
 class ContactAnnotate(Stage):
     name = "contact_annotate"
-    version = "5"
+    version = "6"
     Params = Params
     mode = "episode"
     doc = "Per-frame fingertip contact with the target object: proposed from proximity, or labelled by a person."
