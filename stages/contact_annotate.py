@@ -139,7 +139,9 @@ class Params(Frozen):
     finger_confidence: float = Field(
         0.9, ge=0, le=1, description="hold: frames whose hand confidence (the hand artifact's `confidence`) is below this are "
         "no evidence of which fingers take part; a finger without such evidence in the grasp is taken to touch (0 = every "
-        "tracked frame counts)."
+        "tracked frame counts). On synthesized pick-and-place the tracked hand seldom reaches 0.9 inside a grasp, so every "
+        "finger of a found grasp is proposed (0.813 on seed 100 against 0.781 with every frame as evidence: the fingertips "
+        "hidden in a grasp are tracked centimetres off); with well-tracked hands the evidence decides."
     )
     target: str | None = Field(None, description="Object name to test contact against; default the first of `names`.")
 
