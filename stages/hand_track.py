@@ -136,6 +136,13 @@ class Params(Frozen):
         "worse still in an earlier session, 19.6 against 16.4 at 0.2).",
     )
     sigma_dir: float = Field(0.15, gt=0, description="Bone-direction scale (unit-vector difference).")
+    w_thumb_stereo: float = Field(
+        0.5, ge=0, le=1,
+        description="Stereo: weight of the thumb's MCP, IP and tip landmarks against the others' 1 (the thumb is often hidden "
+        "under the palm in egocentric views and the detector guesses it; synthesized demos, seed 100, 10 episodes: "
+        "six-keypoint median 9.8 mm at 0.5 against 10.1 at 1). Mono keeps 1: there the landmarks are all there is "
+        "(VITRA clip: 2D error 10.3 -> 11.0 px at 0.3).",
+    )
     tip_radius_m: float | None = Field(
         None, ge=0, le=0.02,
         description="Radius of the rounded fingertip in the fit's model of a refined tip landmark (the outline's end, "
@@ -185,6 +192,7 @@ class Params(Frozen):
             sigma_accel_m=self.sigma_accel_m, prior=self.w_prior,
             iterations=self.iterations if self.iterations is not None else (8 if stereo else 25),
             max_norm_error=self.max_norm_error,
+            thumb=self.w_thumb_stereo if stereo else 1.0,
             tip_radius_m=self.tip_radius_m if self.tip_radius_m is not None else (0.008 if self.refine_tips(stereo) else 0.0),
         )  # fmt: skip
 

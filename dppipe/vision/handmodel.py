@@ -43,6 +43,8 @@ BONES = tuple((PARENTS[j], j) for j in range(1, 21))
 KP6 = (0, 4, 8, 12, 16, 20)
 """The six keypoints: wrist and the five fingertips."""
 PALM = (1, 5, 9, 13, 17)
+THUMB_DISTAL = (2, 3, 4)
+"""The thumb's MCP, IP and tip."""
 """Joints fixed in the palm frame (thumb base and the four knuckles)."""
 FINGER_BASES = (5, 9, 13, 17)
 N_ANGLES = 22
@@ -164,17 +166,32 @@ def local_coords(joints: np.ndarray, side: str = "right") -> np.ndarray:
     return loc
 
 
-def estimate_shape(joints: np.ndarray, side: str = "right", scale_source: str = "given") -> SkeletonShape:
+THUMB_METACARPAL_PER_MIDDLE_PROXIMAL = 0.251 / 0.277
+"""Thumb metacarpal over middle proximal phalanx length: 0.251 and 0.277 of hand length (Buchholz,
+Armstrong & Goldstein 1992, segment-length coefficients of the adult hand)."""
+
+
+def estimate_shape(joints: np.ndarray, side: str = "right", scale_source: str = "given",
+                   thumb_prior: bool = True) -> SkeletonShape:  # fmt: skip
     """The sequence shape from per-frame metric joint estimates (T, 21, 3); NaN frames are ignored.
 
     Bone lengths and palm directions are per-frame medians (robust against frames where the detector
     was wrong); the palm directions are taken in each frame's own palm frame.
+
+    `thumb_prior`: the thumb metacarpal (bone 1, CMC -> MCP) is at least the anatomical proportion of the
+    middle proximal phalanx (`THUMB_METACARPAL_PER_MIDDLE_PROXIMAL`). MediaPipe's thumb-base landmark
+    sits distal of the CMC joint (its metacarpal is 0.65-0.7 of the middle proximal phalanx triangulated
+    on synthesized stereo demos, 0.87 in its own 3D on the real hand video, against 0.91 anatomically), and
+    the thumb is the digit most often hidden; the middle finger's proximal phalanx is seen well. A longer
+    metacarpal is only a lower bound: a measured longer one is kept.
     """
     ok = np.isfinite(joints).all(axis=(-1, -2))
     if not ok.any():
         raise ValueError("no frame with a complete 3D hand to estimate the shape from")
     J = joints[ok]
     lengths = np.median(bone_lengths(J), axis=0)
+    if thumb_prior:
+        lengths[1] = max(lengths[1], THUMB_METACARPAL_PER_MIDDLE_PROXIMAL * lengths[9])
     loc = local_coords(J, side)
     dirs = _unit(np.median(_unit(loc[:, list(PALM), :]), axis=0))
     return SkeletonShape(lengths.astype(np.float64), dirs, scale_source)
@@ -402,6 +419,10 @@ class FitWeights:
     shape's scale, converges more slowly (hand_video wrist-depth jitter 4.5 mm after 8, 3.3 after 25)."""
     max_norm_error: float = 0.35
     """A frame whose RMS reprojection error exceeds this fraction of its palm length in pixels is invalid."""
+    thumb: float = 1.0
+    """Weight of the thumb's MCP, IP and tip landmarks (reprojection and depth terms). In egocentric views
+    the thumb is often hidden under the palm and the detector guesses it; below 1 those guesses shape the
+    thumb but move the rest of the hand less."""
     tip_radius_m: float = 0.0
     """> 0: the fingertip landmarks are outline ends (`hands.refine_tips`), not the tip keypoint itself:
     each view sees a rounded fingertip of this radius end where its outline ends (`_silhouette_tips`).
@@ -557,6 +578,7 @@ class _FitState:
 class _FitData:
     uv: list  # per view: (N, 21, 2) torch, zeros where unseen
     uv_ok: list  # per view: (N, 21) torch 0/1
+    uv_w: object  # (21,) torch weights of the landmarks' robust costs, or None
     Ks: list
     Tv: list
     z: object  # (N, 21) torch or None
@@ -571,6 +593,11 @@ class _FitData:
         dt = torch.float64
         uv = [torch.as_tensor(np.nan_to_num(u[idx]), dtype=dt) for u in obs.uv]
         ok = [torch.as_tensor(np.isfinite(u[idx]).all(-1), dtype=dt) for u in obs.uv]
+        uv_w = None
+        if w.thumb != 1.0:  # a weight scales the landmark's robust cost (not its residual)
+            lw = np.ones(21)
+            lw[list(THUMB_DISTAL)] = w.thumb
+            uv_w = torch.as_tensor(lw, dtype=dt)
         Ks = [torch.as_tensor(v.K, dtype=dt) for v in views]
         Tv = [torch.as_tensor(v.T_view_from_ref, dtype=dt) for v in views]
         z = z_ok = dirs = dirs_ok = None
@@ -583,7 +610,7 @@ class _FitData:
             d = _unit(obs.rel[idx][:, child] - obs.rel[idx][:, parent])
             dirs = torch.as_tensor(np.nan_to_num(d), dtype=dt)
             dirs_ok = torch.as_tensor(np.isfinite(d).all(-1), dtype=dt)
-        return cls(uv, ok, Ks, Tv, z, z_ok, dirs, dirs_ok)
+        return cls(uv, ok, uv_w, Ks, Tv, z, z_ok, dirs, dirs_ok)
 
 
 class _LM:
@@ -612,14 +639,14 @@ class _LM:
             Jc = Jv @ Tm[:3, :3].T + Tm[:3, 3]
             zc = Jc[..., 2].clamp(min=1e-3)
             proj = torch.stack([K[0, 0] * Jc[..., 0] / zc + K[0, 2], K[1, 1] * Jc[..., 1] / zc + K[1, 2]], -1)
-            robust.append((w.reproj, (proj - uv[rows]) / w.sigma_px * ok[rows][..., None]))
+            robust.append((w.reproj, (proj - uv[rows]) / w.sigma_px * ok[rows][..., None], d.uv_w))
         if d.z is not None:
             r = (J_seen[..., 2] - d.z[rows]) / w.sigma_depth_m * d.z_ok[rows]
-            robust.append((w.depth, r[..., None]))
+            robust.append((w.depth, r[..., None], d.uv_w))
         if d.dirs is not None:
             b = J[:, self.child] - J[:, self.parent]
             b = b / b.norm(dim=-1, keepdim=True).clamp(min=1e-9)
-            robust.append((w.bone_dir, (b - d.dirs[rows]) / w.sigma_dir * d.dirs_ok[rows][..., None]))
+            robust.append((w.bone_dir, (b - d.dirs[rows]) / w.sigma_dir * d.dirs_ok[rows][..., None], None))
         if w.prior > 0:
             quad.append((w.prior, self.model.pose_prior(pose)))
         return J, robust, quad
@@ -631,10 +658,11 @@ class _LM:
         import torch
 
         parts, cost = [], 0.0
-        for tw, r in robust:
+        for tw, r, gw in robust:
             s = (r**2).sum(-1, keepdim=True)  # (B, G, 1)
-            cost = cost + tw * torch.log1p(s).sum((-1, -2))
-            scale = torch.sqrt(tw / (1 + s)) if irls else torch.sqrt(torch.as_tensor(tw, dtype=r.dtype))
+            g = 1.0 if gw is None else gw[:, None]  # (G, 1) weight of each group's robust cost
+            cost = cost + tw * (g * torch.log1p(s)).sum((-1, -2))
+            scale = torch.sqrt(tw * g / (1 + s)) if irls else torch.sqrt(tw * g * torch.ones_like(s))
             parts.append((r * scale).flatten(1))
         for tw, r in quad:
             cost = cost + tw * (r**2).sum(-1)
@@ -691,10 +719,11 @@ class _LM:
                 J, rob, quad = self._forward(torch.as_tensor(Rm), torch.as_tensor(tr), torch.as_tensor(pose), rows)
                 # IRLS weights from the unperturbed residuals, shared by the perturbed ones
                 rob_w = []
-                for tw, r in rob:
+                for tw, r, gw in rob:
                     r = r.reshape(n, P + 1, *r.shape[1:])
                     s2 = (r[:, :1] ** 2).sum(-1, keepdim=True)
-                    rob_w.append((r * torch.sqrt(tw / (1 + s2))).reshape(n, P + 1, -1))
+                    gwt = 1.0 if gw is None else gw[:, None]
+                    rob_w.append((r * torch.sqrt(tw * gwt / (1 + s2))).reshape(n, P + 1, -1))
                 quad_w = [(r * tw**0.5).reshape(n, P + 1, -1) for tw, r in quad]
                 R = torch.cat(rob_w + quad_w, -1).numpy()  # (n, P+1, M)
             J = J.numpy().reshape(n, P + 1, 63)
