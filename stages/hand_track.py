@@ -29,6 +29,11 @@ Backends:
 Hand models: `skeleton` (the default kinematic skeleton: 20 bone lengths, 22 joint angles) or `mano`
 (the MANO_RIGHT.pkl you downloaded from mano.is.tue.mpg.de, betas fitted to the measured bone lengths).
 
+`finger_visibility` (T, 5), mediapipe only: how much of each digit's distal part has the hand's skin colour in
+the view that sees it best (a digit covered by the grasped object scores low; one hidden behind the hand itself,
+such as a thumb under the palm seen from above, does not), 0 in invalid frames; for whoever weighs a fingertip's
+keypoint (e.g. contact annotation). With interpolated frames (fill_gaps) it is 0 there.
+
 A frame with no hand, whose detection has the other hand's geometry (`mirrored_margin`), or whose fit
 disagrees with the landmarks, is invalid: NaN joints, valid False, confidence 0. Interpolation across short gaps happens only with `fill_gaps > 0`, and every filled frame
 is flagged in `interpolated` (and has confidence 0).
@@ -212,7 +217,7 @@ def _vitra_files(p: Params) -> list[Path]:
 @register
 class HandTrack(Stage):
     name = "hand_track"
-    version = "3"  # 2: mirrored detections invalid, fist-safe initial angles; 3: stereo fit models refined tips as outline ends (tip_radius_m), sigma_px_stereo 1.5, no stereo bone-direction term
+    version = "3"  # 2: mirrored detections invalid, fist-safe initial angles; 3: stereo fit models refined tips as outline ends (tip_radius_m), sigma_px_stereo 1.5, no stereo bone-direction term, thumb metacarpal lower bound, w_thumb_stereo, output finger_visibility
     Params = Params
     mode = "episode"
     doc = "Six hand keypoints (T, 6, 3) and 21 joints in the world frame from a fixed-shape hand model."
@@ -229,6 +234,13 @@ class HandTrack(Stage):
         }
         if p.fill_gaps > 0:
             out["interpolated"] = ArraySpec("bool", ("T",), doc="frames filled by interpolation (fill_gaps)")
+        if p.backend == "mediapipe":
+            out["finger_visibility"] = ArraySpec(
+                "float32", ("T", 5),
+                doc="[thumb, index, middle, ring, pinky] 0..1: share of the digit's distal part whose colour is the "
+                "hand's skin, best view (dppipe.vision.hands.finger_skin_share); low: covered, mostly by the grasped "
+                "object; blind to a digit hidden behind the hand itself; 0 where invalid",
+            )  # fmt: skip
         return out
 
     def backend(self, p: Params) -> Backend:
@@ -340,6 +352,7 @@ class HandTrack(Stage):
             "confidence": np.where(fit.valid, fit.confidence, 0).astype(np.float32),
             "joints_cam": joints_cam.astype(np.float32),
             "shape": (fit.shape if res.detected.any() else np.full(20, np.nan)).astype(np.float32),
+            "finger_visibility": np.where((fit.valid & ~fit.interpolated)[:, None], np.nan_to_num(res.finger_skin), 0).astype(np.float32),
         }
         if p.fill_gaps > 0:
             arrays["interpolated"] = fit.interpolated.copy()

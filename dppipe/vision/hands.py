@@ -43,6 +43,7 @@ class Candidate:
     score: float
     label: str  # MediaPipe's 'Left' / 'Right'
     uv_detector: np.ndarray | None = None  # (21, 2) the detector's own pixels where `uv` was refined
+    finger_skin: np.ndarray | None = None  # (5,) `finger_skin_share`: how much of each finger looks like the hand's skin
 
 
 @contextlib.contextmanager
@@ -118,7 +119,8 @@ class HandLandmarker:
             if refine:
                 raw, uv = uv, refine_tips(rgb, uv)[0]
             world = np.array([[p.x, p.y, p.z] for p in wlms], dtype=np.float64)
-            out.append(Candidate(uv, world, float(cats[0].score), cats[0].category_name, raw))
+            skin = finger_skin_share(rgb, uv if raw is None else raw)
+            out.append(Candidate(uv, world, float(cats[0].score), cats[0].category_name, raw, skin))
         return out
 
     def close(self) -> None:
@@ -228,6 +230,40 @@ def refine_tips(rgb: np.ndarray, uv: np.ndarray, max_ext: float = 0.6, min_px: f
     return out, ext
 
 
+def _lab(rgb: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    import cv2
+
+    col = (_bilinear(rgb, pts) * (1 / 255)).astype(np.float32)
+    return cv2.cvtColor(col[None], cv2.COLOR_RGB2Lab)[0]
+
+
+def finger_skin_share(rgb: np.ndarray, uv: np.ndarray, delta_e: float = 20.0) -> np.ndarray:
+    """(5,) per digit [thumb, index, middle, ring, pinky]: the share of points along its distal part
+    (PIP -> DIP -> tip landmarks; the thumb's MCP -> IP -> tip) whose colour is within CIE Lab `delta_e` of
+    the hand's skin, the median colour sampled over the palm (between the wrist and the knuckles).
+
+    Near 1: the finger is seen (or something skin-coloured lies where the detector put it); low: the
+    detector put it over something else, mostly the grasped object in front of it. It cannot tell a finger
+    hidden behind the hand itself (a thumb under the palm in an egocentric view lands on the back of the
+    hand and scores 1). Landmarks outside the image count as not seen."""
+    if not np.isfinite(uv).all():
+        return np.zeros(5)
+    h, w = rgb.shape[:2]
+    f = np.array([0.3, 0.5, 0.7])
+    palm = np.concatenate([uv[0] + (uv[k] - uv[0]) * f[:, None] for k in (5, 9, 13, 17)]
+                          + [uv[5] + (uv[17] - uv[5]) * f[:, None]])  # fmt: skip
+    ref = np.median(_lab(rgb, palm), axis=0)
+    s = np.linspace(0.0, 1.0, 5, endpoint=False)[:, None]
+    out = np.zeros(5)
+    for d, tip in enumerate(TIPS):
+        a, b, c = uv[tip - 2], uv[tip - 1], uv[tip]
+        pts = np.concatenate([a + (b - a) * s, b + (c - b) * s, c[None]])
+        inside = (pts[:, 0] >= 0) & (pts[:, 0] <= w - 1) & (pts[:, 1] >= 0) & (pts[:, 1] <= h - 1)
+        near = np.linalg.norm(_lab(rgb, pts) - ref, axis=-1) < delta_e
+        out[d] = float(np.mean(near & inside))
+    return out
+
+
 # --- choosing one hand per frame ---------------------------------------------------------------------
 
 
@@ -295,6 +331,25 @@ def stack_track(track: list[Candidate | None]) -> tuple[np.ndarray, np.ndarray, 
 
 
 # --- stereo -------------------------------------------------------------------------------------------
+
+
+def _stack_skin(track: list[Candidate | None]) -> np.ndarray:
+    """(T, 5) finger skin shares of a track, NaN where no hand or none measured."""
+    out = np.full((len(track), 5), np.nan)
+    for i, c in enumerate(track):
+        if c is not None and c.finger_skin is not None:
+            out[i] = c.finger_skin
+    return out
+
+
+def _best_view(per_view: list[np.ndarray]) -> np.ndarray:
+    """Per frame and digit the highest share over the views (the digit is seen if any view sees it)."""
+    with np.errstate(all="ignore"):
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            return np.nanmax(np.stack(per_view), axis=0)
 
 
 def undistort_px(uv: np.ndarray, K: np.ndarray, dist: list[float] | None) -> np.ndarray:
@@ -396,6 +451,7 @@ class TrackResult:
     detected_right: np.ndarray | None
     labels: list[str | None]
     mirrored: np.ndarray | None = None  # (T,) detections rejected as the other hand's geometry (`mirror_margin`)
+    finger_skin: np.ndarray | None = None  # (T, 5) `finger_skin_share`, the best view per digit; NaN where no hand
 
 
 def track_from_candidates(
@@ -423,6 +479,7 @@ def track_from_candidates(
     """
     track = select_track(left, side)
     uv_l, world, score, labels = stack_track(track)
+    skin_views = [_stack_skin(track)]
     uv_seen = uv_l  # the left view's landmarks, whatever the stereo check decides
     T = len(track)
     views = [hm.View(K)]
@@ -436,6 +493,7 @@ def track_from_candidates(
         F = fundamental(K, K_right, T_right_from_left)
         rtrack = match_right(track, right, F)
         uv_r, _, score_r, _ = stack_track(rtrack)
+        skin_views.append(_stack_skin(rtrack))
         det_r = np.isfinite(uv_r).all(axis=(1, 2))
         views.append(hm.View(K_right, T_right_from_left))
         uv_views.append(uv_r)
@@ -503,7 +561,8 @@ def track_from_candidates(
         shape = hm.SkeletonShape(hm.DEFAULT_BONE_LENGTHS.copy(), scale_source="default")
         fit = hm.fit_sequence(hm.HandObservations(uv_views, None, None, score), views,
                               hm.SkeletonModel(shape), handedness, weights)  # fmt: skip
-        return TrackResult(fit, shape, source, info, world, world.copy(), xyz, detected, det_r, labels, mirrored)
+        return TrackResult(fit, shape, source, info, world, world.copy(), xyz, detected, det_r, labels, mirrored,
+                           _best_view(skin_views))  # fmt: skip
 
     shape = hm.estimate_shape(metric, handedness, scale_source)
     if model == "mano":
@@ -528,4 +587,5 @@ def track_from_candidates(
         init[tri_ok] = xyz[tri_ok]
     obs = hm.HandObservations(uv_views, xyz, world, score)
     fit = hm.fit_sequence(obs, views, hand_model, handedness, weights, init_xyz=init, progress=progress)
-    return TrackResult(fit, shape, source, info, raw_world, raw_placed, xyz, detected, det_r, labels, mirrored)
+    return TrackResult(fit, shape, source, info, raw_world, raw_placed, xyz, detected, det_r, labels, mirrored,
+                       _best_view(skin_views))  # fmt: skip
