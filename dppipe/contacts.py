@@ -457,15 +457,19 @@ def hold_interval(
     An object stays where it lies until a hand takes it, and lies where the hand put it afterwards; both
     resting views are seen well (at the start and the end of the episode, the hand away). The hand is
     often lost while it holds the object, and the object hidden or its mask slid onto the hand, but the
-    hand is usually seen as it arrives. So: the object as first seen (`rest_frames` well-seen frames,
-    at least `min_points` points each, back side mirrored) and as last seen; per frame the
+    hand is usually seen as it arrives. So: the object as first seen (its first `rest_frames`
+    `typical_views`, at least `min_points` points each, back side mirrored) and as last seen where it
+    ends up (the last typical views near where most of the later half of them put it); per frame the
     `fingers`-th nearest fingertip's k-nearest distance to each. The grasp starts at the first frame
-    the hand comes within `arrive_m` of its closest approach to the first view, and ends at the first
-    frame (10 or more after that) it comes within `arrive_m` of its closest approach to the last view.
+    the hand comes within `arrive_m` of its closest approach to the first view. It ends at the median
+    of three release cues (`release_cues`; else the first alone): the first frame (10 or more after the
+    start) the hand comes within `arrive_m` of its closest approach to the last view, the frame the
+    hand is seen again after it was lost holding the object, and the first view of the object settled
+    at its final place.
 
     Returns half-open (start, stop), or None where this does not describe the episode: the object did
-    not move (its views' centres within `moved_m`), the hand never came within `reach_m` of it, or the
-    views are missing.
+    not move (its views' centres within `moved_m`), the hand never came within `reach_m` of it (twice
+    that of where it ends up), or the views are missing.
     """
     kp = np.asarray(keypoints, dtype=np.float64)
     pts = np.asarray(points, dtype=np.float64)
@@ -632,12 +636,14 @@ def finger_decisions(
     A finger never seen in a grasp is judged on `LOST_HAND_FRAMES` frames either side; never seen there
     either, it is taken to touch (most fingers of a grasping hand do).
 
-    distance: (T, F) NaN where unknown; grasps: half-open frame runs. Returns (T, F) bool.
+    distance: (T, F) NaN where unknown; grasps: half-open frame runs; trusted: (T,) or (T, F) bool, the
+    frames (per finger) whose distances count (default all). Returns (T, F) bool.
     """
     d = np.asarray(distance, dtype=np.float64)
     T, F = d.shape
-    if trusted is not None:
-        d = np.where(np.asarray(trusted, bool)[:, None], d, np.nan)
+    if trusted is not None:  # (T,) per frame or (T, F) per finger
+        tr = np.asarray(trusted, bool)
+        d = np.where(tr[:, None] if tr.ndim == 1 else tr, d, np.nan)
     out = np.zeros((T, F), bool)
     for s, e in grasps:
         for f in range(F):
@@ -729,7 +735,8 @@ def propose_contacts(
     short of `grasp_on_m` from the object. `hold` (the default with `grasp`): the grasp is first looked
     for as a pick-and-place from the resting object (`hold_interval` with `hold_arrive_m`, `hold_reach_m`,
     `hold_moved_m`; `onset_lag_frames` / `release_lag_frames` shift its ends), the fingers judged on
-    frames whose `hand_confidence` (T,) is at least `finger_confidence` (all tracked frames without it). Without `grasp`, contacts frame by frame: per finger
+    frames whose `hand_confidence` ((T,), or (T, 5) per finger) is at least `finger_confidence` (all
+    tracked frames without it). Without `grasp`, contacts frame by frame: per finger
     hysteresis with `on_m` / `off_m` (`occluded_hold`: in occluded frames a contact ends only once the
     fingertip is an object diameter further away than `off_m`), then `enforce_durations`.
     Both: frames without the hand hold the state for up to `max_gap_frames`, frames with the hand but

@@ -101,3 +101,19 @@ def test_stage_flags_contact_frames_without_a_hand(tmp_path):
     contacts = np.asarray(art.array("contacts")).astype(bool)
     assert inferred[40:70].all() and not inferred[:30].any()
     assert np.array_equal(inferred, contacts.any(1) & ~hv)
+
+
+def test_finger_decisions_count_only_trusted_frames():
+    T = 40
+    d = np.full((T, 5), 0.01)
+    d[:, 4] = 0.2  # the pinky far from the object ...
+    d[:20, 4] = 0.01  # ... except on the first half of the grasp
+    grasp = [(5, 35)]
+    every = C.finger_decisions(d, grasp, finger_m=0.05, on_m=0.02)
+    assert every[5:35, :4].all() and not every[:, 4].any()  # median over the grasp: far
+    per_finger = np.ones((T, 5), bool)
+    per_finger[20:, 4] = False  # only the pinky's first-half frames are trusted
+    assert C.finger_decisions(d, grasp, 0.05, 0.02, trusted=per_finger)[5:35].all()
+    none = np.zeros(T, bool)  # no frame trusted: no evidence against any finger, all touch
+    assert C.finger_decisions(d, grasp, 0.05, 0.02, trusted=none)[5:35].all()
+    assert not C.finger_decisions(d, grasp, 0.05, 0.02, trusted=none)[:5].any()
