@@ -7,7 +7,9 @@ Figures (one JSON line each):
 - `kp6_error_median_mm`, `kp6_error_p90_mm`: six-keypoint error (camera frame, mm) of the mediapipe
   backend + fixed-shape fit against the synthesizer's ground truth joints, over valid frames;
   `hand_detection_rate`: share of frames where the left view found the hand (`hand_valid_rate` in the
-  settings: share that came out valid; `mirrored_rate`: share rejected as the other hand's geometry).
+  settings: share that came out valid; `mirrored_rate`: share rejected as the other hand's geometry;
+  `tip_error_by_finger_visibility`: the index-to-pinky tip error over valid frames where the stage's
+  `finger_visibility` is >= 0.9 and < 0.5).
 - `bone_cv_raw_<clip>`, `bone_cv_fit_<clip>` for clips `hand_video` and `vitra`: coefficient of
   variation of each of the 20 bone lengths within the sequence, mean over bones, of MediaPipe's own 3D
   world landmarks (raw) and of our fitted joints (fit: one shape per sequence, so 0 by construction).
@@ -149,7 +151,7 @@ def demo_figures(demos: list[Path], task: Path, store_dir: Path):
 
     store = Store(store_dir)
     errs, det, val, n, mirrored = [], 0, 0, 0, 0.0
-    depths, confs = [], []
+    depths, confs, vis = [], [], []
     for ep in discover(demos[0].parent):
         if demos[0].parent / ep.name not in demos:
             continue
@@ -164,6 +166,8 @@ def demo_figures(demos: list[Path], task: Path, store_dir: Path):
         e = np.linalg.norm(kp[:T] - gt_kp[:T], axis=-1)[valid[:T]]  # (N, 6)
         errs.append(e)
         confs.append(art.array("confidence")[:T][valid[:T]])
+        if art.has("finger_visibility"):
+            vis.append(art.array("finger_visibility")[:T][valid[:T]])
         depths.append(gt_kp[:T, 0, 2])
         det += art.manifest.metrics["detection_rate"] * T
         mirrored += art.manifest.metrics.get("mirrored_fraction", 0.0) * T
@@ -184,6 +188,13 @@ def demo_figures(demos: list[Path], task: Path, store_dir: Path):
         if m.any():
             s[f"conf_ge_{q}"] = {"share": round(float(m.mean()), 3), "median_mm": round(float(np.median(per_kp[m])), 2),
                                  "p90_mm": round(float(np.percentile(per_kp[m], 90)), 2)}  # fmt: skip
+    if vis and len(per_kp):  # what finger_visibility says about the fingertips' error (index to pinky)
+        v = np.concatenate(vis)[:, 1:]
+        tips = per_kp[:, 2:]
+        s["tip_error_by_finger_visibility"] = {
+            name: {"share": round(float(m.mean()), 3), "median_mm": round(float(np.median(tips[m])), 2) if m.any() else None}
+            for name, m in (("ge_0.9", v >= 0.9), ("lt_0.5", v < 0.5))
+        }  # fmt: skip
     figure("kp6_error_median_mm", float(np.median(e)) if e.size else float("nan"), "mm", "<= 10 at 0.3-0.8 m", **s)
     figure("kp6_error_p90_mm", float(np.percentile(e, 90)) if e.size else float("nan"), "mm", "reference", **s)
     figure("hand_detection_rate", det / n, "fraction", "reference", **s)
