@@ -18,7 +18,9 @@ the 21 joints in every view that saw the hand (robust Cauchy loss), the depth of
 metric 3D estimate where one exists (triangulation, sensor depth), the bone directions against the
 detector's 3D landmarks, a temporal-smoothness term on joint accelerations within runs of consecutive
 detected frames, and soft joint-angle limits. A frame with no detection stays invalid (NaN); frames
-are only filled in by interpolation when asked for, and then flagged.
+are only filled in by interpolation when asked for, and then flagged. Refined fingertip landmarks are
+compared with where each view sees the model's rounded fingertip end (`FitWeights.tip_radius_m`), and
+the thumb's guessable landmarks can weigh less than the rest (`FitWeights.thumb`).
 
 Frames: the model works in the reference (left) camera frame, OpenCV axes, metres. The hand-local frame
 has x distal (wrist to middle knuckle), y radial (towards the thumb) and z dorsal (out of the back of
@@ -43,9 +45,9 @@ BONES = tuple((PARENTS[j], j) for j in range(1, 21))
 KP6 = (0, 4, 8, 12, 16, 20)
 """The six keypoints: wrist and the five fingertips."""
 PALM = (1, 5, 9, 13, 17)
+"""Joints fixed in the palm frame (thumb base and the four knuckles)."""
 THUMB_DISTAL = (2, 3, 4)
 """The thumb's MCP, IP and tip."""
-"""Joints fixed in the palm frame (thumb base and the four knuckles)."""
 FINGER_BASES = (5, 9, 13, 17)
 N_ANGLES = 22
 MIRROR = np.diag([1.0, -1.0, 1.0])
