@@ -16,7 +16,8 @@ Backends:
   fingers curl towards the palm; see `dppipe.vision.hands`), not from MediaPipe's label. Then the hand
   model is fitted (`dppipe.vision.handmodel`): one shape per sequence — bone lengths as the median of
   the per-frame metric estimates (the thumb metacarpal no shorter than anatomy says: see
-  `estimate_shape`) — and per frame the wrist transform and joint angles, minimising the reprojection error in every view plus depth, bone-direction, smoothness and joint-limit terms.
+  `estimate_shape`) — and per frame the wrist transform and joint angles, minimising the reprojection
+  error in every view plus depth, bone-direction, smoothness and joint-limit terms.
   A refined fingertip landmark is the end of the finger's outline, not the tip keypoint: the fit compares it
   with where the model's rounded fingertip (`tip_radius_m`) ends in that view, which for a finger pointing
   away from the camera lies up to that radius nearer the camera than the keypoint.
