@@ -252,16 +252,15 @@ def finger_skin_share(rgb: np.ndarray, uv: np.ndarray, delta_e: float = 20.0) ->
     f = np.array([0.3, 0.5, 0.7])
     palm = np.concatenate([uv[0] + (uv[k] - uv[0]) * f[:, None] for k in (5, 9, 13, 17)]
                           + [uv[5] + (uv[17] - uv[5]) * f[:, None]])  # fmt: skip
-    ref = np.median(_lab(rgb, palm), axis=0)
-    s = np.linspace(0.0, 1.0, 5, endpoint=False)[:, None]
-    out = np.zeros(5)
-    for d, tip in enumerate(TIPS):
-        a, b, c = uv[tip - 2], uv[tip - 1], uv[tip]
-        pts = np.concatenate([a + (b - a) * s, b + (c - b) * s, c[None]])
-        inside = (pts[:, 0] >= 0) & (pts[:, 0] <= w - 1) & (pts[:, 1] >= 0) & (pts[:, 1] <= h - 1)
-        near = np.linalg.norm(_lab(rgb, pts) - ref, axis=-1) < delta_e
-        out[d] = float(np.mean(near & inside))
-    return out
+    s = np.linspace(0.0, 1.0, 5, endpoint=False)[None, :, None]
+    t = np.array(TIPS)
+    a, b, c = uv[t - 2][:, None], uv[t - 1][:, None], uv[t][:, None]  # (5, 1, 2) each
+    pts = np.concatenate([a + (b - a) * s, b + (c - b) * s, c], axis=1)  # (5, 11, 2)
+    lab = _lab(rgb, np.concatenate([palm, pts.reshape(-1, 2)]))  # one colour conversion for all
+    ref = np.median(lab[: len(palm)], axis=0)
+    near = np.linalg.norm(lab[len(palm):] - ref, axis=-1).reshape(5, -1) < delta_e
+    inside = (pts[..., 0] >= 0) & (pts[..., 0] <= w - 1) & (pts[..., 1] >= 0) & (pts[..., 1] <= h - 1)
+    return np.mean(near & inside, axis=1)
 
 
 # --- choosing one hand per frame ---------------------------------------------------------------------
