@@ -13,6 +13,12 @@ Figures (one JSON line each on stdout):
   (extraction without its own errors): contact_f1 minus this is what extraction costs, this minus 1 what
   the proposal algorithm misses. Its settings also give F1 with only the hand or only the points
   extracted;
+- contact_visibility_auc: whether the hand tracker's `finger_visibility` (share of each digit that looks
+  like skin) tells the fingers that touch from those that do not inside the grasp: per episode and
+  finger, its median over the extracted grasp interval's tracked frames (`hold_interval` on the
+  extracted inputs, `grasp_visibility`), a finger touching if the ground truth has it in contact over
+  half the interval; the AUC of "less visible = touching" (0.5: no information, 1: separates). Its
+  settings give the fingertip keypoint error by visibility, inside and outside the grasp;
 - annotator_load_s: from opening the annotator page on a 10 s 640x360 episode until its first frame,
   overlay and timeline are drawn, in headless Chromium (goal < 1 s); annotator_all_frames_s: until every
   frame of it has loaded.
@@ -242,6 +248,53 @@ def extract_and_propose(folder: Path, store_dir: Path, workers: int = 1, contact
     return store, keys
 
 
+def extracted_visibility(store, keys: dict[str, str]) -> np.ndarray | None:
+    """The hand artifact's finger_visibility (T, 5), None where it has none (older artifacts, other backends)."""
+    hand = store.open("hand_track", keys["hand_track"])
+    return np.asarray(hand.array("finger_visibility"), np.float64) if hand.has("finger_visibility") else None
+
+
+def auc(score, label) -> float:
+    """P(score of a positive > score of a negative), ties half; NaN scores left out; NaN without both."""
+    score, label = np.asarray(score, np.float64), np.asarray(label, bool)
+    keep = np.isfinite(score)
+    pos, neg = score[keep & label], score[keep & ~label]
+    if not len(pos) or not len(neg):
+        return float("nan")
+    return float(((pos[:, None] > neg[None]) + 0.5 * (pos[:, None] == neg[None])).mean())
+
+
+def visibility_evidence(kp_x, pts_x, pv_x, hv_x, vis, kp_gt, truth, kw) -> dict | None:
+    """One episode's `contact_visibility_auc` inputs: per finger the median visibility over the extracted
+    grasp and whether it touches there; fingertip errors (m) and visibilities in and outside the grasp."""
+    pts = np.where(np.asarray(pv_x, bool)[:, None, None], np.asarray(pts_x, np.float64), np.nan)
+    if kw["jump_m"] > 0:
+        pts = C.drop_jumps(pts, kw["jump_m"])
+    kp = np.asarray(kp_x, np.float64)
+    held = C.hold_interval(kp, pts, hv_x, fingers=2, k=kw["k"], arrive_m=kw["hold_arrive_m"],
+                           reach_m=kw["hold_reach_m"], moved_m=kw["hold_moved_m"])
+    if held is None or held[1] <= held[0]:
+        return None
+    s, e = held
+    err = np.linalg.norm(kp[:, 1:] - np.asarray(kp_gt, np.float64)[:, 1:], axis=-1)  # (T, 5)
+    ok = np.isfinite(err).all(1) & (vis.sum(1) > 0)
+    if hv_x is not None:
+        ok &= np.asarray(hv_x, bool)
+    inside = np.zeros(len(kp), bool)
+    inside[s:e] = True
+    return {"median": C.grasp_visibility(vis, held, hv_x), "touching": truth[s:e].mean(0) > 0.5,
+            "err_in": err[ok & inside], "vis_in": vis[ok & inside], "err_out": err[ok & ~inside], "vis_out": vis[ok & ~inside]}
+
+
+def _error_by_visibility(err: np.ndarray, vis: np.ndarray) -> dict:
+    out = {}
+    for lo, hi in ((0.0, 0.5), (0.5, 0.9), (0.9, 1.01)):
+        m = (vis >= lo) & (vis < hi)
+        out[f"[{lo}, {min(hi, 1.0)}{')' if hi < 1 else ']'}"] = {
+            "finger_frames": int(m.sum()), "median_mm": round(1000 * float(np.median(err[m])), 1) if m.any() else None}
+    return out
+
+
 def extracted_inputs(store, keys: dict[str, str]):
     """The extracted (keypoints, target points, points valid, hand valid) of one episode's artifacts."""
     hand, obj = store.open("hand_track", keys["hand_track"]), store.open("depth_lift", keys["depth_lift"])
@@ -307,6 +360,7 @@ def bench_f1_synth(n: int, seed: int, quick: bool, synth_dir: Path | None, store
         gt = load_synthesized(dirs, seed)
         names, truths, preds, gt_preds, mixed_hand, mixed_pts, per_episode = [], [], [], [], [], [], {}
         inferred = [0, 0]  # proposed contact frames without a tracked hand, proposed contact frames
+        vis_ev = []  # visibility_evidence per episode with finger_visibility
         for d, (kp_gt, pts_gt, pv_gt, hv_gt, truth) in zip(dirs, gt):
             k = keys.get(d.name, {})
             if "contact_annotate" not in k:
@@ -320,6 +374,9 @@ def bench_f1_synth(n: int, seed: int, quick: bool, synth_dir: Path | None, store
                     inferred[0] += int(np.asarray(art.array("inferred")).astype(bool).sum())
                     inferred[1] += int(pred.any(1).sum())
                 kp_x, pts_x, pv_x, hv_x = extracted_inputs(store, k)
+                vis = extracted_visibility(store, k)
+                if vis is not None and (ev := visibility_evidence(kp_x, pts_x, pv_x, hv_x, vis, kp_gt, truth, kw)):
+                    vis_ev.append(ev)
             g_pred, _ = C.propose_contacts(kp_gt, pts_gt, pv_gt, hv_gt, **kw)
             names.append(d.name)
             truths.append(truth)
@@ -363,6 +420,26 @@ def bench_f1_synth(n: int, seed: int, quick: bool, synth_dir: Path | None, store
           "per_finger": {k: round(v, 4) for k, v in f1_gt.items() if k != "all"},
           "onset_error_frames": round(C.edge_errors(np.concatenate(gt_preds), truth)["onset_mean"], 3)}
     emit("contact_f1_gt_inputs", round(f1_gt["all"], 4), "fraction", "(the proposal algorithm alone; no goal)", gs)
+    if vis_ev:
+        med = np.concatenate([v["median"] for v in vis_ev])
+        touch = np.concatenate([v["touching"] for v in vis_ev])
+        per = {f: auc(-np.array([v["median"][i] for v in vis_ev]), [v["touching"][i] for v in vis_ev])
+               for i, f in enumerate(C.FINGERS)}
+        per = {f: round(a, 3) if np.isfinite(a) else None for f, a in per.items()}  # None: all touch or none
+        cat = {k: np.concatenate([v[k] for v in vis_ev]).ravel() for k in ("err_in", "vis_in", "err_out", "vis_out")}
+        vs = {**base, "inputs": "extracted hand_track finger_visibility; grasp from hold_interval on the extracted inputs",
+              "episodes_with_visibility": len(vis_ev), "fingers_touching": int(touch.sum()),
+              "fingers_not_touching": int((~touch).sum()),
+              "median_visibility_touching": round(float(np.nanmedian(med[touch])), 3) if touch.any() else None,
+              "median_visibility_not_touching": round(float(np.nanmedian(med[~touch])), 3) if (~touch).any() else None,
+              "per_finger_auc": per,
+              "fingertip_error_by_visibility_in_grasp": _error_by_visibility(cat["err_in"], cat["vis_in"]),
+              "fingertip_error_by_visibility_outside": _error_by_visibility(cat["err_out"], cat["vis_out"])}
+        a = auc(-med, touch)
+        emit("contact_visibility_auc", round(a, 4) if np.isfinite(a) else None, "fraction",
+             "(diagnostic: 0.5 = no information on which fingers touch)", vs)
+    else:
+        print("bench/contacts: no hand artifact has finger_visibility; contact_visibility_auc left out", file=sys.stderr)
 
 
 def bench_f1_fixture(n: int, seed: int) -> None:

@@ -29,7 +29,9 @@ The proposal:
    either way a finger touches through a grasp if its median distance over the grasp is small and it is
    not folded into the palm (a finger that takes no part in a grasp is curled out of the way, often
    still near the object), judged on the frames where the hand tracker is confident
-   (`finger_confidence`); a finger without such frames is taken to touch. Fingertip keypoints are
+   (`finger_confidence`) and, optionally, that finger is seen (`finger_visible`, the tracker's
+   `finger_visibility`; off by default, see `trusted_frames`); a finger without such frames is taken
+   to touch. Fingertip keypoints are
    worst exactly while they touch (the hand hides them), so one decision per finger and grasp is
    steadier than one per frame;
 4. or frame by frame (`grasp: false`, for well-tracked hands): hysteresis (contact starts below
@@ -677,6 +679,57 @@ def finger_curl(keypoints: np.ndarray, hand_valid: np.ndarray | None = None, ext
     return out
 
 
+def trusted_frames(
+    T: int,
+    hand_confidence: np.ndarray | None = None,
+    finger_confidence: float = 0.0,
+    finger_visibility: np.ndarray | None = None,
+    finger_visible: float = 0.0,
+) -> np.ndarray | None:
+    """The frames whose fingertip keypoints count as evidence of which fingers touch: (T,) or (T, 5)
+    bool, or None for every frame.
+
+    A frame counts where the hand's `hand_confidence` ((T,) or (T, 5); NaN = 0) is at least
+    `finger_confidence` (0 = any) and, per finger, where its `finger_visibility` ((T, 5) 0..1, NaN = 0)
+    is at least `finger_visible` (0 = visibility unused): a digit whose distal part does not look like
+    skin is covered, and its keypoint is the tracker's guess.
+
+    Measured on synthesized pick-and-place (bench/contacts.py, seed 100 and seed 0), inside the grasp
+    the visibility does not follow the guess: the detector draws a hidden finger over the hand's own
+    skin, so a high share there marks a fingertip tracked worse, not better (median fingertip error
+    41 mm at a share >= 0.9 against 16 mm below 0.5 on seed 100), and it does not tell touching from
+    non-touching fingers (`contact_visibility_auc`); outside grasps it does follow the error. Hence
+    `finger_visible` defaults to 0 in the stage."""
+    trusted = None
+    if hand_confidence is not None and finger_confidence > 0:
+        c = np.nan_to_num(np.asarray(hand_confidence, np.float64), nan=0.0)
+        if c.shape not in ((T,), (T, len(FINGERS))):
+            raise ConfigError(f"hand confidence has shape {c.shape}; expected ({T},) or ({T}, {len(FINGERS)})")
+        trusted = c >= finger_confidence
+    if finger_visibility is not None and finger_visible > 0:
+        v = np.nan_to_num(np.asarray(finger_visibility, np.float64), nan=0.0)
+        if v.shape != (T, len(FINGERS)):
+            raise ConfigError(f"finger visibility has shape {v.shape}; expected ({T}, {len(FINGERS)})")
+        seen = v >= finger_visible
+        trusted = seen if trusted is None else (trusted[:, None] if trusted.ndim == 1 else trusted) & seen
+    return trusted
+
+
+def grasp_visibility(
+    finger_visibility: np.ndarray, interval: tuple[int, int], hand_valid: np.ndarray | None = None
+) -> np.ndarray:
+    """(5,) each finger's median `finger_visibility` over the frames of `interval` where the hand was
+    measured (valid, and not all five shares 0: the tracker writes 0 where it has no hand); NaN where
+    there are none. A diagnostic of whether visibility tells the touching fingers (bench/contacts.py)."""
+    v = np.asarray(finger_visibility, np.float64)
+    s, e = interval
+    ok = np.isfinite(v).all(1) & (v.sum(1) > 0)
+    if hand_valid is not None:
+        ok &= np.asarray(hand_valid, bool)
+    x = v[s:e][ok[s:e]]
+    return np.median(x, axis=0) if len(x) else np.full(v.shape[1], np.nan)
+
+
 def propose_contacts(
     keypoints: np.ndarray,
     points: np.ndarray,
@@ -714,8 +767,10 @@ def propose_contacts(
     onset_lag_frames: int = 0,
     release_lag_frames: int = 0,
     finger_confidence: float = 0.9,
+    finger_visible: float = 0.0,
     camera: np.ndarray | None = None,
     hand_confidence: np.ndarray | None = None,
+    finger_visibility: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Contact proposals for one episode and one target object.
 
@@ -736,7 +791,9 @@ def propose_contacts(
     for as a pick-and-place from the resting object (`hold_interval` with `hold_arrive_m`, `hold_reach_m`,
     `hold_moved_m`; `onset_lag_frames` / `release_lag_frames` shift its ends), the fingers judged on
     frames whose `hand_confidence` ((T,), or (T, 5) per finger) is at least `finger_confidence` (all
-    tracked frames without it). Without `grasp`, contacts frame by frame: per finger
+    tracked frames without it) and, per finger, whose `finger_visibility` ((T, 5), the hand tracker's
+    share of the digit that looks like skin) is at least `finger_visible` (0 = visibility unused; see
+    `trusted_frames`). Without `grasp`, contacts frame by frame: per finger
     hysteresis with `on_m` / `off_m` (`occluded_hold`: in occluded frames a contact ends only once the
     fingertip is an object diameter further away than `off_m`), then `enforce_durations`.
     Both: frames without the hand hold the state for up to `max_gap_frames`, frames with the hand but
@@ -784,9 +841,7 @@ def propose_contacts(
                              reach_m=hold_reach_m, moved_m=hold_moved_m)
     if held is not None:
         s0, e0 = max(0, held[0] + onset_lag_frames), min(T, held[1] + release_lag_frames)
-        trusted = None
-        if hand_confidence is not None and finger_confidence > 0:
-            trusted = np.nan_to_num(np.asarray(hand_confidence, np.float64), nan=0.0) >= finger_confidence
+        trusted = trusted_frames(T, hand_confidence, finger_confidence, finger_visibility, finger_visible)
         on = finger_decisions(dist, [(s0, e0)] if e0 > s0 else [], finger_m, grasp_on_m,
                               finger_curl(kp, hand_valid), curl_below, trusted)
     elif grasp:

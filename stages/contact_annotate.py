@@ -12,7 +12,8 @@ demonstration, and notes it can be inferred from fingertip-object proximity. Thi
   pick-and-place running from the hand's arrival at the resting object to its arrival where the object
   ends up (robust to the hand lost while it holds; elsewhere a grasp is where three fingertips are near
   the object or the object moves), and a finger touching through it if it is near and not folded into
-  the palm on the frames the tracker is confident of, or where there are none; or frame by frame with
+  the palm on the frames the tracker is confident of (and, with `finger_visible`, sees that finger), or
+  where there are none; or frame by frame with
   an on and a larger off threshold). Contact frames without a tracked hand are flagged in `inferred`:
   their labels come from the grasp around them, not from what was seen. The target is the object to be
   grasped: the first of the objects artifact's `names` (they come target-first from the instruction).
@@ -42,6 +43,7 @@ PROPOSAL_PARAMS = (
     "carry_moved_m", "carry_hand_tol", "curl_below", "jump_m", "on_m", "off_m", "k", "min_on_frames", "min_off_frames", "max_gap_frames", "max_hidden_frames",
     "occluded_below", "occluded_hold", "template", "follow", "moved_m", "back",
     "hold", "hold_arrive_m", "hold_reach_m", "hold_moved_m", "onset_lag_frames", "release_lag_frames", "finger_confidence",
+    "finger_visible",
 )
 """The Params that `dppipe.contacts.propose_contacts` takes (mode auto)."""
 
@@ -143,6 +145,14 @@ class Params(Frozen):
         "finger of a found grasp is proposed (0.813 on seed 100 against 0.781 with every frame as evidence: the fingertips "
         "hidden in a grasp are tracked centimetres off); with well-tracked hands the evidence decides."
     )
+    finger_visible: float = Field(
+        0.0, ge=0, le=1, description="hold: per finger, frames whose `finger_visibility` (the hand artifact's share of the "
+        "digit that looks like skin; absent in older artifacts and other backends, then unused) is below this are no "
+        "evidence of whether it takes part (a covered fingertip's keypoint is a guess); 0 = unused. Off: on synthesized "
+        "pick-and-place the share inside a grasp does not tell touching from non-touching fingers (bench/contacts.py "
+        "contact_visibility_auc: 0.44-0.56 on seed 100) and is highest where the detector drew a hidden finger over the "
+        "hand's own skin, its fingertip furthest off."
+    )
     target: str | None = Field(None, description="Object name to test contact against; default the first of `names`.")
 
     # --- labels (modes manual and import) ---
@@ -185,7 +195,7 @@ class ContactAnnotate(Stage):
     doc = "Per-frame fingertip contact with the target object: proposed from proximity, or labelled by a person."
     slots = {
         "objects": Slot(default="depth_lift", doc="object points (T, K, 128, 3), validity, names (target first)"),
-        "hand": Slot(default="hand_track", doc="hand keypoints (T, 6, 3) and validity"),
+        "hand": Slot(default="hand_track", doc="hand keypoints (T, 6, 3), validity, confidence and finger_visibility where present"),
         "source": Slot(default="ingest", optional=True, doc="the episode's video, shown by the annotator"),
     }
 
@@ -232,15 +242,19 @@ class ContactAnnotate(Stage):
             j = names.index(target)
             hand_valid = hand.array("valid") if hand.has("valid") else None
             pts_valid = objects.array("valid")[:, j] if objects.has("valid") else None
-            contacts, dist = C.propose_contacts(
-                keypoints,
-                points[:, j],
-                pts_valid,
-                hand_valid,
-                **{name: getattr(p, name) for name in PROPOSAL_PARAMS},
-                camera=self._camera_centres(ctx.inputs.get("source"), T),
-                hand_confidence=hand.array("confidence") if hand.has("confidence") else None,
-            )
+            try:
+                contacts, dist = C.propose_contacts(
+                    keypoints,
+                    points[:, j],
+                    pts_valid,
+                    hand_valid,
+                    **{name: getattr(p, name) for name in PROPOSAL_PARAMS},
+                    camera=self._camera_centres(ctx.inputs.get("source"), T),
+                    hand_confidence=hand.array("confidence") if hand.has("confidence") else None,
+                    finger_visibility=hand.array("finger_visibility") if hand.has("finger_visibility") else None,
+                )
+            except ConfigError as exc:
+                raise StageError(f"episode {ctx.episode}: hand artifact {hand.key[:12]}: {exc}") from None
             arrays["distance"] = dist.astype(np.float32)
             # contact frames without a tracked hand: their labels come from the grasp around them
             tracked = np.isfinite(np.asarray(keypoints, np.float64)).all((1, 2))

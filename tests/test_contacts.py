@@ -449,7 +449,7 @@ def test_stage_params_cover_every_proposal_option_with_the_same_defaults():
     from stages.contact_annotate import PROPOSAL_PARAMS, Params
 
     options = {n: p.default for n, p in inspect.signature(propose_contacts).parameters.items()
-               if p.kind is inspect.Parameter.KEYWORD_ONLY and n not in ("camera", "hand_confidence")}
+               if p.kind is inspect.Parameter.KEYWORD_ONLY and n not in ("camera", "hand_confidence", "finger_visibility")}
     assert set(PROPOSAL_PARAMS) == set(options)
     defaults = Params()
     assert {n: getattr(defaults, n) for n in options} == options
