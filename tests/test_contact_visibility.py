@@ -109,3 +109,30 @@ def test_stage_names_the_hand_artifact_with_a_wrong_visibility_shape(tmp_path):
     store, hand, obj = _store_with(tmp_path, kp, pts, pv, hv, conf, np.ones((len(kp), 4), np.float32))
     with pytest.raises(DppipeError, match=f"episode ep: hand artifact {hand[:12]}.*finger visibility has shape"):
         run_stage(store, "contact_annotate", {"finger_visible": 0.5}, inputs={"objects": obj, "hand": hand}, episode="ep")
+
+
+def _bench():
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("bench_contacts", Path(__file__).resolve().parents[1] / "bench" / "contacts.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_bench_visibility_auc_tells_covered_touching_fingers():
+    from stages.contact_annotate import Params
+
+    b = _bench()
+    assert b.auc([3, 2, 1, 0], [1, 1, 0, 0]) == 1.0 and b.auc([1, 1], [1, 0]) == 0.5
+    assert np.isnan(b.auc([1, 2], [1, 1]))  # no negatives
+    kp, pts, pv, hv, truth = pick_place(lost=(0, 0))
+    vis = np.ones((len(kp), 5))
+    vis[30:76, :3] = 0.2  # the three touching fingers covered by the ball
+    kw = b.proposal_kwargs(Params())
+    ev = b.visibility_evidence(kp, pts, pv, hv, vis, kp, truth, kw)
+    assert ev["touching"].tolist() == [True, True, True, False, False]
+    assert ev["median"][:3] == pytest.approx([0.2] * 3) and ev["median"][3:] == pytest.approx([1.0, 1.0])
+    assert b.auc(-ev["median"], ev["touching"]) == 1.0
+    assert (ev["err_in"] == 0).all() and len(ev["vis_out"])
