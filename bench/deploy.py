@@ -182,6 +182,7 @@ def main() -> None:
     ap.add_argument("--cells", help="closed-loop start cells (default 0,1,2,3; quick 0)")
     ap.add_argument("--timeout", type=float, help="seconds per closed-loop trial (default 30, quick 20; paper 60): at policy_fps 15 a demonstration plays at half speed")
     ap.add_argument("--steps", type=int, help="optimizer steps of each pretraining and fine-tuning (default 800, quick 100)")
+    ap.add_argument("--pretrain-steps", type=int, help="optimizer steps of pretraining (default: --steps)")
     ap.add_argument("--policy-fps", type=float, help="deploy: chunk frames per second (default 30 x --replay-speed)")
     ap.add_argument("--control", choices=("replan", "ensemble"), default="replan", help="deploy: re-planning")
     ap.add_argument("--replan-every", type=int, help="deploy: control steps between policy calls (ensemble)")
@@ -221,7 +222,8 @@ def main() -> None:
     res = tuple(args.resolution or ((320, 180) if extracted else (160, 90)))
     n_per_object = args.demos_per_object or (1 if q else 4)  # per object; episode i starts in cell (i // 5) % 4
     n_diverse = args.diverse or (10 if q else 12)
-    steps_pre = steps_ft = args.steps or (100 if q else 800)
+    steps_ft = args.steps or (100 if q else 800)
+    steps_pre = args.pretrain_steps or steps_ft
     cells = tuple(int(c) for c in args.cells.split(",")) if args.cells else ((0,) if q else (0, 1, 2, 3))
     trials = args.trials or 1
     timeout = args.timeout or (20.0 if q else 30.0)

@@ -125,8 +125,14 @@ def vitra_figures(task: Path, quick: bool):
     figure("vitra_detection_rate", float(det), "fraction", "reference", frames=int(labelled))
 
 
-def make_demos(folder: Path, episodes: int) -> list[Path]:
+def make_demos(folder: Path, episodes: int | None) -> list[Path]:
+    """The demonstrations in `folder`: all of them when `episodes` is None (a folder given with --demos),
+    else the first `episodes`, synthesized (seed 0) where there are fewer."""
     existing = sorted(p.parent for p in folder.glob("*/ground_truth.zarr"))
+    if episodes is None:
+        if not existing:
+            raise SystemExit(f"bench/hands.py: --demos {folder} holds no synthesized demonstration (*/ground_truth.zarr)")
+        return existing
     if len(existing) >= episodes:
         return existing[:episodes]
     try:
@@ -273,7 +279,7 @@ def realtime_figure(demos: list[Path], models: Path, store_dir: Path):
 def main():
     p = parser(__doc__)
     p.add_argument("--episodes", type=int, default=None, help="synthesized demonstrations (default 4, quick 1)")
-    p.add_argument("--demos", type=Path, default=None, help="a folder of synthesized demos to reuse")
+    p.add_argument("--demos", type=Path, default=None, help="a folder of synthesized demos to reuse (all of them, unless --episodes)")
     p.add_argument("--models", type=Path, default=Path(os.environ.get("DPPIPE_MODELS") or ROOT / "models"))
     args = p.parse_args()
     task = args.models / "hand_landmarker.task"
@@ -292,7 +298,9 @@ def main():
     speed_figures(task, quick)
     with tempfile.TemporaryDirectory(prefix="dppipe-hands-bench-") as tmp:
         folder = args.demos or Path(tmp) / "demos"
-        demos = make_demos(folder, args.episodes or (1 if quick else 4))
+        # a folder given: every demonstration in it (its first four, alphabetically, were balls and bottles only)
+        default = None if args.demos and not args.episodes else (1 if quick else 4)
+        demos = make_demos(folder, args.episodes or default)
         if demos:
             demo_figures(demos, task, Path(tmp) / "store")
             realtime_figure(demos, args.models, Path(tmp) / "store-extract")
