@@ -21,8 +21,10 @@ steps:
     inputs: {objects: depth_lift_pre, hand: hand_track_pre, source: ingest_pre}
   - id: pretrain
     stage: train
+    # frame target+world: the hand relative to where the target stood at the start, plus its world position
+    # (not the paper's world frame; on the ground-truth route it reached and lifted the target far more often)
     params: {stage: pretrain, steps: 800, batch_size: 32, lr: 5.0e-4, warmup_steps: 50, hand_noise: 0.05, idle_m: 0.001,
-             n_layer: 2, n_head: 2, n_embd: 64, pointnet_width: 64}
+             n_layer: 2, n_head: 2, n_embd: 64, pointnet_width: 64, frame: target+world}
     inputs: {dataset: tokenize_pre}
     ref: demo/pretrain
   # --- task demonstrations: extraction, automatic contacts, fine-tuning with the contact channel
