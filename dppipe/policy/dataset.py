@@ -11,8 +11,9 @@ diffusion_policy's replay buffer. Targets at frames the tracker did not see are 
 hand token and target instead of the keypoints, normalised per joint (`joint_mean`, `joint_scale`);
 frames IK could not reach (`joints_valid` false) are neither sample starts nor supervised targets.
 
-Every batch carries `origin` (B, 3), normalised: the episode's origin for a policy with a frame other than "world",
-where its target (slot 1) stood at the start (`episode_origins`); a world-frame policy ignores it.
+Every batch carries `origin` (B, 3), normalised: the episode's origin for a policy whose frame is not
+"world", where its target (the first object slot) stood at the start (`episode_origins`); a world-frame
+policy ignores it.
 
 `idle_m` > 0: frames inside a pause of the hand (no keypoint moving more than idle_m per frame), except
 its last, start no sample (see `idle_frames`; not in the paper).
@@ -53,7 +54,7 @@ def idle_frames(keypoints: np.ndarray, episode_ends: np.ndarray, idle_m: float) 
 
 def scene_origin(points: np.ndarray, valid, wrist=None) -> np.ndarray | None:
     """The origin of a target-frame policy from one observation: the centroid of the target's points
-    (slot 0 of `points` (K, N, 3), metres, where `valid` (K,) says it was seen and its points are finite);
+    (the first slot of `points` (K, N, 3), metres, where `valid` (K,) says it was seen and its points are finite);
     without a target, the `wrist` (3,) given, else None. Training and deploy both call this."""
     p = np.asarray(points, np.float64)
     if len(p) and bool(np.asarray(valid).reshape(-1)[0]) and np.isfinite(p[0]).all():

@@ -6,8 +6,9 @@
     chunk.keypoints   # (H, 6, 3) metres, world frame
     chunk.contact_prob  # (H, 5) sigmoid of the contact logits, or None without a contact channel
 
-A policy with frame "target" or "target+world" also takes `origin` (3,) metres, where the target stood at the trial's start:
-`scene_origin` (dppipe.policy.dataset) of the first observation, as training computes it.
+A policy with frame "target" or "target+world" also takes `origin` (3,) metres, where the target
+stood at the trial's start: `scene_origin` (dppipe.policy.dataset) of the first observation, as
+training computes it.
 
 A joint-space policy takes `hand` as the robot's last n joint states (n, A) radians and returns
 `chunk.joints` (H, A) radians (`chunk.keypoints` is None); `runner.joint_names` is their order.

@@ -30,8 +30,8 @@ scale, the same transform for hand and object points (they share the world frame
 stored as buffers, so a checkpoint maps normalised predictions back to metres (or radians) on its own.
 
 Frames (`frame`; "world" is the paper's, the others are not in the paper):
-- "target": the model subtracts a per-episode origin, `batch["origin"]`, where the target (object slot
-  1) stood at the episode's start, the centroid of its points there (`dppipe.policy.dataset.scene_origin`).
+- "target": the model subtracts a per-episode origin, `batch["origin"]`, where the target (the first
+  object slot) stood at the episode's start, the centroid of its points there (`dppipe.policy.dataset.scene_origin`).
   The hand, the object points and the camera's position enter relative to it and the predicted hands get
   it back: a scene moved on the table gives the same motion moved (a translation-equivariant policy). It
   reaches for the object where it is, not where the demonstrations' objects were on average; but where a

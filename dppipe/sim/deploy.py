@@ -16,7 +16,7 @@ The closed loop (paper, "Deployment"), once per policy call:
    mean first hand (carried by the checkpoint), or to `start_keypoints` when given, so its first hand
    token lies where the demonstrations' do. With `hand_history: commanded` the hand token is the
    keypoints last commanded (the policy's own plan) instead of the FK (a deviation; see DeployConfig).
-   A policy with frame "target" gets its origin from the trial's first observation (the target's
+   A policy whose frame is not "world" gets its origin from the trial's first observation (the target's
    centroid, `scene_origin`, as training takes it from each demonstration's first frame), kept to the end.
 3. The policy predicts a chunk of H future keypoint sets (and contact probabilities); each step of the
    chunk is one frame at `policy_fps` after the observation.
