@@ -167,6 +167,17 @@ def complete_back(points: np.ndarray, camera: np.ndarray | None = None) -> np.nd
     return np.concatenate([pts, back, 0.5 * (pts + back)], axis=1)
 
 
+def view_centres(points: np.ndarray, min_points: int = 1) -> np.ndarray:
+    """(T, N, 3) points, NaN where invalid -> (T, 3): the median of each frame's valid points, NaN in
+    frames with fewer than `min_points`."""
+    pts = np.asarray(points, dtype=np.float64)
+    good = np.isfinite(pts).all(-1)
+    cent = np.full((pts.shape[0], 3), np.nan)
+    for t in np.flatnonzero(good.sum(1) >= max(1, min_points)):
+        cent[t] = np.median(pts[t][good[t]], axis=0)
+    return cent
+
+
 def drop_jumps(points: np.ndarray, jump_m: float = 0.05, window: int = 10) -> np.ndarray:
     """Drop frames whose points jumped away from where the object is just before and after.
 
@@ -179,10 +190,7 @@ def drop_jumps(points: np.ndarray, jump_m: float = 0.05, window: int = 10) -> np
     """
     pts = np.asarray(points, dtype=np.float64).copy()
     T = pts.shape[0]
-    good = np.isfinite(pts).all(-1)
-    cent = np.full((T, 3), np.nan)
-    for t in np.flatnonzero(good.sum(1) >= 3):
-        cent[t] = np.median(pts[t][good[t]], axis=0)
+    cent = view_centres(pts, min_points=3)
     have = np.isfinite(cent).all(1)
     for t in np.flatnonzero(have):
         lo, hi = max(0, t - window), min(T, t + window + 1)
@@ -229,7 +237,7 @@ def track_template(
     early = seen[: max(1, int(len(seen) * ref_fraction))]
     # a mask that jumped to something else now and then (the hand, the table) is no template: only views
     # near the usual place and of about the usual size qualify
-    cent = np.array([np.median(pts[t][good[t]], axis=0) for t in early])
+    cent = view_centres(pts[early])
     usual_c, usual_e = np.median(cent, axis=0), float(np.median(extent[early]))
     typical = (np.linalg.norm(cent - usual_c, axis=1) <= max(0.5 * usual_e, 0.01)) & (extent[early] <= 1.5 * usual_e)
     early = early[typical] if typical.any() else early
@@ -483,9 +491,7 @@ def hold_interval(
     good = np.flatnonzero(typical)
     if len(good) < 2 * rest_frames:
         return None
-    cent = np.full((T, 3), np.nan)
-    for t in good:
-        cent[t] = np.median(pts[t][np.isfinite(pts[t]).all(-1)], axis=0)
+    cent = view_centres(pts)  # used at the typical views only
     # where the object ends up: where most of the later half of its views put it (a mask that slides onto
     # the retreating hand in the last frames is no final view)
     late = good[len(good) // 2 :]
@@ -516,7 +522,7 @@ def hold_interval(
         return None
     stops = [int(np.argmax(d1 <= d1.min() + arrive_m))]
     if release_cues:
-        stops += _release_cues(pts, hand_ok, start, c1, moved_m, typical)
+        stops += _release_cues(cent, hand_ok, start, c1, moved_m, typical)
     stop = int(round(float(np.median(stops))))
     return (start, stop) if stop > start else None
 
@@ -535,13 +541,14 @@ def typical_views(points: np.ndarray, camera: np.ndarray | None = None, min_poin
         return ok & (ext >= 0.5 * usual).all(1) & (ext <= 1.5 * usual).all(1)
 
 
-def _release_cues(pts: np.ndarray, hand_ok: np.ndarray, start: int, c_last: np.ndarray, moved_m: float,
+def _release_cues(cent: np.ndarray, hand_ok: np.ndarray, start: int, c_last: np.ndarray, moved_m: float,
                   well: np.ndarray) -> list[int]:
     """Two more frames where a hand lets go of an object it put down (see `hold_interval`): where the hand,
     lost while it held the object (its closed fingers hide it), is seen again for 3 frames or more (an open
     hand is easy to see), and the first `well` view of the object at its final place (within `moved_m` +
-    1 cm of `c_last`) from which 80% or more of the later views are there too."""
-    T = pts.shape[0]
+    1 cm of `c_last`) from which 80% or more of the later views are there too. `cent`: the object's
+    per-frame centres (`view_centres`)."""
+    T = cent.shape[0]
     out = []
     lost = 0
     for f in range(start + 10, T):
@@ -550,9 +557,8 @@ def _release_cues(pts: np.ndarray, hand_ok: np.ndarray, start: int, c_last: np.n
         elif lost >= 5 and hand_ok[f : f + 3].all():
             out.append(f)
             break
-    good = np.isfinite(pts).all(-1)
     frames = np.flatnonzero(well[start + 10 :]) + start + 10
-    there = np.array([np.linalg.norm(np.median(pts[f][good[f]], axis=0) - c_last) <= moved_m + 0.01 for f in frames], bool)
+    there = np.linalg.norm(cent[frames] - c_last, axis=1) <= moved_m + 0.01
     # the first view at the final place after which (nearly) every view is there too
     later = np.cumsum(there[::-1])[::-1] / np.arange(len(there), 0, -1) if len(there) else there
     settled = there & (later >= 0.8)

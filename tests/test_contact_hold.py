@@ -78,22 +78,36 @@ def test_proposal_holds_through_the_lost_hand_and_judges_fingers_on_confident_fr
     assert C.f1_scores(old, truth)["all"] < f1_hold
 
 
-def test_stage_flags_contact_frames_without_a_hand(tmp_path):
+def store_with(tmp_path, kp, pts, pv, hv, conf=None, vis=None):
+    """A store holding a hand_track artifact (keypoints, valid, and the confidence and finger visibility
+    where given) and a depth_lift artifact of one object, 'ball', for episode 'ep': (store, hand key,
+    objects key)."""
     from dppipe.manifest import KeySpec
-    from dppipe.run import run_stage
     from dppipe.store import Store
 
-    kp, pts, pv, hv, truth = pick_place()
     store = Store(tmp_path / "store")
-    with store.writer(KeySpec(stage="hand_track", version="t", inputs={}), "ep") as w:
+    spec = KeySpec(stage="hand_track", version="t", params={"conf": conf is not None, "vis": vis is not None}, inputs={})
+    with store.writer(spec, "ep") as w:
         w.write_array("keypoints", kp)
         w.write_array("valid", hv)
+        if conf is not None:
+            w.write_array("confidence", np.asarray(conf, np.float32))
+        if vis is not None:
+            w.write_array("finger_visibility", vis)
         hand = w.key
     with store.writer(KeySpec(stage="depth_lift", version="t", inputs={}), "ep") as w:
         w.write_array("points", pts[:, None])
         w.write_array("valid", pv[:, None])
         w.attrs["names"] = ["ball"]
         obj = w.key
+    return store, hand, obj
+
+
+def test_stage_flags_contact_frames_without_a_hand(tmp_path):
+    from dppipe.run import run_stage
+
+    kp, pts, pv, hv, truth = pick_place()
+    store, hand, obj = store_with(tmp_path, kp, pts, pv, hv)
     key = run_stage(store, "contact_annotate", {"finger_m": 0.03, "curl_below": 0}, inputs={"objects": obj, "hand": hand},
                     episode="ep")
     art = store.open("contact_annotate", key)

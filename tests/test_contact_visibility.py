@@ -5,7 +5,7 @@ import pytest
 
 from dppipe import contacts as C
 from dppipe.errors import ConfigError, DppipeError
-from tests.test_contact_hold import pick_place
+from tests.test_contact_hold import pick_place, store_with
 
 
 def _pinky_far():
@@ -64,26 +64,6 @@ def test_grasp_visibility_ignores_frames_without_a_hand():
     assert np.isnan(C.grasp_visibility(v, (6, 8), hv)).all()
 
 
-def _store_with(tmp_path, kp, pts, pv, hv, conf, vis):
-    from dppipe.manifest import KeySpec
-    from dppipe.store import Store
-
-    store = Store(tmp_path / "store")
-    with store.writer(KeySpec(stage="hand_track", version="t", params={"vis": vis is not None}, inputs={}), "ep") as w:
-        w.write_array("keypoints", kp)
-        w.write_array("valid", hv)
-        w.write_array("confidence", conf.astype(np.float32))
-        if vis is not None:
-            w.write_array("finger_visibility", vis)
-        hand = w.key
-    with store.writer(KeySpec(stage="depth_lift", version="t", inputs={}), "ep") as w:
-        w.write_array("points", pts[:, None])
-        w.write_array("valid", pv[:, None])
-        w.attrs["names"] = ["ball"]
-        obj = w.key
-    return store, hand, obj
-
-
 def test_stage_reads_finger_visibility_and_works_without_it(tmp_path):
     from dppipe.run import run_stage
 
@@ -91,12 +71,12 @@ def test_stage_reads_finger_visibility_and_works_without_it(tmp_path):
     vis = np.ones((len(kp), 5), np.float32)
     vis[30:76, 4] = 0.1
     params = {"finger_m": 0.1, "curl_below": 0, "finger_visible": 0.5}
-    store, hand, obj = _store_with(tmp_path, kp, pts, pv, hv, conf, vis)
+    store, hand, obj = store_with(tmp_path, kp, pts, pv, hv, conf, vis)
     key = run_stage(store, "contact_annotate", params, inputs={"objects": obj, "hand": hand}, episode="ep")
     c = np.asarray(store.open("contact_annotate", key).array("contacts")).astype(bool)
     assert c[35:65, 4].all()  # the covered pinky: no evidence against it
     # an older hand artifact without finger_visibility: the keypoints decide
-    old, hand_old, obj_old = _store_with(tmp_path / "old", kp, pts, pv, hv, conf, None)
+    old, hand_old, obj_old = store_with(tmp_path / "old", kp, pts, pv, hv, conf, None)
     key = run_stage(old, "contact_annotate", params, inputs={"objects": obj_old, "hand": hand_old}, episode="ep")
     c = np.asarray(old.open("contact_annotate", key).array("contacts")).astype(bool)
     assert c[35:65, :3].all() and not c[:, 4].any()
@@ -106,7 +86,7 @@ def test_stage_names_the_hand_artifact_with_a_wrong_visibility_shape(tmp_path):
     from dppipe.run import run_stage
 
     kp, pts, pv, hv, conf = _pinky_far()
-    store, hand, obj = _store_with(tmp_path, kp, pts, pv, hv, conf, np.ones((len(kp), 4), np.float32))
+    store, hand, obj = store_with(tmp_path, kp, pts, pv, hv, conf, np.ones((len(kp), 4), np.float32))
     with pytest.raises(DppipeError, match=f"episode ep: hand artifact {hand[:12]}.*finger visibility has shape"):
         run_stage(store, "contact_annotate", {"finger_visible": 0.5}, inputs={"objects": obj, "hand": hand}, episode="ep")
 

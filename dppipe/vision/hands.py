@@ -26,6 +26,7 @@ import contextlib
 import dataclasses
 import os
 import sys
+import warnings
 from pathlib import Path
 from typing import Callable, Iterable
 
@@ -342,13 +343,11 @@ def _stack_skin(track: list[Candidate | None]) -> np.ndarray:
 
 
 def _best_view(per_view: list[np.ndarray]) -> np.ndarray:
-    """Per frame and digit the highest share over the views (the digit is seen if any view sees it)."""
-    with np.errstate(all="ignore"):
-        import warnings
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            return np.nanmax(np.stack(per_view), axis=0)
+    """Per frame and digit the highest share over the views (the digit is seen if any view sees it);
+    NaN where no view measured it."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # numpy warns of all-NaN frames (no hand)
+        return np.nanmax(np.stack(per_view), axis=0)
 
 
 def undistort_px(uv: np.ndarray, K: np.ndarray, dist: list[float] | None) -> np.ndarray:
