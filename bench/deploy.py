@@ -7,6 +7,10 @@ Figures (one JSON line each on stdout, fractions 0-1):
   set to each demonstration's first-frame object poses; the ceiling of what the representation allows.
   Over the demonstrations the synthesizer marks successful (all of them where none is); settings carry
   the rate at the demonstration's own speed and at `--replay-speed`.
+- replay_extracted_success_<object>, replay_extracted_success_avg (`--data extracted`): the same replay of what
+  extraction made of each demonstration (the training set's keypoints and proposed contacts), in its own
+  scene: the ceiling of the extracted route. Settings: the rate with the extracted hand and the true
+  contacts, and with the true hand and the extracted contacts.
 - success_<arch>_<object>, success_<arch>_avg for dpp, no-ar, point-policy, no-pretrain: the closed loop
   (`dppipe.sim.deploy.evaluate`) with policies trained on the same synthesized demonstrations with the
   same seeds: dpp and no-ar are pretrained on a diverse synthesized corpus (no contacts) and fine-tuned
@@ -121,10 +125,11 @@ def extracted_datasets(work: Path, demos: Path, diverse: Path, workers: int):
         if all(art.has(k) for k in JOINT_ARRAYS):
             out.update({k: art.array(k) for k in JOINT_ARRAYS})
             out["joints_valid"] = np.isfinite(out["joints"]).all(axis=1)  # every frame with a hand supervises
-        return out, str(art.attrs.get("language", "minilm")), art.attrs.get("joint_names")
+        return out, str(art.attrs.get("language", "minilm")), art.attrs.get("joint_names"), list(art.attrs["episodes"])
 
-    ft, ft_lang, joint_names = arrays("tokenize")
-    pre, pre_lang, _ = arrays("tokenize_pre")
+    ft, ft_lang, joint_names, episodes = arrays("tokenize")
+    pre, pre_lang, _, _ = arrays("tokenize_pre")
+    notes["episodes"] = episodes
     feas = [store.open("ik_retarget", k).attrs.get("feasibility") or {} for (st, ep), k in summary.keys.items()
             if st == "ik_retarget" and ep is not None]
     n = sum(f.get("n_with_targets", 0) for f in feas)
@@ -133,6 +138,42 @@ def extracted_datasets(work: Path, demos: Path, diverse: Path, workers: int):
         notes["ik_arm_reachable_fraction_extracted"] = round(
             sum(f.get("arm_reachable_fraction", 0) * f["n_with_targets"] for f in feas) / n, 4)
     return ft, ft_lang, pre, pre_lang, joint_names, notes
+
+
+def extracted_replay(arrays, episodes: list[str], demos: Path, cfg, speed: float, res, load: float) -> None:
+    """`replay_extracted_success_<object>`: the open-loop replay of what extraction made of each demonstration
+    (tokenize's keypoints, gaps filled as the policy's inputs are, and the proposed contacts), in the scene of
+    its first frame: whether the extracted trajectories themselves can do the task, the ceiling of the
+    extracted route. The settings carry the same with one half swapped for the ground truth's, which tells
+    the hand from the contacts."""
+    from dppipe.sim.deploy import load_demo, replay_demo
+
+    ends = np.asarray(arrays["episode_ends"])
+    starts = np.concatenate([[0], ends[:-1]])
+    runs: dict[str, dict[str, list[bool]]] = {}
+    for name, s, e in zip(episodes, starts, ends):
+        folder = demos / name
+        truth = load_demo(folder)
+        kp, c = np.asarray(arrays["keypoints"][s:e], np.float64), np.asarray(arrays["contacts"][s:e])
+        r = runs.setdefault(truth.target, {"extracted": [], "extracted_hand_true_contacts": [], "true_hand_extracted_contacts": []})
+        r["extracted"].append(replay_demo(folder, cfg, keypoints=kp, contacts=c, speed=speed).success)
+        r["extracted_hand_true_contacts"].append(replay_demo(folder, cfg, keypoints=kp, speed=speed).success)
+        r["true_hand_extracted_contacts"].append(replay_demo(folder, cfg, contacts=c, speed=speed).success)
+    rates = {}
+    for o in OBJECTS:
+        if o not in runs:
+            continue
+        r = {k: float(np.mean(v)) for k, v in runs[o].items()}
+        rates[o] = r
+        note(f"replay of the extracted {o}: {r} over {len(runs[o]['extracted'])} demos")
+        figure(f"replay_extracted_success_{o}", r["extracted"], "fraction", "the ceiling of the extracted route",
+               demos=len(runs[o]["extracted"]), speed=speed, resolution=list(res), load_avg_start=round(load, 1),
+               **{k: v for k, v in r.items() if k != "extracted"})
+    if rates:
+        avg = {k: float(np.mean([r[k] for r in rates.values()])) for k in next(iter(rates.values()))}
+        figure("replay_extracted_success_avg", avg["extracted"], "fraction", "the ceiling of the extracted route",
+               objects=sorted(rates), speed=speed, resolution=list(res), load_avg_start=round(load, 1),
+               **{k: v for k, v in avg.items() if k != "extracted"})
 
 
 def lifted_episode(folder: Path, seed: int, targets_only: bool, contacts: bool):
@@ -274,7 +315,7 @@ def main() -> None:
                demos_synthesized=len(truths), demos_successful=sum(t.success for t in truths),
                approach_s=1.0, hold_s=2.0, control_hz=20, resolution=list(res), load_avg_start=round(load, 1))
 
-    if not archs and not variants:
+    if not archs and not variants and not (extracted and not args.no_replay):
         return
     # --- training data ------------------------------------------------------------------------------------
     t0 = time.perf_counter()
@@ -288,6 +329,10 @@ def main() -> None:
         ft_arrays, ft_lang, pre_arrays, pre_lang, joint_names, data_notes = extracted_datasets(
             work, work / "demos", work / "diverse", args.workers)
         js_arrays = ft_arrays if "joints" in ft_arrays else None
+        if not args.no_replay:
+            extracted_replay(ft_arrays, data_notes["episodes"], work / "demos", cfg_replay, speed, res, load)
+        if not archs and not variants:
+            return
         if joint_names is not None and list(joint_names) != list(kin.joint_names):
             raise SystemExit(f"bench/deploy.py: the retargeted joints {joint_names} are not the robot's {kin.joint_names}")
         embed_name = ft_lang

@@ -284,6 +284,12 @@ def test_replay_demo_sets_the_scene_from_ground_truth(tmp_path):
     np.testing.assert_allclose(W.object_position(env2.model, env2.data, "ball")[:2], [0.0, 0.05], atol=2e-3)
     res = replay_demo(tmp_path / "ep", DeployConfig(resolution=RES), approach_s=0.1, hold_s=0.2)
     assert res.reason == "demo-end" and not res.success and res.tracking_mm < 5.0
+    # another trajectory of the same demonstration (what extraction made of it) replaces the ground truth's
+    with pytest.raises(ConfigError, match="no frame with all six keypoints"):
+        replay_demo(tmp_path / "ep", DeployConfig(resolution=RES), keypoints=np.full((T + 3, 6, 3), np.nan))
+    with pytest.raises(ConfigError, match="12 frames of keypoints but 10 of contacts"):
+        replay_demo(tmp_path / "ep", DeployConfig(resolution=RES), keypoints=np.zeros((12, 6, 3)),
+                    contacts=np.zeros((10, 5)))
     with pytest.raises(ConfigError, match="not a synthesized ground truth"):
         load_demo(tmp_path / "nothing")
 

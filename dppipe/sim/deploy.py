@@ -883,12 +883,21 @@ def env_for_demo(demo: DemoTruth, resolution: tuple[int, int] = (320, 180), seed
     return env
 
 
-def replay_demo(folder: str | Path, cfg: DeployConfig = DeployConfig(), *, record: bool = False, kin=None,
-                **kw) -> TrialResult:
-    """Open-loop replay of one synthesized demonstration on the robot, in a scene set to its start."""
+def replay_demo(folder: str | Path, cfg: DeployConfig = DeployConfig(), *, keypoints: np.ndarray | None = None,
+                contacts: np.ndarray | None = None, record: bool = False, kin=None, **kw) -> TrialResult:
+    """Open-loop replay of one synthesized demonstration on the robot, in a scene set to its start.
+
+    By default its ground-truth keypoints and contacts; `keypoints` (T, 6, 3) camera frame and/or `contacts`
+    (T, 5) replace them, e.g. with what extraction made of the demonstration's video (frames beyond the
+    ground truth's are dropped): whether the extracted trajectory itself can do the task."""
     demo = load_demo(folder)
+    kp = demo.keypoints if keypoints is None else np.asarray(keypoints)
+    c = demo.contacts if contacts is None else np.asarray(contacts)
+    T = min(len(kp), len(c))
+    if len(kp) != len(c) and (keypoints is None) == (contacts is None):
+        raise ConfigError(f"replay {folder}: {len(kp)} frames of keypoints but {len(c)} of contacts")
     env = env_for_demo(demo, tuple(cfg.resolution))
     try:
-        return replay(env, demo.keypoints, demo.contacts, demo.fps, cfg=cfg, record=record, kin=kin, **kw)
+        return replay(env, kp[:T], c[:T], demo.fps, cfg=cfg, record=record, kin=kin, **kw)
     finally:
         env.close()
