@@ -30,6 +30,10 @@ Backends:
 Hand models: `skeleton` (the default kinematic skeleton: 20 bone lengths, 22 joint angles) or `mano`
 (the MANO_RIGHT.pkl you downloaded from mano.is.tue.mpg.de, betas fitted to the measured bone lengths).
 
+`palm` (T, 3), mediapipe only: the palm's centre also where the fit is invalid but the left view found the hand
+(a one-view perspective-n-point solve against the sequence's palm layout, `dppipe.vision.grasp`): the track the
+tokenizer carries a grasping hand along while the object hides it (see `dppipe.vision.grasp.carry_hold`).
+
 `finger_visibility` (T, 5), mediapipe only: how much of each digit's distal part has the hand's skin colour in
 the view that sees it best (a digit covered by the grasped object scores low; one hidden behind the hand itself,
 such as a thumb under the palm seen from above, does not), 0 in invalid frames; for whoever weighs a fingertip's
@@ -218,7 +222,7 @@ def _vitra_files(p: Params) -> list[Path]:
 @register
 class HandTrack(Stage):
     name = "hand_track"
-    version = "3"  # 2: mirrored detections invalid, fist-safe initial angles; 3: stereo fit models refined tips as outline ends (tip_radius_m), sigma_px_stereo 1.5, no stereo bone-direction term, thumb metacarpal lower bound, w_thumb_stereo, output finger_visibility
+    version = "4"  # 2: mirrored detections invalid, fist-safe initial angles; 3: stereo fit models refined tips as outline ends (tip_radius_m), sigma_px_stereo 1.5, no stereo bone-direction term, thumb metacarpal lower bound, w_thumb_stereo, output finger_visibility; 4: output palm (one-view palm solves where the fit is invalid)
     Params = Params
     mode = "episode"
     doc = "Six hand keypoints (T, 6, 3) and 21 joints in the world frame from a fixed-shape hand model."
@@ -241,6 +245,13 @@ class HandTrack(Stage):
                 doc="[thumb, index, middle, ring, pinky] 0..1: share of the digit's distal part whose colour is the "
                 "hand's skin, best view (dppipe.vision.hands.finger_skin_share); low: covered, mostly by the grasped "
                 "object; blind to a digit hidden behind the hand itself; 0 where invalid",
+            )  # fmt: skip
+            out["palm"] = ArraySpec(
+                "float32", ("T", 3),
+                doc="the palm's centre (mean of wrist and finger MCPs), world frame: the fit's where valid, elsewhere "
+                "from any left-view detection (mirrored or unseen by the right view) by a perspective-n-point solve "
+                "against the sequence's palm layout (dppipe.vision.grasp.palm_pnp: right in direction, centimetres "
+                "off in depth); NaN where none",
             )  # fmt: skip
         return out
 
@@ -357,6 +368,7 @@ class HandTrack(Stage):
         }
         if p.fill_gaps > 0:
             arrays["interpolated"] = fit.interpolated.copy()
+        arrays["palm"] = self._palm(fit, res, src.K, Tw)
         raw_bones = hm.bone_lengths(res.raw_world)
         with np.errstate(invalid="ignore"):
             raw_cv = float(np.nanmean(np.nanstd(raw_bones, 0) / np.nanmean(raw_bones, 0))) if res.detected.any() else None
@@ -380,6 +392,22 @@ class HandTrack(Stage):
             "interpolated": bool(fit.interpolated.any()),
         }
         return Outputs(arrays=arrays, attrs=attrs, metrics=metrics)
+
+    @staticmethod
+    def _palm(fit, res, K, Tw) -> np.ndarray:
+        """(T, 3) world: the fitted palm centre where valid, a one-view palm solve from the left view's
+        detection elsewhere (see the `palm` output)."""
+        from dppipe.vision import grasp
+
+        pal = list(grasp.PALM_JOINTS)
+        trusted = fit.valid & ~fit.interpolated
+        cam = np.where(fit.valid[:, None], fit.joints[:, pal].mean(1), np.nan)
+        tmpl = grasp.palm_template(fit.joints, trusted)
+        if tmpl is not None and res.uv_left is not None:
+            pnp = grasp.palm_pnp(res.uv_left, tmpl, K)
+            cam = np.where(fit.valid[:, None], cam, pnp)
+        world = np.einsum("tij,tj->ti", Tw[:, :3, :3], cam) + Tw[:, :3, 3]
+        return world.astype(np.float32)
 
     # --- VITRA-1M annotations -----------------------------------------------------------------------------
     def _vitra(self, p: Params, src, ctx: Context) -> Outputs:

@@ -6,7 +6,10 @@ camera extrinsics and the six hand keypoints; fine-tuning adds the 5-bit contact
 gathers those per frame from the extraction artifacts, once over the whole set:
 
 - `hand` (hand_track): `keypoints` (T, 6, 3) world and `valid`; invalid frames (and frames the tracker
-  marked `interpolated`) are filled by interpolation for the input side and never supervised;
+  marked `interpolated`) are filled by interpolation for the input side and never supervised; except in a
+  grasp (`carry`): while the contacts say the fingers hold the object, the hand is the one seen at the
+  grasp's onset moved rigidly along the tracker's `palm` (the fingers do not move on a held object; the
+  palm is found in one view where the fit lost the hand), and supervised;
 - `objects` (depth_lift): `points` (T, K, 128, 3), `valid` and the K `names` (target first); episodes
   without one get empty slots (zero embeddings);
 - `contacts` (contact_annotate, optional): `contacts` (T, 5); episodes without labels are marked so the
@@ -51,6 +54,18 @@ class Params(Frozen):
     val_fraction: float = Field(0.1, ge=0.0, lt=1.0, description="Share of episodes held out for validation.")
     seed: int = Field(0, description="Seed of the train/val split by episode.")
 
+    # --- the grasp ---
+    carry: bool = Field(
+        True,
+        description="Through each grasp of the contacts (two or more fingers), the hand is the hand at the grasp's "
+        "onset moved rigidly along the hand track's palm (one-view palm solves where the fit lost the hand; "
+        "dppipe.vision.grasp.carry_hold) instead of the tracker's frames, which the held object hides, and "
+        "straight-line fills (synthesized demos, seed 100: the hold's wrist error 45 -> 28 mm).",
+    )
+    carry_supervise: bool = Field(
+        True, description="Supervise the carried grasp frames (without, most of the carry is never a target)."
+    )
+
     # --- VITRA-1M source (pretraining) ---
     vitra: str | None = Field(
         None, description="A folder of VITRA-1M episode annotations (*.npy); tokenizes those instead of the "
@@ -84,7 +99,7 @@ def _by_episode(arts, slot: str) -> dict:
 @register
 class Tokenize(Stage):
     name = "tokenize"
-    version = "1"
+    version = "2"  # 2: the rigid-grasp carry (carry, carry_supervise), output hand_carried
     Params = Params
     mode = "set"
     doc = "episodes -> one tokenized training set (concatenated, episode_ends, text table, stats, split)"
@@ -99,7 +114,8 @@ class Tokenize(Stage):
     def outputs(self, p: Params) -> dict[str, ArraySpec]:
         return {
             "keypoints": ArraySpec("float32", ("N", 6, 3), doc="world frame; tracker gaps interpolated"),
-            "hand_valid": ArraySpec("bool", ("N",), doc="the tracker saw the hand (only these are supervised)"),
+            "hand_valid": ArraySpec("bool", ("N",), doc="supervised: the tracker saw the hand, or the grasp carried it (carry_supervise)"),
+            "hand_carried": ArraySpec("bool", ("N",), doc="set by the rigid-grasp carry (params.carry)"),
             "points": ArraySpec("float32", ("N", 4, 128, 3), doc="object points, world frame; zeros in empty slots"),
             "obj_valid": ArraySpec("bool", ("N", 4)),
             "obj_text": ArraySpec("int32", ("E", 4), doc="text_emb row of each object name; -1 empty"),
@@ -166,7 +182,8 @@ class Tokenize(Stage):
         if not episodes:
             raise StageError("tokenize found no episode with a hand trajectory")
         embed = language.hashed_embed if p.language == "hashed" else language.embed
-        arrays, attrs = tokenize(episodes, embed=embed, val_fraction=p.val_fraction, seed=p.seed, progress=ctx.progress)
+        arrays, attrs = tokenize(episodes, embed=embed, val_fraction=p.val_fraction, seed=p.seed, carry=p.carry,
+                                 carry_supervise=p.carry_supervise, progress=ctx.progress)
         attrs["language"] = p.language
         if joints:
             names = {tuple(a.attrs.get("joint_names") or ()) for a in joints.values()}
@@ -175,7 +192,7 @@ class Tokenize(Stage):
                 raise StageError(f"tokenize: the 'joints' artifacts come from different robots {sorted(map(str, robots))} "
                                  f"or joint orders ({len(names)} of them)")
             attrs["joint_names"], attrs["robot"] = list(names.pop()), robots.pop()
-        metrics = {k: attrs[k] for k in ("n_frames", "n_episodes", "n_val_episodes", "n_contact_frames")}
+        metrics = {k: attrs[k] for k in ("n_frames", "n_episodes", "n_val_episodes", "n_contact_frames", "n_carried_frames")}
         metrics["n_texts"] = len(attrs["texts"])
         return Outputs(arrays=arrays, attrs=attrs, metrics=metrics)
 
@@ -198,6 +215,8 @@ class Tokenize(Stage):
         if hand.has("interpolated"):  # the tracker's gap fills are inputs, never targets
             valid = valid & ~hand.array("interpolated")
         ep = EpisodeData(name=name, keypoints=kp, hand_valid=valid, instruction=instr, T_world_from_cam=X)
+        if hand.has("palm"):
+            ep.palm = hand.array("palm")
         if objects is not None:
             pts = objects.array("points")
             if pts.shape[0] != T:

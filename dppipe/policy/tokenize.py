@@ -4,7 +4,10 @@ normalisation statistics and a seeded train/val split by episode.
 What a tokenized dataset holds (N frames over E episodes, K = 4 object slots, U distinct texts):
 
     keypoints        (N, 6, 3) float32  world frame; invalid frames filled by interpolation in the episode
-    hand_valid       (N,)      bool     the tracker's validity (fills are never supervised)
+    hand_valid       (N,)      bool     the frames supervised: the tracker's validity (interpolated fills
+                                        never), plus the carried grasp frames where `carry_supervise`
+    hand_carried     (N,)      bool     frames set by the rigid-grasp carry (`carry`, see
+                                        `dppipe.vision.grasp.carry_hold`)
     points           (N, K, 128, 3) float32  zeros in empty slots
     obj_valid        (N, K)    bool
     obj_text         (E, K)    int32    row of text_emb for each object name, -1 for an empty slot
@@ -57,6 +60,7 @@ class EpisodeData:
     contacts: np.ndarray | None = None  # (T, 5) uint8
     joints: np.ndarray | None = None  # (T, A) robot joint angles retargeted by IK (joint-space baseline)
     joints_valid: np.ndarray | None = None  # (T,) bool: IK reached the frame; default: finite joints
+    palm: np.ndarray | None = None  # (T, 3) world, the hand tracker's palm centre (`palm`), NaN where unknown
 
     @property
     def n_frames(self) -> int:
@@ -127,11 +131,18 @@ def tokenize(
     embed: Callable[[Sequence[str]], np.ndarray] | None = None,
     val_fraction: float = 0.1,
     seed: int = 0,
+    carry: bool = False,
+    carry_supervise: bool = True,
     progress: Callable[[float, str], None] | None = None,
 ) -> tuple[dict[str, np.ndarray], dict]:
     """Tokenize `episodes` into (arrays, attrs); see the module doc for the arrays. `embed` maps texts to
     (n, 384) embeddings (default: MiniLM, `dppipe.policy.language.embed`). Episodes without a single
-    valid hand frame are left out and named in attrs["dropped"]."""
+    valid hand frame are left out and named in attrs["dropped"].
+
+    `carry`: in episodes with contacts, the hand through each grasp (two or more fingers in contact) is
+    the hand at the grasp's onset moved rigidly along the palm's track (`ep.palm`, else the valid
+    frames' wrist; `dppipe.vision.grasp.carry_hold`), instead of the tracker's frames, which the held
+    object hides, and straight-line fills; those frames are supervised where `carry_supervise`."""
     if embed is None:
         from dppipe.policy.language import embed
     texts: dict[str, int] = {}
@@ -140,7 +151,7 @@ def tokenize(
         return texts.setdefault(s, len(texts))
 
     cols: dict[str, list[np.ndarray]] = {k: [] for k in (
-        "keypoints", "hand_valid", "points", "obj_valid", "text", "T_world_from_cam", "contacts", "contact_valid")}
+        "keypoints", "hand_valid", "hand_carried", "points", "obj_valid", "text", "T_world_from_cam", "contacts", "contact_valid")}
     obj_text, names, obj_names, ends, dropped = [], [], [], [], []
     with_joints = [ep.joints is not None for ep in episodes]
     if any(with_joints) and not all(with_joints):
@@ -162,8 +173,18 @@ def tokenize(
         if T == 0 or not valid.any():
             dropped.append(ep.name)
             continue
-        cols["keypoints"].append(_fill_hand(kp, valid))
-        cols["hand_valid"].append(valid)
+        carried = np.zeros(T, bool)
+        if carry and ep.contacts is not None:
+            from dppipe.vision.grasp import carry_hold
+
+            c = np.asarray(ep.contacts)
+            if c.shape != (T, 5):
+                raise ConfigError(f"{where}: contacts have shape {c.shape}, expected ({T}, 5)")
+            palm = None if ep.palm is None else np.asarray(ep.palm, np.float64).reshape(T, 3)
+            kp, carried = carry_hold(kp, valid, c, palm, valid)
+        cols["keypoints"].append(_fill_hand(kp, valid | carried))
+        cols["hand_valid"].append(valid | carried if carry_supervise else valid)
+        cols["hand_carried"].append(carried)
         if ep.joints is not None:
             q = np.asarray(ep.joints, np.float32)
             if q.ndim != 2 or q.shape[0] != T:
@@ -248,6 +269,7 @@ def tokenize(
         "n_episodes": len(names),
         "n_val_episodes": int(arrays["is_val"].sum()),
         "n_contact_frames": int(arrays["contact_valid"].sum()),
+        "n_carried_frames": int(arrays["hand_carried"].sum()),
     }
     if "joints" in arrays:
         attrs["n_joint_frames"] = int(arrays["joints_valid"].sum())

@@ -450,6 +450,7 @@ class TrackResult:
     labels: list[str | None]
     mirrored: np.ndarray | None = None  # (T,) detections rejected as the other hand's geometry (`mirror_margin`)
     finger_skin: np.ndarray | None = None  # (T, 5) `finger_skin_share`, the best view per digit; NaN where no hand
+    uv_left: np.ndarray | None = None  # (T, 21, 2) the left view's landmarks of every detection (mirrored and one-view ones too)
 
 
 def track_from_candidates(
@@ -560,7 +561,7 @@ def track_from_candidates(
         fit = hm.fit_sequence(hm.HandObservations(uv_views, None, None, score), views,
                               hm.SkeletonModel(shape), handedness, weights)  # fmt: skip
         return TrackResult(fit, shape, source, info, world, world.copy(), xyz, detected, det_r, labels, mirrored,
-                           _best_view(skin_views))  # fmt: skip
+                           _best_view(skin_views), uv_seen_raw)  # fmt: skip
 
     shape = hm.estimate_shape(metric, handedness, scale_source)
     if model == "mano":
@@ -586,4 +587,4 @@ def track_from_candidates(
     obs = hm.HandObservations(uv_views, xyz, world, score)
     fit = hm.fit_sequence(obs, views, hand_model, handedness, weights, init_xyz=init, progress=progress)
     return TrackResult(fit, shape, source, info, raw_world, raw_placed, xyz, detected, det_r, labels, mirrored,
-                       _best_view(skin_views))  # fmt: skip
+                       _best_view(skin_views), uv_seen_raw)  # fmt: skip

@@ -1,0 +1,203 @@
+"""The hand while it holds an object: where the tracker loses it, and how it is carried.
+
+While a hand holds an object it is at its hardest to track: the object hides the fingers, the second
+view often loses the hand, and the detector takes the back of the curled hand for the other hand's palm.
+What is left in those frames is usually the hand seen in one view. Two facts carry the hand through:
+
+- The palm is rigid. Its five joints (wrist and the four finger MCPs) have one layout per sequence (the
+  fixed-shape model), so where one view sees them, a perspective-n-point solve against that layout puts
+  the palm in 3D (`palm_template`, `palm_pnp`). Its direction from the camera is as good as the pixels
+  (a few millimetres); its depth comes only from the palm's apparent size and is centimetres off, and
+  mostly by the same amount over a run of frames.
+- A grasp is rigid. While the fingers hold the object the hand does not change its shape, it only moves
+  (`carry_hold`): the hand as last seen at the grasp's onset, moved along the palm's track, until the
+  release. The track takes its position from the frames the fit trusts and its motion from the one-view
+  palm solves in between (their depth error cancels in the motion), smoothed (`fuse_track`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+PALM_JOINTS = (0, 5, 9, 13, 17)  # wrist and the four finger MCPs: the rigid part of the hand
+
+
+def _kabsch(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """R minimising |R (A - mean A) - (B - mean B)| over paired rows."""
+    U, _, Vt = np.linalg.svd((A - A.mean(0)).T @ (B - B.mean(0)))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    return Vt.T @ D @ U.T
+
+
+def palm_template(joints: np.ndarray, valid: np.ndarray) -> np.ndarray | None:
+    """(T, 21, 3) fitted joints and (T,) validity -> (5, 3) the palm's joints about their centre, the
+    median over valid frames after rigid alignment to the first; None without a valid frame."""
+    J = np.asarray(joints, dtype=np.float64)
+    ok = np.flatnonzero(np.asarray(valid, bool) & np.isfinite(J[:, list(PALM_JOINTS)]).all((1, 2)))
+    if len(ok) == 0:
+        return None
+    ref = J[ok[0]][list(PALM_JOINTS)]
+    ref = ref - ref.mean(0)
+    aligned = []
+    for t in ok:
+        P = J[t][list(PALM_JOINTS)]
+        P = P - P.mean(0)
+        aligned.append(P @ _kabsch(P, ref).T)
+    return np.median(np.stack(aligned), axis=0)
+
+
+def palm_pnp(uv: np.ndarray, template: np.ndarray, K: np.ndarray, max_px: float = 3.0) -> np.ndarray:
+    """The palm's centre (T, 3) in the camera frame from its five joints' pixels in one view (T, 21, 2)
+    (NaN where none) and the sequence's palm layout (`palm_template`).
+
+    The palm's joints are nearly coplanar, so the layout and its mirror image fit a view about equally
+    well; both are tried (a detection taken for the other hand has the palm's pixels mirrored) and the
+    one with the lower reprojection error is kept. A frame whose best mean reprojection error exceeds
+    `max_px` (the pixels are no palm of this layout) is NaN."""
+    import cv2
+
+    uv = np.asarray(uv, dtype=np.float64)
+    T = uv.shape[0]
+    out = np.full((T, 3), np.nan)
+    tm = np.asarray(template, dtype=np.float64)
+    layouts = (tm, tm * np.array([-1.0, 1.0, 1.0]))
+    Kd = np.asarray(K, dtype=np.float64)
+    for t in range(T):
+        px = uv[t][list(PALM_JOINTS)]
+        if not np.isfinite(px).all():
+            continue
+        best = None
+        for L in layouts:
+            ok, rv, tv = cv2.solvePnP(L, px, Kd, None, flags=cv2.SOLVEPNP_SQPNP)
+            if not ok or tv[2, 0] <= 0.05:
+                continue
+            proj, _ = cv2.projectPoints(L, rv, tv, Kd, None)
+            err = float(np.linalg.norm(proj[:, 0] - px, axis=1).mean())
+            if best is None or err < best[0]:
+                best = (err, tv.ravel())
+        if best is not None and best[0] <= max_px:
+            out[t] = best[1]
+    return out
+
+
+def fuse_track(anchors: np.ndarray, motion: np.ndarray, *, sigma_anchor_m: float = 0.005,
+               sigma_motion_m: float = 0.01, sigma_abs_m: float | None = None, sigma_accel_m: float = 0.003,
+               max_step: int = 3, iterations: int = 3) -> np.ndarray:
+    """One 3D track (n, 3) from positions trusted absolutely (`anchors`, NaN where none: the fitted hand)
+    and positions trusted only in their motion (`motion`, NaN where none: one-view palm solves, whose
+    depth is off by about the same over a run). Least squares per axis with terms: anchors (sigma
+    `sigma_anchor_m`), the motion between motion frames at most `max_step` apart (`sigma_motion_m`,
+    robust: Huber-reweighted `iterations` times), optionally the motion frames' absolute position,
+    weakly (`sigma_abs_m`; off by default: on synthesized demos, seed 100, the hold's wrist error was
+    28 mm without it against 32 at 0.05 m), and the acceleration (`sigma_accel_m` per frame squared). Frames with neither are
+    filled by the acceleration term (a straight line between known ends)."""
+    A = np.asarray(anchors, dtype=np.float64)
+    M = np.asarray(motion, dtype=np.float64)
+    n = A.shape[0]
+    out = np.full((n, 3), np.nan)
+    a_ok = np.isfinite(A).all(1)
+    m_ok = np.isfinite(M).all(1)
+    if not (a_ok.any() or m_ok.any()):
+        return out
+    mf = np.flatnonzero(m_ok)
+    pairs = [(i, j) for i, j in zip(mf[:-1], mf[1:]) if j - i <= max_step]
+    D2 = np.zeros((max(n - 2, 0), n))
+    for r in range(n - 2):
+        D2[r, r:r + 3] = (1.0, -2.0, 1.0)
+    H0 = D2.T @ D2 / sigma_accel_m**2
+    if not a_ok.any() and not sigma_abs_m:  # nothing fixes the position but the motion frames themselves
+        sigma_abs_m = 0.05
+    w_pair = np.ones(len(pairs))
+    for _ in range(max(1, iterations)):
+        H = H0.copy()
+        g = np.zeros((n, 3))
+        for t in np.flatnonzero(a_ok):
+            H[t, t] += 1.0 / sigma_anchor_m**2
+            g[t] += A[t] / sigma_anchor_m**2
+        for t in mf if sigma_abs_m else ():
+            H[t, t] += 1.0 / sigma_abs_m**2
+            g[t] += M[t] / sigma_abs_m**2
+        for (i, j), w in zip(pairs, w_pair):
+            c = w / sigma_motion_m**2
+            d = M[j] - M[i]
+            H[i, i] += c
+            H[j, j] += c
+            H[i, j] -= c
+            H[j, i] -= c
+            g[j] += c * d
+            g[i] -= c * d
+        H[np.diag_indices(n)] += 1e-9
+        out = np.linalg.solve(H, g)
+        if not pairs:
+            break
+        r = np.array([np.linalg.norm((out[j] - out[i]) - (M[j] - M[i])) for i, j in pairs]) / sigma_motion_m
+        w_pair = np.where(r <= 1.5, 1.0, 1.5 / np.maximum(r, 1e-12))
+    return out
+
+
+def hold_runs(contacts: np.ndarray, min_fingers: int = 2, max_gap: int = 5, min_frames: int = 5) -> list[tuple[int, int]]:
+    """Half-open runs of frames in which at least `min_fingers` fingers are in contact (a grasp), runs
+    less than `max_gap` frames apart joined, runs shorter than `min_frames` dropped."""
+    held = np.asarray(contacts).astype(bool).sum(1) >= min_fingers
+    runs: list[list[int]] = []
+    t, T = 0, len(held)
+    while t < T:
+        if held[t]:
+            s = t
+            while t < T and held[t]:
+                t += 1
+            if runs and s - runs[-1][1] < max_gap:
+                runs[-1][1] = t
+            else:
+                runs.append([s, t])
+        else:
+            t += 1
+    return [(s, e) for s, e in runs if e - s >= min_frames]
+
+
+def carry_hold(keypoints: np.ndarray, valid: np.ndarray, contacts: np.ndarray, palm: np.ndarray | None = None,
+               palm_fitted: np.ndarray | None = None, *, onset_window: int = 10, after_window: int = 3,
+               **fuse) -> tuple[np.ndarray, np.ndarray]:
+    """The hand through each grasp (`hold_runs` of `contacts`) as a rigid body moved along the palm's track.
+
+    keypoints (T, 6, 3) NaN or anything where not `valid` (T,); palm (T, 3) the palm's centre where
+    known (NaN elsewhere), `palm_fitted` (T,) where it comes from the fitted hand (the rest are one-view
+    solves, trusted in their motion only); without a palm track the wrist keypoint of valid frames is the
+    track. For a grasp [s, e): the reference is the last valid frame in [s - onset_window, s +
+    after_window]; the hand's keypoints relative to the palm there are kept through the grasp; the
+    palm's track from the reference to the first valid frame at or after e (the hand seen again after the
+    release; the episode's end if never) is `fuse_track` of the fitted palms (anchors) and the one-view
+    palms (motion). Every frame of the grasp after the reference gets that hand, valid ones included
+    (their fingertips are the ones the object hides). A grasp without a reference is left as it is.
+
+    Returns (keypoints (T, 6, 3), carried (T,) bool: the frames set here)."""
+    kp = np.array(keypoints, dtype=np.float64, copy=True)
+    valid = np.asarray(valid, bool) & np.isfinite(kp).all((1, 2))
+    T = kp.shape[0]
+    carried = np.zeros(T, bool)
+    if palm is None:
+        P = np.where(valid[:, None], kp[:, 0], np.nan)
+        fitted = valid.copy()
+    else:
+        P = np.asarray(palm, dtype=np.float64)
+        fitted = (np.asarray(palm_fitted, bool) if palm_fitted is not None else np.zeros(T, bool)) & valid
+        P = np.where((fitted | ~valid)[:, None], P, np.nan)  # a valid frame's palm is the fit's
+    known = np.isfinite(P).all(1)
+    for s, e in hold_runs(contacts):
+        cand = np.flatnonzero(valid[max(0, s - onset_window):min(T, s + after_window + 1)] & fitted[
+            max(0, s - onset_window):min(T, s + after_window + 1)] & known[max(0, s - onset_window):min(T, s + after_window + 1)])
+        if len(cand) == 0:
+            continue
+        ref = max(0, s - onset_window) + int(cand[-1])
+        after = np.flatnonzero(valid[e:] & fitted[e:] & known[e:])
+        end = e + int(after[0]) if len(after) else T - 1
+        sl = slice(ref, end + 1)
+        anchors = np.where(fitted[sl, None] & known[sl, None], P[sl], np.nan)
+        motion = np.where((~fitted[sl] & known[sl])[:, None], P[sl], np.nan)
+        track = fuse_track(anchors, motion, **fuse)
+        shape = kp[ref] - P[ref]  # (6, 3) the hand about its palm at the onset
+        stop = min(e, end + 1)
+        for t in range(ref + 1, stop):
+            kp[t] = track[t - ref] + shape
+            carried[t] = True
+    return kp.astype(np.float32), carried
