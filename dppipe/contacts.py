@@ -20,16 +20,18 @@ The proposal:
    takes it and where the hand put it afterwards, and both resting views are seen well while the hand
    is away; the hand is usually seen as it arrives, though often lost while it holds (its closed
    fingers hide it). The grasp runs from the hand's arrival at the object as first seen to its
-   arrival where the object ends up (the median of that and two more release cues: the hand seen
-   again, the object settled at its place), whatever the tracker did in between; frames inside it
-   without a tracked hand take its labels (the stage flags them as `inferred`). Where this does not
+   fingertips leaving the object where it ends up (where the hand is seen letting go; else the median
+   of the hand's arrival there and two more release cues: the hand seen again, the object settled at
+   its place), whatever the tracker did in between; frames inside it without a tracked hand take its
+   labels (the stage flags them as `inferred`). Where this does not
    describe the episode (the object did not move, the hand never reached it), grasps are found as
    before (`grasp_contacts`): where three fingertips are near the object or the object moves with the
    hand;
    either way a finger touches through a grasp if its median distance over the grasp is small and it is
    not folded into the palm (a finger that takes no part in a grasp is curled out of the way, often
    still near the object), judged on the frames where the hand tracker is confident
-   (`finger_confidence`) and, optionally, that finger is seen (`finger_visible`, the tracker's
+   (`finger_confidence`), in a pick-and-place where the object itself is seen (`finger_object_seen`)
+   and, optionally, that finger is seen (`finger_visible`, the tracker's
    `finger_visibility`; off by default, see `trusted_frames`); a finger without such frames is taken
    to touch. Fingertip keypoints are
    worst exactly while they touch (the hand hides them), so one decision per finger and grasp is
@@ -461,6 +463,9 @@ def hold_interval(
     rest_frames: int = 5,
     min_points: int = 30,
     release_cues: bool = True,
+    lost_frames: int = 5,
+    confidence: np.ndarray | None = None,
+    min_confidence: float = 0.0,
 ) -> tuple[int, int] | None:
     """The pick-and-place grasp from where the hand meets the object at rest until it puts it down.
 
@@ -471,11 +476,17 @@ def hold_interval(
     `typical_views`, at least `min_points` points each, back side mirrored) and as last seen where it
     ends up (the last typical views near where most of the later half of them put it); per frame the
     `fingers`-th nearest fingertip's k-nearest distance to each. The grasp starts at the first frame
-    the hand comes within `arrive_m` of its closest approach to the first view. It ends at the median
-    of three release cues (`release_cues`; else the first alone): the first frame (10 or more after the
-    start) the hand comes within `arrive_m` of its closest approach to the last view, the frame the
-    hand is seen again after it was lost holding the object, and the first view of the object settled
-    at its final place.
+    the hand comes within `arrive_m` of its closest approach to the first view, or, where the hand was
+    lost for `lost_frames` or more frames just before that and was within `reach_m` when last seen,
+    where it was lost (the fingers closing on an object hide the hand: it arrived in the gap). It ends
+    where the fingertips leave the object at its place: the first frame after the hand's arrival there
+    (the first frame, 10 or more after it was seen at the object, within `arrive_m` of its closest
+    approach to the last view) from which three seen frames in a row are further, when the hand is seen
+    (with `confidence` (T,) or (T, 5), at least `min_confidence`) from its arrival there to then
+    without a gap of `lost_frames`; the contact lasts until the fingers have opened, well after the
+    object settled. Otherwise it ends at the median of three release cues (`release_cues`; else the
+    first alone): the hand's arrival at the place, the frame the hand is seen again after it was lost
+    holding the object, and the first view of the object settled at its final place.
 
     Returns half-open (start, stop), or None where this does not describe the episode: the object did
     not move (its views' centres within `moved_m`), the hand never came within `reach_m` of it (twice
@@ -515,16 +526,56 @@ def hold_interval(
     d0 = near(first)
     if not np.isfinite(d0).any() or d0.min() > reach_m:
         return None
-    start = int(np.argmax(d0 <= d0.min() + arrive_m))
+    seen_at = int(np.argmax(d0 <= d0.min() + arrive_m))  # the first frame the hand is seen arrived
+    start = seen_at
+    # a hand lost as it closed in on the object (the closing fingers hide it) and seen again arrived
+    # there arrived during the gap
+    lost_from = _lost_before(hand_ok, seen_at, lost_frames)
+    if lost_from is not None and lost_from > 0 and d0[lost_from - 1] <= reach_m:
+        start = lost_from
     d1 = near(last)
-    d1[: min(T, start + 10)] = np.inf
+    d1[: min(T, seen_at + 10)] = np.inf
     if not np.isfinite(d1).any() or d1.min() > 2 * reach_m:
         return None
-    stops = [int(np.argmax(d1 <= d1.min() + arrive_m))]
+    thr = float(d1.min()) + arrive_m
+    placed_at = int(np.argmax(d1 <= thr))
+    # the hand lets go where its fingertips leave the object at its place: measurable where the hand is
+    # seen (and, with `confidence`, confidently) from its arrival there until it has left
+    sure = hand_ok.copy()
+    if confidence is not None and min_confidence > 0:
+        c = np.nan_to_num(np.asarray(confidence, np.float64), nan=0.0)
+        sure &= (c if c.ndim == 1 else c.min(1)) >= min_confidence  # (T, 5) per finger: all of them
+    gone = _departure(np.where(sure, d1, np.inf), placed_at, thr)
+    if sure[placed_at] and _lost_before(sure, placed_at, lost_frames) is None and gone < T and \
+            max((e - s for s, e in _runs(~sure[placed_at:gone])), default=0) < lost_frames:
+        return (start, gone) if gone > start else None
+    stops = [placed_at]
     if release_cues:
-        stops += _release_cues(cent, hand_ok, start, c1, moved_m, typical)
+        stops += _release_cues(cent, hand_ok, seen_at, c1, moved_m, typical)
     stop = int(round(float(np.median(stops))))
     return (start, stop) if stop > start else None
+
+
+def _departure(d: np.ndarray, after: int, thr: float, run: int = 3) -> int:
+    """The first frame from `after` on where the hand is seen beyond `thr` (d: per-frame distance, inf
+    where the hand is not seen) and the next `run` - 1 frames it is seen in are too; the episode's end
+    where it never leaves."""
+    seen = np.flatnonzero(np.isfinite(d))
+    seen = seen[seen >= after]
+    beyond = d[seen] > thr
+    for i in range(len(seen)):
+        if beyond[i : i + run].all():
+            return int(seen[i])
+    return len(d)
+
+
+def _lost_before(hand_ok: np.ndarray, frame: int, lost_frames: int) -> int | None:
+    """The first frame of the run of `lost_frames` or more frames without the hand that ends just
+    before `frame`; None where the hand was seen in the frame before it or the run is shorter."""
+    f = frame - 1
+    while f >= 0 and not hand_ok[f]:
+        f -= 1
+    return f + 1 if frame - 1 - f >= max(1, lost_frames) else None
 
 
 def typical_views(points: np.ndarray, camera: np.ndarray | None = None, min_points: int = 30) -> np.ndarray:
@@ -637,11 +688,12 @@ def finger_decisions(
     curl: np.ndarray | None = None,
     curl_below: float = 0.0,
     trusted: np.ndarray | None = None,
+    around: int = LOST_HAND_FRAMES,
 ) -> np.ndarray:
     """Which fingers take part in each grasp, from the evidence pooled over it (see `grasp_contacts`):
     a finger touches through the whole grasp if its median distance over the grasp's frames where it is
     seen is below `finger_m`, unless it is curled in (median `curl` below `curl_below`) short of `on_m`.
-    A finger never seen in a grasp is judged on `LOST_HAND_FRAMES` frames either side; never seen there
+    A finger never seen in a grasp is judged on `around` frames either side; never seen there
     either, it is taken to touch (most fingers of a grasping hand do).
 
     distance: (T, F) NaN where unknown; grasps: half-open frame runs; trusted: (T,) or (T, F) bool, the
@@ -657,7 +709,7 @@ def finger_decisions(
         for f in range(F):
             a, b = s, e
             if np.isfinite(d[s:e, f]).sum() < 3:  # the hand lost all through the grasp: how it came and went
-                a, b = max(0, s - LOST_HAND_FRAMES), min(T, e + LOST_HAND_FRAMES)
+                a, b = max(0, s - around), min(T, e + around)
             x = d[a:b, f][np.isfinite(d[a:b, f])]
             if len(x) and float(np.median(x)) >= finger_m:
                 continue
@@ -772,7 +824,9 @@ def propose_contacts(
     hold_moved_m: float = 0.03,
     onset_lag_frames: int = 0,
     release_lag_frames: int = 0,
+    hold_lost_frames: int = 5,
     finger_confidence: float = 0.9,
+    finger_object_seen: bool = True,
     finger_visible: float = 0.0,
     camera: np.ndarray | None = None,
     hand_confidence: np.ndarray | None = None,
@@ -795,9 +849,11 @@ def propose_contacts(
     `finger_m` and it is not curled into the palm (`finger_curl` below `curl_below`, 0 = no such check)
     short of `grasp_on_m` from the object. `hold` (the default with `grasp`): the grasp is first looked
     for as a pick-and-place from the resting object (`hold_interval` with `hold_arrive_m`, `hold_reach_m`,
-    `hold_moved_m`; `onset_lag_frames` / `release_lag_frames` shift its ends), the fingers judged on
-    frames whose `hand_confidence` ((T,), or (T, 5) per finger) is at least `finger_confidence` (all
-    tracked frames without it) and, per finger, whose `finger_visibility` ((T, 5), the hand tracker's
+    `hold_moved_m`, `hold_lost_frames`, and `hand_confidence` / `finger_confidence` for the release;
+    `onset_lag_frames` / `release_lag_frames` shift its ends), the fingers judged on the grasp's frames
+    (not the approach and retreat around it) whose `hand_confidence` ((T,), or (T, 5) per finger) is at
+    least `finger_confidence` (all tracked frames without it), with `finger_object_seen` only where the
+    object was seen itself (tracked or well seen, not put where it must be from the hand) and, per finger, whose `finger_visibility` ((T, 5), the hand tracker's
     share of the digit that looks like skin) is at least `finger_visible` (0 = visibility unused; see
     `trusted_frames`). Without `grasp`, contacts frame by frame: per finger
     hysteresis with `on_m` / `off_m` (`occluded_hold`: in occluded frames a contact ends only once the
@@ -844,12 +900,19 @@ def propose_contacts(
     held = None
     if grasp and hold:
         held = hold_interval(kp, pts, hand_valid, camera, fingers=2, k=k, arrive_m=hold_arrive_m,
-                             reach_m=hold_reach_m, moved_m=hold_moved_m)
+                             reach_m=hold_reach_m, moved_m=hold_moved_m, lost_frames=hold_lost_frames,
+                             confidence=hand_confidence, min_confidence=finger_confidence)
     if held is not None:
         s0, e0 = max(0, held[0] + onset_lag_frames), min(T, held[1] + release_lag_frames)
-        trusted = trusted_frames(T, hand_confidence, finger_confidence, finger_visibility, finger_visible)
+        evidence = trusted_frames(T, hand_confidence, finger_confidence, finger_visibility, finger_visible)
+        if finger_object_seen:
+            # a distance counts only where the object itself was seen (tracked or well seen), not put where
+            # it must be from the hand (follow_hand): that would measure the hand against itself
+            obj_seen = trusted if evidence is None else (trusted if evidence.ndim == 1 else trusted[:, None]) & evidence
+            evidence = obj_seen
+        trusted = evidence
         on = finger_decisions(dist, [(s0, e0)] if e0 > s0 else [], finger_m, grasp_on_m,
-                              finger_curl(kp, hand_valid), curl_below, trusted)
+                              finger_curl(kp, hand_valid), curl_below, trusted, around=0)
     elif grasp:
         good = np.isfinite(whole).all(-1, keepdims=True)  # (T, M, 1)
         n = good.sum(1)

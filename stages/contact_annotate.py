@@ -43,7 +43,7 @@ PROPOSAL_PARAMS = (
     "carry_moved_m", "carry_hand_tol", "curl_below", "jump_m", "on_m", "off_m", "k", "min_on_frames", "min_off_frames", "max_gap_frames", "max_hidden_frames",
     "occluded_below", "occluded_hold", "template", "follow", "moved_m", "back",
     "hold", "hold_arrive_m", "hold_reach_m", "hold_moved_m", "onset_lag_frames", "release_lag_frames", "finger_confidence",
-    "finger_visible",
+    "finger_visible", "hold_lost_frames", "finger_object_seen",
 )
 """The Params that `dppipe.contacts.propose_contacts` takes (mode auto)."""
 
@@ -153,6 +153,18 @@ class Params(Frozen):
         "contact_visibility_auc: 0.44-0.56 on seed 100) and is highest where the detector drew a hidden finger over the "
         "hand's own skin, its fingertip furthest off."
     )
+    hold_lost_frames: int = Field(
+        5, ge=1, description="hold: this many frames or more without the hand are the hand lost. Lost as it closes in on the "
+        "object (within hold_reach_m when last seen) and seen again there, it arrived when it was lost (the grasp starts "
+        "there); the grasp ends where the fingertips leave the object at its place (hold_arrive_m beyond their closest "
+        "approach) when the hand is seen (with hand confidence >= finger_confidence) from its arrival there until then, "
+        "without such a gap; else at the median of the release cues."
+    )
+    finger_object_seen: bool = Field(
+        True, description="hold: a fingertip's distance is evidence of which fingers take part only in frames where the "
+        "target itself was seen (tracked by its template or well seen), not where it was put from the hand's motion "
+        "(follow); a finger with no such frame in the grasp is taken to touch."
+    )
     target: str | None = Field(None, description="Object name to test contact against; default the first of `names`.")
 
     # --- labels (modes manual and import) ---
@@ -189,7 +201,7 @@ class Params(Frozen):
 @register
 class ContactAnnotate(Stage):
     name = "contact_annotate"
-    version = "6"
+    version = "7"
     Params = Params
     mode = "episode"
     doc = "Per-frame fingertip contact with the target object: proposed from proximity, or labelled by a person."

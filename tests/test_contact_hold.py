@@ -131,3 +131,43 @@ def test_finger_decisions_count_only_trusted_frames():
     none = np.zeros(T, bool)  # no frame trusted: no evidence against any finger, all touch
     assert C.finger_decisions(d, grasp, 0.05, 0.02, trusted=none)[5:35].all()
     assert not C.finger_decisions(d, grasp, 0.05, 0.02, trusted=none)[:5].any()
+
+
+def test_hold_starts_where_the_hand_was_lost_closing_in():
+    # lost for 5 frames as it closes in (last seen 5.5 cm from the ball), seen again on it at 31
+    kp, pts, pv, hv, _ = pick_place()
+    hv2 = hv.copy()
+    hv2[26:31] = False
+    kp2 = np.where(hv2[:, None, None], kp, np.nan).astype(np.float32)
+    assert C.hold_interval(kp2, pts, hv2)[0] == 26  # it arrived while it was lost
+    assert C.hold_interval(kp2, pts, hv2, lost_frames=6)[0] == 31  # a shorter gap is no loss: seen arrived
+    far = kp.copy()
+    far[:26] += np.float32([0.0, -0.1, 0.0])  # last seen 15 cm away: it arrived when seen again
+    far = np.where(hv2[:, None, None], far, np.nan).astype(np.float32)
+    assert C.hold_interval(far, pts, hv2)[0] == 31
+
+
+def test_hold_ends_where_the_fingertips_leave_the_placed_object():
+    # the hand seen again at 60, before it sets the ball down (70); its fingertips leave the ball at 86
+    kp, pts, pv, hv, _ = pick_place(lost=(34, 60))
+    start, stop = C.hold_interval(kp, pts, hv)
+    assert abs(start - 30) <= 2 and 86 <= stop <= 89
+    # unconfident frames are no evidence of when the fingertips left: the release cues decide (the hand
+    # seen again at 60, its arrival and the ball settled at about 70)
+    conf = np.where(hv, 0.5, 0.0)
+    _, stop = C.hold_interval(kp, pts, hv, confidence=conf, min_confidence=0.9)
+    assert 58 <= stop <= 72
+    _, stop = C.hold_interval(kp, pts, hv, confidence=np.where(hv, 1.0, 0.0), min_confidence=0.9)
+    assert 86 <= stop <= 89
+
+
+def test_fingers_are_judged_only_where_the_object_is_seen():
+    # the ball hidden all through the grasp: where it is then comes from the hand (follow), which is no
+    # evidence of which fingers touch it, and nor are the approach and retreat around the grasp; seen,
+    # the curled ring and pinky are 5 cm clear
+    kp, pts, pv, hv, truth = pick_place(lost=(40, 76), hidden=(28, 90))
+    kw = dict(finger_m=0.03, curl_below=0)
+    seen_only, _ = C.propose_contacts(kp, pts, pv, hv, **kw)
+    assert seen_only[45:70].all()  # no evidence against any finger: all five
+    visible, _ = C.propose_contacts(*pick_place(lost=(40, 76))[:4], **kw)  # the ball seen: judged on it
+    assert visible[45:70, :3].all() and not visible[:, 3:].any()

@@ -12,7 +12,7 @@ def _pinky_far():
     """pick_place with the pinky tracked 20 cm from the ball inside the grasp, the hand fully confident."""
     kp, pts, pv, hv, truth = pick_place(lost=(0, 0))  # the hand seen throughout
     kp = kp.copy()
-    kp[30:76, 5] += np.float32([0.0, -0.2, 0.0])
+    kp[30:90, 5] += np.float32([0.0, -0.2, 0.0])  # through the grasp, which ends as the fingertips leave (86)
     return kp, pts, pv, hv, np.where(hv, 1.0, 0.0)
 
 
@@ -44,7 +44,7 @@ def test_a_covered_finger_is_no_evidence_against_touching():
     kw = dict(finger_m=0.1, curl_below=0, hand_confidence=conf)
     seen, _ = C.propose_contacts(kp, pts, pv, hv, **kw, finger_visibility=vis, finger_visible=0.5)
     assert seen[35:65, :3].all() and not seen[:, 4].any()  # seen far from the ball: the pinky takes no part
-    vis[30:76, 4] = 0.1  # ... but covered all through the grasp: its keypoint is a guess, no evidence
+    vis[30:90, 4] = 0.1  # ... but covered all through the grasp: its keypoint is a guess, no evidence
     covered, _ = C.propose_contacts(kp, pts, pv, hv, **kw, finger_visibility=vis, finger_visible=0.5)
     assert covered[35:65, :3].all() and covered[35:65, 4].all()
     # visibility off (the default), or not given: the keypoints decide as before
@@ -69,7 +69,7 @@ def test_stage_reads_finger_visibility_and_works_without_it(tmp_path):
 
     kp, pts, pv, hv, conf = _pinky_far()
     vis = np.ones((len(kp), 5), np.float32)
-    vis[30:76, 4] = 0.1
+    vis[30:90, 4] = 0.1
     params = {"finger_m": 0.1, "curl_below": 0, "finger_visible": 0.5}
     store, hand, obj = store_with(tmp_path, kp, pts, pv, hv, conf, vis)
     key = run_stage(store, "contact_annotate", params, inputs={"objects": obj, "hand": hand}, episode="ep")
