@@ -30,10 +30,11 @@ synthesizer (or with --fixture) a synthetic pick-and-place trajectory fixture de
 for contact_f1 (said on stderr and in `settings`).
 
     python bench/contacts.py [--quick] [--no-browser] [--episodes N] [--seed S] [--synth-dir DIR]
-                             [--store DIR] [--workers J] [--fixture]
+                             [--store DIR] [--workers J] [--fixture] [--stored]
 
 --synth-dir and --store keep the synthesized videos and the extraction's store for a rerun (both are
-temporary otherwise); a store made before the extraction code changed holds the old results.
+temporary otherwise); a store made before the extraction code changed holds the old results. --stored
+scores proposals from the extraction already in --store without running it (the contact stage alone).
 """
 
 from __future__ import annotations
@@ -248,6 +249,30 @@ def extract_and_propose(folder: Path, store_dir: Path, workers: int = 1, contact
     return store, keys
 
 
+def stored_and_propose(folder: Path, store_dir: Path):
+    """Proposals from the extraction already in a store, without running it again (so a change to an
+    extraction stage's code elsewhere does not re-extract): per episode of `folder` the ingest,
+    depth_lift and hand_track artifacts its index last recorded, and contact_annotate (current code,
+    defaults) run on them -> (store, {episode: {step: key}})."""
+    from dppipe.run import run_stage
+    from dppipe.store import Store
+
+    store = Store(store_dir)
+    keys: dict[str, dict[str, str]] = {}
+    for ep in sorted(p.parent.name for p in Path(folder).glob("*/ground_truth.zarr")):
+        specs = {step: store.last_spec(step, ep) for step in ("ingest", "depth_lift", "hand_track")}
+        missing = [step for step, spec in specs.items() if spec is None or not store.exists(step, spec.key)]
+        if missing:
+            print(f"bench/contacts: {store_dir} has no {', '.join(missing)} artifact for {ep}; it counts as no contact",
+                  file=sys.stderr)
+            continue
+        k = {step: spec.key for step, spec in specs.items()}
+        k["contact_annotate"] = run_stage(store, "contact_annotate", {}, episode=ep, inputs={
+            "objects": k["depth_lift"], "hand": k["hand_track"], "source": k["ingest"]})
+        keys[ep] = k
+    return store, keys
+
+
 def extracted_visibility(store, keys: dict[str, str]) -> np.ndarray | None:
     """The hand artifact's finger_visibility (T, 5), None where it has none (older artifacts, other backends)."""
     hand = store.open("hand_track", keys["hand_track"])
@@ -346,7 +371,8 @@ def _settings_params(p) -> dict:
     return proposal_kwargs(p)
 
 
-def bench_f1_synth(n: int, seed: int, quick: bool, synth_dir: Path | None, store_dir: Path | None, workers: int) -> None:
+def bench_f1_synth(n: int, seed: int, quick: bool, synth_dir: Path | None, store_dir: Path | None, workers: int,
+                   stored: bool = False) -> None:
     from stages.contact_annotate import Params
 
     p = Params()
@@ -356,7 +382,10 @@ def bench_f1_synth(n: int, seed: int, quick: bool, synth_dir: Path | None, store
         synth_dir = Path(synth_dir or Path(tmp) / "videos")
         store_dir = Path(store_dir or Path(tmp) / "store")
         dirs = synthesized(n, seed, res, synth_dir)
-        store, keys = extract_and_propose(synth_dir, store_dir, workers)
+        if stored:
+            store, keys = stored_and_propose(synth_dir, store_dir)
+        else:
+            store, keys = extract_and_propose(synth_dir, store_dir, workers)
         gt = load_synthesized(dirs, seed)
         names, truths, preds, gt_preds, mixed_hand, mixed_pts, per_episode = [], [], [], [], [], [], {}
         inferred = [0, 0]  # proposed contact frames without a tracked hand, proposed contact frames
@@ -400,8 +429,10 @@ def bench_f1_synth(n: int, seed: int, quick: bool, synth_dir: Path | None, store
             "episodes": len(names), "frames": int(truth.shape[0]), "seed": seed,
             "tuned_on": "seed 100 episodes (not these)", "params": _settings_params(p),
             "true_contact_fraction": round(float(truth.mean()), 4), "load_average": round(os.getloadavg()[0], 2)}
-    settings = {**base, "inputs": "extracted: manifests/pick_place.yaml ingest, segment, depth_lift, hand_track, "
-                "contact_annotate (defaults) through the engine", "per_episode_f1": per_episode,
+    how = ("the store's existing ingest, depth_lift, hand_track artifacts (--stored: extraction not re-run), "
+           "contact_annotate (defaults)" if stored else
+           "manifests/pick_place.yaml ingest, segment, depth_lift, hand_track, contact_annotate (defaults) through the engine")
+    settings = {**base, "inputs": f"extracted: {how}", "per_episode_f1": per_episode,
                 "f1_extracted_hand_gt_points": round(_f1_of(mixed_hand, truths)["all"], 4),
                 "f1_gt_hand_extracted_points": round(_f1_of(mixed_pts, truths)["all"], 4),
                 "inferred_contact_frames": round(inferred[0] / inferred[1], 4) if inferred[1] else None}
@@ -461,7 +492,7 @@ def bench_f1_fixture(n: int, seed: int) -> None:
 
 
 def bench_f1(n: int, seed: int, quick: bool, synth_dir: Path | None, store_dir: Path | None, workers: int,
-             use_fixture: bool) -> None:
+             use_fixture: bool, stored: bool = False) -> None:
     if not use_fixture:
         try:
             from dppipe.sim import synth
@@ -470,7 +501,7 @@ def bench_f1(n: int, seed: int, quick: bool, synth_dir: Path | None, store_dir: 
         except ImportError:
             have = False
         if have:
-            return bench_f1_synth(n, seed, quick, synth_dir, store_dir, workers)
+            return bench_f1_synth(n, seed, quick, synth_dir, store_dir, workers, stored)
         print("bench/contacts: dppipe.sim.synth.synthesize is not there; using the synthetic pick-and-place "
               "fixture in bench/contacts.py", file=sys.stderr)
     bench_f1_fixture(n, seed)
@@ -570,8 +601,12 @@ def main() -> None:
     ap.add_argument("--store", type=Path, default=None, help="keep (and reuse) the extraction's store here")
     ap.add_argument("--workers", "-j", type=int, default=1, help="extraction worker processes")
     ap.add_argument("--fixture", action="store_true", help="use the trajectory fixture, not the synthesizer")
+    ap.add_argument("--stored", action="store_true", help="propose from the extraction already in --store (the artifacts "
+                    "its index last recorded per episode) instead of running it: measures a contact change alone")
     a = ap.parse_args()
-    bench_f1(a.episodes or (5 if a.quick else 10), a.seed, a.quick, a.synth_dir, a.store, a.workers, a.fixture)
+    if a.stored and (a.store is None or a.synth_dir is None):
+        ap.error("--stored needs --store and --synth-dir (the extraction to reuse and its demonstrations)")
+    bench_f1(a.episodes or (5 if a.quick else 10), a.seed, a.quick, a.synth_dir, a.store, a.workers, a.fixture, a.stored)
     if not a.no_browser:
         bench_load(a.quick)
 
