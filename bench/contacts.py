@@ -6,6 +6,9 @@ Figures (one JSON line each on stdout):
   `dppipe annotate-contacts --auto` makes: the pick-and-place manifest's extraction steps (ingest,
   segment, depth_lift, hand_track) and contact_annotate with its defaults, run through the engine on
   synthesized stereo videos of all five objects, so extraction's errors are in the figure;
+  its settings split the loss: F1 with the proposal's grasp frames and every finger
+  (f1_grasp_frames_every_finger), and with the fingers the ground truth has touching there
+  (f1_grasp_frames_right_fingers: what a perfect choice of fingers would reach with these grasp times);
 - contact_onset_error_frames (and contact_offset_error_frames): mean |start| (|stop|) difference between
   each true contact and the proposed one overlapping it most (same proposals);
 - contact_f1_gt_inputs: the same proposal function and parameters given the ground-truth hand keypoints
@@ -367,6 +370,15 @@ def _f1_of(preds, truths) -> dict:
     return C.f1_scores(np.concatenate(preds), np.concatenate(truths))
 
 
+def finger_split(pred: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Where the proposal's loss lies: its grasp frames (any finger proposed) with every finger, and with
+    the fingers that the ground truth has touching over more than half of them -> two (T, 5) labels."""
+    grasp = np.asarray(pred).astype(bool).any(1)
+    every = np.repeat(grasp[:, None], 5, axis=1)
+    right = every & (np.asarray(truth)[grasp].astype(bool).mean(0) > 0.5 if grasp.any() else np.zeros(5, bool))
+    return every.astype(np.uint8), right.astype(np.uint8)
+
+
 def _settings_params(p) -> dict:
     return proposal_kwargs(p)
 
@@ -436,6 +448,9 @@ def bench_f1_synth(n: int, seed: int, quick: bool, synth_dir: Path | None, store
                 "f1_extracted_hand_gt_points": round(_f1_of(mixed_hand, truths)["all"], 4),
                 "f1_gt_hand_extracted_points": round(_f1_of(mixed_pts, truths)["all"], 4),
                 "inferred_contact_frames": round(inferred[0] / inferred[1], 4) if inferred[1] else None}
+    split = [finger_split(p_, t_) for p_, t_ in zip(preds, truths)]
+    settings["f1_grasp_frames_every_finger"] = round(_f1_of([a for a, _ in split], truths)["all"], 4)
+    settings["f1_grasp_frames_right_fingers"] = round(_f1_of([b for _, b in split], truths)["all"], 4)
     ok = [i for i, n in enumerate(names) if per_episode[n]["demo_succeeded"]]
     if ok and len(ok) < len(names):  # a failed demonstration (the object slipped) has odd contacts
         settings["f1_successful_demos_only"] = round(_f1_of([preds[i] for i in ok], [truths[i] for i in ok])["all"], 4)
