@@ -222,7 +222,7 @@ def _vitra_files(p: Params) -> list[Path]:
 @register
 class HandTrack(Stage):
     name = "hand_track"
-    version = "4"  # 2: mirrored detections invalid, fist-safe initial angles; 3: stereo fit models refined tips as outline ends (tip_radius_m), sigma_px_stereo 1.5, no stereo bone-direction term, thumb metacarpal lower bound, w_thumb_stereo, output finger_visibility; 4: output palm (one-view palm solves where the fit is invalid)
+    version = "5"  # 2: mirrored detections invalid, fist-safe initial angles; 3: stereo fit models refined tips as outline ends (tip_radius_m), sigma_px_stereo 1.5, no stereo bone-direction term, thumb metacarpal lower bound, w_thumb_stereo, output finger_visibility; 4: output palm (one-view palm solves where the fit is invalid); 5: output palm_dir
     Params = Params
     mode = "episode"
     doc = "Six hand keypoints (T, 6, 3) and 21 joints in the world frame from a fixed-shape hand model."
@@ -252,6 +252,12 @@ class HandTrack(Stage):
                 "from any left-view detection (mirrored or unseen by the right view) by a perspective-n-point solve "
                 "against the sequence's palm layout (dppipe.vision.grasp.palm_pnp: right in direction, centimetres "
                 "off in depth); NaN where none",
+            )  # fmt: skip
+            out["palm_dir"] = ArraySpec(
+                "float32", ("T", 3),
+                doc="unit vector from the wrist to the palm's centre, world frame: the fit's where valid, elsewhere "
+                "across the line of sight from the left view's wrist pixel (dppipe.vision.grasp.palm_direction: "
+                "the hand's turn in the image); NaN where none",
             )  # fmt: skip
         return out
 
@@ -368,7 +374,7 @@ class HandTrack(Stage):
         }
         if p.fill_gaps > 0:
             arrays["interpolated"] = fit.interpolated.copy()
-        arrays["palm"] = self._palm(fit, res, src.K, Tw)
+        arrays["palm"], arrays["palm_dir"] = self._palm(fit, res, src.K, Tw)
         raw_bones = hm.bone_lengths(res.raw_world)
         with np.errstate(invalid="ignore"):
             raw_cv = float(np.nanmean(np.nanstd(raw_bones, 0) / np.nanmean(raw_bones, 0))) if res.detected.any() else None
@@ -394,20 +400,25 @@ class HandTrack(Stage):
         return Outputs(arrays=arrays, attrs=attrs, metrics=metrics)
 
     @staticmethod
-    def _palm(fit, res, K, Tw) -> np.ndarray:
-        """(T, 3) world: the fitted palm centre where valid, a one-view palm solve from the left view's
-        detection elsewhere (see the `palm` output)."""
+    def _palm(fit, res, K, Tw) -> tuple[np.ndarray, np.ndarray]:
+        """(T, 3) world each: the palm's centre and the wrist-to-centre direction, the fit's where valid, a
+        one-view palm solve from the left view's detection elsewhere (see the `palm` and `palm_dir` outputs)."""
         from dppipe.vision import grasp
 
         pal = list(grasp.PALM_JOINTS)
         trusted = fit.valid & ~fit.interpolated
-        cam = np.where(fit.valid[:, None], fit.joints[:, pal].mean(1), np.nan)
+        with np.errstate(invalid="ignore"):
+            cam = np.where(fit.valid[:, None], fit.joints[:, pal].mean(1), np.nan)
+            d = cam - fit.joints[:, 0]
+            d = d / np.linalg.norm(d, axis=1, keepdims=True)
         tmpl = grasp.palm_template(fit.joints, trusted)
         if tmpl is not None and res.uv_left is not None:
             pnp = grasp.palm_pnp(res.uv_left, tmpl, K)
             cam = np.where(fit.valid[:, None], cam, pnp)
+            d = np.where(fit.valid[:, None], d, grasp.palm_direction(res.uv_left, pnp, K))
         world = np.einsum("tij,tj->ti", Tw[:, :3, :3], cam) + Tw[:, :3, 3]
-        return world.astype(np.float32)
+        dworld = np.einsum("tij,tj->ti", Tw[:, :3, :3], d)
+        return world.astype(np.float32), dworld.astype(np.float32)
 
     # --- VITRA-1M annotations -----------------------------------------------------------------------------
     def _vitra(self, p: Params, src, ctx: Context) -> Outputs:

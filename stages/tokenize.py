@@ -58,9 +58,10 @@ class Params(Frozen):
     carry: bool = Field(
         True,
         description="Through each grasp of the contacts (two or more fingers), the hand is the hand at the grasp's "
-        "onset moved rigidly along the hand track's palm (one-view palm solves where the fit lost the hand; "
-        "dppipe.vision.grasp.carry_hold) instead of the tracker's frames, which the held object hides, and "
-        "straight-line fills (synthesized demos, seed 100: the hold's wrist error 45 -> 28 mm).",
+        "onset moved rigidly along the hand track's palm and turned about the line of sight as it turns (one-view "
+        "palm solves where the fit lost the hand; dppipe.vision.grasp.carry_hold) instead of the tracker's frames, "
+        "which the held object hides, and straight-line fills (synthesized demos, seed 100: the hold's wrist error "
+        "45 -> 28 mm, six-keypoint error 62 -> 53 mm).",
     )
     carry_supervise: bool = Field(
         True, description="Supervise the carried grasp frames (without, most of the carry is never a target)."
@@ -217,6 +218,8 @@ class Tokenize(Stage):
         ep = EpisodeData(name=name, keypoints=kp, hand_valid=valid, instruction=instr, T_world_from_cam=X)
         if hand.has("palm"):
             ep.palm = hand.array("palm")
+        if hand.has("palm_dir"):
+            ep.palm_dir = hand.array("palm_dir")
         if objects is not None:
             pts = objects.array("points")
             if pts.shape[0] != T:

@@ -135,6 +135,29 @@ def test_carry_hold_moves_the_onset_hand_along_the_palm_track():
     assert e2 > 2 * e1
 
 
+def test_carry_hold_turns_the_hand_with_the_palm_about_the_line_of_sight():
+    T, s, e = 60, 10, 50
+    shape = np.array([[0.0, 0.05, 0.0], [0.03, -0.05, 0.01], [0.01, -0.09, 0.0], [0.0, -0.095, 0.0],
+                      [-0.01, -0.09, 0.0], [-0.02, -0.08, 0.0]])
+    ang = np.clip((np.arange(T) - s) / (e - s), 0, 1) * np.deg2rad(80)  # the hand turns 80 degrees carrying
+    z = np.array([0.0, 0.0, 1.0])
+    palm = np.stack([np.linspace(0, 0.2, T), np.zeros(T), np.full(T, 0.45)], 1)
+    truth = np.stack([palm[t] + G._rotate(shape, z, ang[t]) for t in range(T)])
+    d = truth[:, :1] - palm[:, None]
+    pdir = -d[:, 0] / np.linalg.norm(d[:, 0], axis=1, keepdims=True)  # wrist -> palm centre
+    valid = np.ones(T, bool)
+    valid[s + 2:e + 2] = False
+    kp = np.where(valid[:, None, None], truth, np.nan)
+    contacts = np.zeros((T, 5), np.uint8)
+    contacts[s:e, :2] = 1
+    seen = palm + np.where(valid[:, None], 0.0, [0.0, 0.0, 0.04])
+    axis = np.tile(z, (T, 1))
+    still, _ = G.carry_hold(kp, valid, contacts, seen, valid)
+    turned, carried = G.carry_hold(kp, valid, contacts, seen, valid, pdir, axis, turn_window=0)
+    err = lambda a: np.linalg.norm(a[carried] - truth[carried], axis=-1).max()
+    assert err(turned) < 0.005 < 0.05 < err(still)
+
+
 def test_tokenize_carries_and_supervises_grasp_frames():
     truth, kp, valid, contacts, palm = _episode()
     ep = EpisodeData("e", kp.astype(np.float32), "pick it up", hand_valid=valid, contacts=contacts, palm=palm)
@@ -167,6 +190,7 @@ def test_hand_track_palm_is_the_fit_where_valid_and_a_one_view_solve_elsewhere()
     fit = SimpleNamespace(valid=valid, interpolated=np.zeros(T, bool), joints=J)
     Tw = np.broadcast_to(np.eye(4), (T, 4, 4)).copy()
     Tw[:, 0, 3] = 1.0  # world = camera shifted by 1 m in x
-    out = HandTrack._palm(fit, SimpleNamespace(uv_left=uv), K, Tw)
+    out, d = HandTrack._palm(fit, SimpleNamespace(uv_left=uv), K, Tw)
     np.testing.assert_allclose(out[:3], c[:3] + [1.0, 0.0, 0.0], atol=1e-3)
-    assert np.isnan(out[3]).all()
+    assert np.isnan(out[3]).all() and np.isnan(d[3]).all()
+    np.testing.assert_allclose(np.linalg.norm(d[:3], axis=1), 1.0, atol=1e-6)

@@ -61,6 +61,7 @@ class EpisodeData:
     joints: np.ndarray | None = None  # (T, A) robot joint angles retargeted by IK (joint-space baseline)
     joints_valid: np.ndarray | None = None  # (T,) bool: IK reached the frame; default: finite joints
     palm: np.ndarray | None = None  # (T, 3) world, the hand tracker's palm centre (`palm`), NaN where unknown
+    palm_dir: np.ndarray | None = None  # (T, 3) world, wrist -> palm centre (`palm_dir`), NaN where unknown
 
     @property
     def n_frames(self) -> int:
@@ -141,7 +142,8 @@ def tokenize(
 
     `carry`: in episodes with contacts, the hand through each grasp (two or more fingers in contact) is
     the hand at the grasp's onset moved rigidly along the palm's track (`ep.palm`, else the valid
-    frames' wrist; `dppipe.vision.grasp.carry_hold`), instead of the tracker's frames, which the held
+    frames' wrist; `dppipe.vision.grasp.carry_hold`) and turned about the line of sight as the palm turns
+    (`ep.palm_dir`, where given), instead of the tracker's frames, which the held
     object hides, and straight-line fills; those frames are supervised where `carry_supervise`."""
     if embed is None:
         from dppipe.policy.language import embed
@@ -181,7 +183,10 @@ def tokenize(
             if c.shape != (T, 5):
                 raise ConfigError(f"{where}: contacts have shape {c.shape}, expected ({T}, 5)")
             palm = None if ep.palm is None else np.asarray(ep.palm, np.float64).reshape(T, 3)
-            kp, carried = carry_hold(kp, valid, c, palm, valid)
+            pdir = None if ep.palm_dir is None else np.asarray(ep.palm_dir, np.float64).reshape(T, 3)
+            X = np.eye(4) if ep.T_world_from_cam is None else np.asarray(ep.T_world_from_cam, np.float64)
+            axis = np.broadcast_to(X[..., :3, 2], (T, 3)) if X.shape in ((4, 4), (T, 4, 4)) else None  # line of sight
+            kp, carried = carry_hold(kp, valid, c, palm, valid, pdir, axis)
         cols["keypoints"].append(_fill_hand(kp, valid | carried))
         cols["hand_valid"].append(valid | carried if carry_supervise else valid)
         cols["hand_carried"].append(carried)

@@ -46,6 +46,22 @@ def palm_template(joints: np.ndarray, valid: np.ndarray) -> np.ndarray | None:
     return np.median(np.stack(aligned), axis=0)
 
 
+def palm_direction(uv: np.ndarray, centres: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(T, 3) unit vectors in the camera frame from the wrist to the palm's centre, from one view's pixels
+    (T, 21, 2) and the palm centres (T, 3) (`palm_pnp`): the wrist is put on its ray at the centre's depth,
+    so the vector lies across the line of sight; its direction in the image is what one view tells (the
+    hand's turn about the line of sight), whichever hand the detector took it for (the wrist and the
+    palm's centre keep their places when the thumb and pinky change sides). NaN where unknown."""
+    uv = np.asarray(uv, dtype=np.float64)
+    c = np.asarray(centres, dtype=np.float64)
+    Kinv = np.linalg.inv(np.asarray(K, dtype=np.float64))
+    ray = np.concatenate([uv[:, 0], np.ones((len(uv), 1))], axis=1) @ Kinv.T  # (T, 3), z = 1
+    wrist = ray * c[:, 2:3]
+    d = c - wrist
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
 def palm_pnp(uv: np.ndarray, template: np.ndarray, K: np.ndarray, max_px: float = 3.0) -> np.ndarray:
     """The palm's centre (T, 3) in the camera frame from its five joints' pixels in one view (T, 21, 2)
     (NaN where none) and the sequence's palm layout (`palm_template`).
@@ -155,9 +171,24 @@ def hold_runs(contacts: np.ndarray, min_fingers: int = 2, max_gap: int = 5, min_
     return [(s, e) for s, e in runs if e - s >= min_frames]
 
 
+def _turn(d0: np.ndarray, d: np.ndarray, axis: np.ndarray) -> np.ndarray:
+    """Signed angles (n,) about the unit `axis` (n, 3) from d0 (3,) to each d (n, 3), both projected
+    across the axis; NaN where d is."""
+    p0 = d0[None] - (axis @ d0)[:, None] * axis
+    p = d - np.sum(d * axis, 1, keepdims=True) * axis
+    return np.arctan2(np.sum(np.cross(p0, p) * axis, 1), np.sum(p0 * p, 1))
+
+
+def _rotate(v: np.ndarray, axis: np.ndarray, angle: float) -> np.ndarray:
+    """Rodrigues: rows of v (m, 3) turned by `angle` about the unit `axis` (3,)."""
+    c, s = np.cos(angle), np.sin(angle)
+    return v * c + np.cross(axis, v) * s + np.outer(v @ axis, axis) * (1 - c)
+
+
 def carry_hold(keypoints: np.ndarray, valid: np.ndarray, contacts: np.ndarray, palm: np.ndarray | None = None,
-               palm_fitted: np.ndarray | None = None, *, onset_window: int = 10, after_window: int = 3,
-               **fuse) -> tuple[np.ndarray, np.ndarray]:
+               palm_fitted: np.ndarray | None = None, palm_dir: np.ndarray | None = None,
+               view_axis: np.ndarray | None = None, *, onset_window: int = 10, after_window: int = 3,
+               turn_window: int = 5, **fuse) -> tuple[np.ndarray, np.ndarray]:
     """The hand through each grasp (`hold_runs` of `contacts`) as a rigid body moved along the palm's track.
 
     keypoints (T, 6, 3) NaN or anything where not `valid` (T,); palm (T, 3) the palm's centre where
@@ -167,7 +198,11 @@ def carry_hold(keypoints: np.ndarray, valid: np.ndarray, contacts: np.ndarray, p
     after_window]; the hand's keypoints relative to the palm there are kept through the grasp; the
     palm's track from the reference to the first valid frame at or after e (the hand seen again after the
     release; the episode's end if never) is `fuse_track` of the fitted palms (anchors) and the one-view
-    palms (motion). Every frame of the grasp after the reference gets that hand, valid ones included
+    palms (motion). With `palm_dir` (T, 3, wrist to palm centre, `palm_direction`) and `view_axis` (T, 3,
+    the camera's line of sight in the same frame) the hand also turns about the line of sight through the
+    palm's centre as the palm does (a hand putting an object down turns it; a running median over
+    `turn_window` frames either side, interpolated where unknown); the tilts one view cannot tell are
+    left as at the onset. Every frame of the grasp after the reference gets that hand, valid ones included
     (their fingertips are the ones the object hides). A grasp without a reference is left as it is.
 
     Returns (keypoints (T, 6, 3), carried (T,) bool: the frames set here)."""
@@ -197,7 +232,18 @@ def carry_hold(keypoints: np.ndarray, valid: np.ndarray, contacts: np.ndarray, p
         track = fuse_track(anchors, motion, **fuse)
         shape = kp[ref] - P[ref]  # (6, 3) the hand about its palm at the onset
         stop = min(e, end + 1)
+        turn = np.zeros(stop - ref)
+        if palm_dir is not None and view_axis is not None and np.isfinite(palm_dir[ref]).all():
+            ax = np.asarray(view_axis, dtype=np.float64)[ref:stop]
+            ax = ax / np.linalg.norm(ax, axis=1, keepdims=True)
+            ang = _turn(np.asarray(palm_dir[ref], np.float64), np.asarray(palm_dir, np.float64)[ref:stop], ax)
+            ok = np.isfinite(ang)
+            if ok.sum() >= 2:
+                ang = np.unwrap(np.interp(np.arange(len(ang)), np.flatnonzero(ok), ang[ok]))
+                turn = np.array([np.median(ang[max(0, i - turn_window):i + turn_window + 1]) for i in range(len(ang))])
+                turn -= turn[0]
         for t in range(ref + 1, stop):
-            kp[t] = track[t - ref] + shape
+            sh = shape if turn[t - ref] == 0 else _rotate(shape, ax[t - ref], turn[t - ref])
+            kp[t] = track[t - ref] + sh
             carried[t] = True
     return kp.astype(np.float32), carried
