@@ -9,11 +9,13 @@ demonstration, and notes it can be inferred from fingertip-object proximity. Thi
   first seen carried along by ICP, put where it must be while the hand hides it (at rest, or carried
   with the hand), its unseen back side mirrored from the visible points; mean distance from each
   fingertip to the k nearest points; by default one decision per finger and grasp, the grasp of a
-  pick-and-place running from the hand's arrival at the resting object to its arrival where the object
-  ends up (robust to the hand lost while it holds; elsewhere a grasp is where three fingertips are near
-  the object or the object moves), and a finger touching through it if it is near and not folded into
-  the palm on the frames the tracker is confident of (and, with `finger_visible`, sees that finger), or
-  where there are none; or frame by frame with
+  pick-and-place running from the hand's arrival at the resting object (or where it was lost closing in
+  on it) until its fingertips leave the object where it ends up (where the hand is seen letting go; else
+  the median of release cues: its arrival there, the hand seen again, the object settled), robust to the
+  hand lost while it holds; elsewhere a grasp is where three fingertips are near the object or the
+  object moves; a finger touches through it if it is near and not folded into the palm on the grasp's
+  frames that the tracker is confident of and the object itself is seen in (and, with `finger_visible`,
+  the tracker sees that finger), or where there are none; or frame by frame with
   an on and a larger off threshold). Contact frames without a tracked hand are flagged in `inferred`:
   their labels come from the grasp around them, not from what was seen. The target is the object to be
   grasped: the first of the objects artifact's `names` (they come target-first from the instruction).
