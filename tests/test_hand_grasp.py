@@ -194,3 +194,20 @@ def test_hand_track_palm_is_the_fit_where_valid_and_a_one_view_solve_elsewhere()
     np.testing.assert_allclose(out[:3], c[:3] + [1.0, 0.0, 0.0], atol=1e-3)
     assert np.isnan(out[3]).all() and np.isnan(d[3]).all()
     np.testing.assert_allclose(np.linalg.norm(d[:3], axis=1), 1.0, atol=1e-6)
+
+
+def test_palm_direction_tells_the_hand_turn_in_the_image():
+    uv = np.full((3, 21, 2), np.nan)
+    centres = np.array([[0.0, 0.0, 0.45], [0.05, 0.02, 0.5], [0.0, 0.0, 0.45]])
+    angles = (0.0, 1.0, 2.5)
+    for t, (c, a) in enumerate(zip(centres, angles)):
+        R = _rot(0.4, 0.0, a)
+        uv[t, list(G.PALM_JOINTS)] = _pixels(PALM @ R.T + c)
+    uv[2] = np.nan
+    d = G.palm_direction(uv, centres, K)
+    for t in (0, 1):  # in the image: from the wrist's pixel towards the centre's
+        want = _pixels(centres[t:t + 1])[0] - uv[t, 0]
+        got = _pixels((centres[t] + 0.01 * d[t])[None])[0] - _pixels(centres[t:t + 1])[0]
+        assert got @ want / np.linalg.norm(got) / np.linalg.norm(want) > np.cos(np.deg2rad(3))
+        assert abs(d[t] @ centres[t] / np.linalg.norm(centres[t])) < 0.2  # across the line of sight
+    assert np.isnan(d[2]).all()
