@@ -21,6 +21,9 @@ Backends:
   A refined fingertip landmark is the end of the finger's outline, not the tip keypoint: the fit compares it
   with where the model's rounded fingertip (`tip_radius_m`) ends in that view, which for a finger pointing
   away from the camera lies up to that radius nearer the camera than the keypoint.
+  With stereo, where the line of sight meets the back of the hand (the palm hides the thumb, and MediaPipe
+  draws it along the palm's thumb-side edge), the thumb's angles are also pulled towards a relaxed hand's
+  (`w_thumb_rest_stereo`, `thumb_rest_deg`: from anatomy, see `handmodel.THUMB_REST_POSE`).
   Mono video without depth takes its metric scale from MediaPipe's world landmarks, a learned prior of
   hand size (attrs `scale_source: "prior"`): the 3D is then right only as far as the hand matches it.
 - `vitra-import`: a VITRA-1M episode annotation's joints as given (camera frame, mapped into this
@@ -153,6 +156,31 @@ class Params(Frozen):
         "six-keypoint median 9.8 mm at 0.5 against 10.1 at 1). Mono keeps 1: there the landmarks are all there is "
         "(VITRA clip: 2D error 10.3 -> 11.0 px at 0.3).",
     )
+    w_thumb_rest_stereo: float = Field(
+        1.0, ge=0,
+        description="Stereo, skeleton model: where the line of sight meets the back of the hand (the palm hides a thumb "
+        "hanging under it, and the detector draws it along the palm's edge), the thumb's angles are pulled towards a "
+        "relaxed hand's (dppipe.vision.handmodel.THUMB_REST_POSE, from anatomy) with this weight, ramped in with the "
+        "view (thumb_hidden: none 70 degrees or more off the dorsal normal, full within 45); such frames also start the "
+        "fit from that pose. 0: off. Mono and MANO keep 0 (not measured there). Synthesized demos, 10 episodes each, "
+        "thumb tip error in the 30 frames before the grasp (median) against 0: seed 100 45.7 mm against 53.0, seed 0 "
+        "31.5 against 48.0; over all frames it rises (21.5 -> 27.7, 15.9 -> 18.2: a grasping thumb is not at rest); "
+        "six-keypoint median 10.2 against 9.8 (seed 100) and 9.2 against 8.9 (seed 0).",
+    )
+    thumb_hidden_drop: float = Field(
+        0.0, ge=0, le=1,
+        description="With w_thumb_rest_stereo: how much less a hidden thumb's MCP, IP and tip landmarks weigh (their "
+        "weight w_thumb_stereo times 1 - thumb_hidden_drop * h, h the palm's hiding of the thumb, 0..1). Synthesized "
+        "demos, seed 100: at 1 (the rest pose alone) the thumb tip's median error over all frames was 36.7 mm, at 0 "
+        "27.7 (no prior: 21.5), in the 30 frames before the grasp 41.8 and 45.7 (no prior: 53.0).",
+    )
+    thumb_rest_deg: tuple[float, float, float, float, float, float] = Field(
+        (0.0, 20.0, -40.0, 0.0, 20.0, 20.0),
+        description="The relaxed thumb's angles in degrees (CMC abduction, flexion, twist, MCP abduction, flexion, IP "
+        "flexion: dppipe.vision.handmodel.ANGLE_NAMES[:6]) that w_thumb_rest_stereo pulls towards; the default is "
+        "handmodel.THUMB_REST_POSE, from anatomy (palmar abduction ~40 degrees, flexion plane turned 45-60 degrees to "
+        "the palm, MCP and IP slightly flexed; sources there).",
+    )
     tip_radius_m: float | None = Field(
         None, ge=0, le=0.02,
         description="Radius of the rounded fingertip in the fit's model of a refined tip landmark (the outline's end, "
@@ -203,6 +231,9 @@ class Params(Frozen):
             iterations=self.iterations if self.iterations is not None else (8 if stereo else 25),
             max_norm_error=self.max_norm_error,
             thumb=self.w_thumb_stereo if stereo else 1.0,
+            thumb_rest=self.w_thumb_rest_stereo if stereo and self.hand_model == "skeleton" else 0.0,
+            thumb_hidden_drop=self.thumb_hidden_drop,
+            thumb_rest_pose=tuple(float(np.radians(a)) for a in self.thumb_rest_deg),
             tip_radius_m=self.tip_radius_m if self.tip_radius_m is not None else (0.008 if self.refine_tips(stereo) else 0.0),
         )  # fmt: skip
 
@@ -222,7 +253,7 @@ def _vitra_files(p: Params) -> list[Path]:
 @register
 class HandTrack(Stage):
     name = "hand_track"
-    version = "5"  # 2: mirrored detections invalid, fist-safe initial angles; 3: stereo fit models refined tips as outline ends (tip_radius_m), sigma_px_stereo 1.5, no stereo bone-direction term, thumb metacarpal lower bound, w_thumb_stereo, output finger_visibility; 4: output palm (one-view palm solves where the fit is invalid); 5: output palm_dir
+    version = "6"  # 2: mirrored detections invalid, fist-safe initial angles; 3: stereo fit models refined tips as outline ends (tip_radius_m), sigma_px_stereo 1.5, no stereo bone-direction term, thumb metacarpal lower bound, w_thumb_stereo, output finger_visibility; 4: output palm (one-view palm solves where the fit is invalid); 5: output palm_dir; 6: stereo thumb rest-pose prior where the palm hides the thumb (w_thumb_rest_stereo)
     Params = Params
     mode = "episode"
     doc = "Six hand keypoints (T, 6, 3) and 21 joints in the world frame from a fixed-shape hand model."

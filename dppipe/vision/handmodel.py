@@ -20,7 +20,10 @@ detector's 3D landmarks, a temporal-smoothness term on joint accelerations withi
 detected frames, and soft joint-angle limits. A frame with no detection stays invalid (NaN); frames
 are only filled in by interpolation when asked for, and then flagged. Refined fingertip landmarks are
 compared with where each view sees the model's rounded fingertip end (`FitWeights.tip_radius_m`), and
-the thumb's guessable landmarks can weigh less than the rest (`FitWeights.thumb`).
+the thumb's guessable landmarks can weigh less than the rest (`FitWeights.thumb`). Where the camera sees the
+back of the hand, the palm hides a thumb that hangs under it and the detector draws a guess along the palm's
+edge: there the thumb's angles can be pulled towards an anatomical relaxed pose (`FitWeights.thumb_rest`,
+`THUMB_REST_POSE`, `thumb_hidden`).
 
 Frames: the model works in the reference (left) camera frame, OpenCV axes, metres. The hand-local frame
 has x distal (wrist to middle knuckle), y radial (towards the thumb) and z dorsal (out of the back of
@@ -84,6 +87,22 @@ ANGLE_NAMES = (
 )  # fmt: skip
 _LO = np.array([-0.8, -0.8, -1.0, -0.5, -0.5, -0.5] + [-0.5, -0.5, -0.2, -0.3] * 4)
 _HI = np.array([0.8, 1.2, 1.0, 0.5, 1.4, 1.6] + [0.5, 1.8, 2.1, 1.6] * 4)
+
+THUMB_REST_POSE = np.array([0.0, math.radians(20), math.radians(-40), 0.0, math.radians(20), math.radians(20)])
+"""The thumb's six angles (ANGLE_NAMES[:6]) in a relaxed hand, from anatomy, not fitted to any data set:
+- palmar abduction about 40 degrees out of the palm plane, as in the resting / functional position of
+  clinical hand splinting (the model's metacarpal rest direction is 20 degrees palmar already: the CMC
+  flexes 20 more);
+- the plane the thumb flexes in turned towards the fingers (opposition): in the resting hand, which takes
+  the shape of palmar prehension, that plane is inclined 45-60 degrees to the palm (Taylor & Schwarz 1955,
+  "The anatomy and mechanics of the human hand", Artificial Limbs 2(2)); the model's thumb flexes in a
+  plane square to the palm at zero twist, and a twist of -40 degrees about the metacarpal inclines it by
+  about 52 degrees (cos 52 = 0.94 sin 40, the metacarpal being 20 degrees out of the palm plane);
+- MCP and IP each flexed about 20 degrees (slightly flexed in the resting and functional positions).
+The thumb then lies under the palm, its tip palmar of the index finger, as a hand reaching for an object
+holds it."""
+THUMB_REST_SIGMA = math.radians(15)
+"""How far (radians) a relaxed thumb's angles spread about `THUMB_REST_POSE` (one sigma of the prior)."""
 
 
 def bone_lengths(joints: np.ndarray) -> np.ndarray:
@@ -425,6 +444,18 @@ class FitWeights:
     """Weight of the thumb's MCP, IP and tip landmarks (reprojection and depth terms). In egocentric views
     the thumb is often hidden under the palm and the detector guesses it; below 1 those guesses shape the
     thumb but move the rest of the hand less."""
+    thumb_rest: float = 0.0
+    """> 0 (skeleton model only): in frames where the palm hides the thumb, its six angles are pulled
+    towards `THUMB_REST_POSE` with this weight (residual angle / `THUMB_REST_SIGMA`) times how surely the
+    palm hides the thumb (`thumb_hidden`, h in [0, 1]), and its MCP, IP and tip landmarks weigh
+    1 - `thumb_hidden_drop` * h of `thumb`. 0: the landmarks alone shape the thumb."""
+    thumb_hidden_drop: float = 0.0
+    """With `thumb_rest`: the hidden thumb's landmarks weigh `thumb` * (1 - thumb_hidden_drop * h)."""
+    thumb_rest_pose: tuple[float, ...] = tuple(THUMB_REST_POSE.tolist())
+    """The six thumb angles (radians) `thumb_rest` pulls towards."""
+    thumb_hidden_cos: tuple[float, float] = (0.34, 0.71)
+    """The line of sight's cosine with the back of the hand (`thumb_hidden`) where the palm starts to hide
+    the thumb (about 70 degrees from the dorsal normal) and where it hides it fully (45 degrees)."""
     tip_radius_m: float = 0.0
     """> 0: the fingertip landmarks are outline ends (`hands.refine_tips`), not the tip keypoint itself:
     each view sees a rounded fingertip of this radius end where its outline ends (`_silhouette_tips`).
@@ -569,6 +600,24 @@ def _rotvec_to_matrix(v: np.ndarray) -> np.ndarray:
     return Rotation.from_rotvec(np.asarray(v, dtype=np.float64).reshape(-1, 3)).as_matrix()
 
 
+def thumb_hidden(joints: np.ndarray, side: str = "right", cos_range: tuple[float, float] = (0.34, 0.71),
+                 centre: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+    """(N, 21, 3) joints (camera frame) -> (N,) in [0, 1]: how surely the palm hides the thumb's distal part.
+
+    Seen from the back of the hand the palm lies between the camera and a thumb that hangs under it (as it
+    does reaching for an object), and the detector draws a guess, along the palm's thumb-side edge. The
+    cosine between the line of sight to the middle knuckle and the back of the hand's normal ramps from 0
+    at `cos_range[0]` to 1 at `cos_range[1]`. NaN frames give 0 (nothing known: trust the landmarks)."""
+    R = palm_frame(joints, side)
+    dors = R[..., :, 2]
+    c0 = np.zeros(3) if centre is None else np.asarray(centre, float)
+    view = _unit(joints[..., 9, :] - c0)
+    c = -np.sum(dors * view, axis=-1)
+    lo, hi = cos_range
+    h = np.clip((c - lo) / max(hi - lo, 1e-9), 0.0, 1.0)
+    return np.nan_to_num(h, nan=0.0)
+
+
 @dataclasses.dataclass
 class _FitState:
     Rm: np.ndarray  # (N, 3, 3)
@@ -587,18 +636,24 @@ class _FitData:
     z_ok: object
     dirs: object  # (N, 20, 3) torch or None
     dirs_ok: object
+    rest_w: object = None  # (N,) torch: weight of the thumb's rest-pose prior per frame, or None
 
     @classmethod
-    def build(cls, obs: "HandObservations", views: list["View"], idx: np.ndarray, w: "FitWeights") -> "_FitData":
+    def build(cls, obs: "HandObservations", views: list["View"], idx: np.ndarray, w: "FitWeights",
+              hidden: np.ndarray | None = None) -> "_FitData":  # fmt: skip
+        """`hidden` (N,): `thumb_hidden` of the fitted frames, with `w.thumb_rest` > 0."""
         import torch
 
         dt = torch.float64
         uv = [torch.as_tensor(np.nan_to_num(u[idx]), dtype=dt) for u in obs.uv]
         ok = [torch.as_tensor(np.isfinite(u[idx]).all(-1), dtype=dt) for u in obs.uv]
-        uv_w = None
-        if w.thumb != 1.0:  # a weight scales the landmark's robust cost (not its residual)
-            lw = np.ones(21)
-            lw[list(THUMB_DISTAL)] = w.thumb
+        uv_w = rest_w = None
+        if w.thumb != 1.0 or hidden is not None:  # a weight scales the landmark's robust cost (not its residual)
+            lw = np.ones((idx.size, 21))
+            lw[:, list(THUMB_DISTAL)] = w.thumb
+            if hidden is not None:
+                lw[:, list(THUMB_DISTAL)] *= (1.0 - w.thumb_hidden_drop * hidden)[:, None]
+                rest_w = torch.as_tensor(w.thumb_rest * hidden, dtype=dt)
             uv_w = torch.as_tensor(lw, dtype=dt)
         Ks = [torch.as_tensor(v.K, dtype=dt) for v in views]
         Tv = [torch.as_tensor(v.T_view_from_ref, dtype=dt) for v in views]
@@ -612,7 +667,7 @@ class _FitData:
             d = _unit(obs.rel[idx][:, child] - obs.rel[idx][:, parent])
             dirs = torch.as_tensor(np.nan_to_num(d), dtype=dt)
             dirs_ok = torch.as_tensor(np.isfinite(d).all(-1), dtype=dt)
-        return cls(uv, ok, uv_w, Ks, Tv, z, z_ok, dirs, dirs_ok)
+        return cls(uv, ok, uv_w, Ks, Tv, z, z_ok, dirs, dirs_ok, rest_w)
 
 
 class _LM:
@@ -633,6 +688,7 @@ class _LM:
         J = loc @ Rm.transpose(1, 2) + tr[:, None, :]
         w, d = self.w, self.data
         robust, quad = [], []
+        gw = None if d.uv_w is None else d.uv_w[rows]  # (B, 21) landmark weights of these frames
         J_seen = J  # what the depth term compares: with tip_radius_m, the reference view's outline tips
         for v, (uv, ok, K, Tm) in enumerate(zip(d.uv, d.uv_ok, d.Ks, d.Tv)):
             Jv = _silhouette_tips(J, Tm, w.tip_radius_m) if w.tip_radius_m > 0 else J
@@ -641,16 +697,19 @@ class _LM:
             Jc = Jv @ Tm[:3, :3].T + Tm[:3, 3]
             zc = Jc[..., 2].clamp(min=1e-3)
             proj = torch.stack([K[0, 0] * Jc[..., 0] / zc + K[0, 2], K[1, 1] * Jc[..., 1] / zc + K[1, 2]], -1)
-            robust.append((w.reproj, (proj - uv[rows]) / w.sigma_px * ok[rows][..., None], d.uv_w))
+            robust.append((w.reproj, (proj - uv[rows]) / w.sigma_px * ok[rows][..., None], gw))
         if d.z is not None:
             r = (J_seen[..., 2] - d.z[rows]) / w.sigma_depth_m * d.z_ok[rows]
-            robust.append((w.depth, r[..., None], d.uv_w))
+            robust.append((w.depth, r[..., None], gw))
         if d.dirs is not None:
             b = J[:, self.child] - J[:, self.parent]
             b = b / b.norm(dim=-1, keepdim=True).clamp(min=1e-9)
             robust.append((w.bone_dir, (b - d.dirs[rows]) / w.sigma_dir * d.dirs_ok[rows][..., None], None))
         if w.prior > 0:
             quad.append((w.prior, self.model.pose_prior(pose)))
+        if d.rest_w is not None:
+            rest = torch.as_tensor(w.thumb_rest_pose, dtype=pose.dtype)
+            quad.append((1.0, (pose[:, :6] - rest) / THUMB_REST_SIGMA * d.rest_w[rows].sqrt()[:, None]))
         return J, robust, quad
 
     @staticmethod
@@ -662,7 +721,7 @@ class _LM:
         parts, cost = [], 0.0
         for tw, r, gw in robust:
             s = (r**2).sum(-1, keepdim=True)  # (B, G, 1)
-            g = 1.0 if gw is None else gw[:, None]  # (G, 1) weight of each group's robust cost
+            g = 1.0 if gw is None else gw[..., None]  # (B, G, 1) weight of each group's robust cost
             cost = cost + tw * (g * torch.log1p(s)).sum((-1, -2))
             scale = torch.sqrt(tw * g / (1 + s)) if irls else torch.sqrt(tw * g * torch.ones_like(s))
             parts.append((r * scale).flatten(1))
@@ -724,7 +783,7 @@ class _LM:
                 for tw, r, gw in rob:
                     r = r.reshape(n, P + 1, *r.shape[1:])
                     s2 = (r[:, :1] ** 2).sum(-1, keepdim=True)
-                    gwt = 1.0 if gw is None else gw[:, None]
+                    gwt = 1.0 if gw is None else gw.reshape(n, P + 1, -1, 1)[:, :1]
                     rob_w.append((r * torch.sqrt(tw * gwt / (1 + s2))).reshape(n, P + 1, -1))
                 quad_w = [(r * tw**0.5).reshape(n, P + 1, -1) for tw, r in quad]
                 R = torch.cat(rob_w + quad_w, -1).numpy()  # (n, P+1, M)
@@ -858,7 +917,13 @@ def fit_sequence(
 
     P = 6 + model.n_pose
     N = idx.size
-    data = _FitData.build(obs, views, idx, weights)
+    hidden = None
+    if weights.thumb_rest > 0 and model.name == "skeleton":  # the prior is in the skeleton's thumb angles
+        hidden = thumb_hidden(src, handedness, weights.thumb_hidden_cos)
+        # a hidden thumb starts from the rest pose: the guessed landmarks' angles are no start to trust
+        rest = np.asarray(weights.thumb_rest_pose, dtype=np.float64)
+        pose0[:, :6] = hidden[:, None] * rest + (1 - hidden[:, None]) * pose0[:, :6]
+    data = _FitData.build(obs, views, idx, weights, hidden)
     trip = np.array([], int)
     if N >= 3:
         consec = np.diff(idx) == 1
