@@ -56,6 +56,7 @@ from typing import Any, Iterable, Mapping
 import numpy as np
 
 from dppipe.errors import ConfigError
+from dppipe.vision.handmodel import kabsch
 
 FINGERS = ("thumb", "index", "middle", "ring", "pinky")
 """Finger order of the contact columns; keypoint column i + 1 is fingertip i."""
@@ -202,15 +203,6 @@ def drop_jumps(points: np.ndarray, jump_m: float = 0.05, window: int = 10) -> np
     return pts
 
 
-def _kabsch(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """R, t minimising |R A + t - B| over paired rows."""
-    ca, cb = A.mean(0), B.mean(0)
-    U, _, Vt = np.linalg.svd((A - ca).T @ (B - cb))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R = Vt.T @ D @ U.T
-    return R, cb - R @ ca
-
-
 def track_template(
     points: np.ndarray, ref_fraction: float = 0.3, iters: int = 8, accept_m: float = 0.006, min_points: int = 8
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -258,7 +250,7 @@ def track_template(
             for _ in range(iters):
                 d, idx = tree.query((cur - tf) @ Rf)  # current points in template coordinates
                 keep = d <= np.percentile(d, 80)  # trimmed: parts the template never saw do not pull
-                Rf, tf = _kabsch(tmpl[idx[keep]], cur[keep])
+                Rf, tf = kabsch(tmpl[idx[keep]], cur[keep])
             d, _ = tree.query((cur - tf) @ Rf)
             if np.median(d) < accept_m:
                 R, t = Rf, tf

@@ -71,7 +71,7 @@ def _with_thumb(J, shape, pose, thumb):
     palm = [0, *hm.PALM]
     out = np.empty_like(J)
     for t in range(len(J)):
-        R, tr = hm._kabsch(loc0[t, palm], J[t, palm])
+        R, tr = hm.kabsch(loc0[t, palm], J[t, palm])
         out[t] = loc2[t] @ R.T + tr
     return out
 

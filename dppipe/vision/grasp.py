@@ -19,14 +19,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from dppipe.vision.handmodel import kabsch
+
 PALM_JOINTS = (0, 5, 9, 13, 17)  # wrist and the four finger MCPs: the rigid part of the hand
-
-
-def _kabsch(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """R minimising |R (A - mean A) - (B - mean B)| over paired rows."""
-    U, _, Vt = np.linalg.svd((A - A.mean(0)).T @ (B - B.mean(0)))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    return Vt.T @ D @ U.T
 
 
 def palm_template(joints: np.ndarray, valid: np.ndarray) -> np.ndarray | None:
@@ -42,7 +37,7 @@ def palm_template(joints: np.ndarray, valid: np.ndarray) -> np.ndarray | None:
     for t in ok:
         P = J[t][list(PALM_JOINTS)]
         P = P - P.mean(0)
-        aligned.append(P @ _kabsch(P, ref).T)
+        aligned.append(P @ kabsch(P, ref)[0].T)
     return np.median(np.stack(aligned), axis=0)
 
 

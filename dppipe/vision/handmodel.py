@@ -496,8 +496,8 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     return out
 
 
-def _kabsch(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """R, t minimising |R A + t - B| over point sets (N, 3) (proper rotation)."""
+def kabsch(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """R, t minimising |R A + t - B| over paired point sets (N, 3) (a proper rotation: no reflection)."""
     ca, cb = A.mean(0), B.mean(0)
     H = (A - ca).T @ (B - cb)
     U, _, Vt = np.linalg.svd(H)
