@@ -56,7 +56,7 @@ from typing import Any, Iterable, Mapping
 import numpy as np
 
 from dppipe.errors import ConfigError
-from dppipe.vision.handmodel import kabsch
+from dppipe.vision.handmodel import kabsch, runs as _runs
 
 FINGERS = ("thumb", "index", "middle", "ring", "pinky")
 """Finger order of the contact columns; keypoint column i + 1 is fingertip i."""
@@ -406,13 +406,6 @@ def hysteresis(
             out[t, f] = state
             t += 1
     return out
-
-
-def _runs(col: np.ndarray) -> list[tuple[int, int]]:
-    """Half-open [start, stop) runs of True in a 1-D bool array."""
-    padded = np.concatenate([[False], col.astype(bool), [False]])
-    edges = np.flatnonzero(padded[1:] != padded[:-1])
-    return [(int(s), int(e)) for s, e in zip(edges[0::2], edges[1::2])]
 
 
 def enforce_durations(labels: np.ndarray, min_on_frames: int = 1, min_off_frames: int = 0) -> np.ndarray:

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from dppipe.vision.handmodel import kabsch
+from dppipe.vision.handmodel import kabsch, runs
 
 PALM_JOINTS = (0, 5, 9, 13, 17)  # wrist and the four finger MCPs: the rigid part of the hand
 
@@ -149,21 +149,13 @@ def fuse_track(anchors: np.ndarray, motion: np.ndarray, *, sigma_anchor_m: float
 def hold_runs(contacts: np.ndarray, min_fingers: int = 2, max_gap: int = 5, min_frames: int = 5) -> list[tuple[int, int]]:
     """Half-open runs of frames in which at least `min_fingers` fingers are in contact (a grasp), runs
     less than `max_gap` frames apart joined, runs shorter than `min_frames` dropped."""
-    held = np.asarray(contacts).astype(bool).sum(1) >= min_fingers
-    runs: list[list[int]] = []
-    t, T = 0, len(held)
-    while t < T:
-        if held[t]:
-            s = t
-            while t < T and held[t]:
-                t += 1
-            if runs and s - runs[-1][1] < max_gap:
-                runs[-1][1] = t
-            else:
-                runs.append([s, t])
+    joined: list[list[int]] = []
+    for s, e in runs(np.asarray(contacts).astype(bool).sum(1) >= min_fingers):
+        if joined and s - joined[-1][1] < max_gap:
+            joined[-1][1] = e
         else:
-            t += 1
-    return [(s, e) for s, e in runs if e - s >= min_frames]
+            joined.append([s, e])
+    return [(s, e) for s, e in joined if e - s >= min_frames]
 
 
 def _turn(d0: np.ndarray, d: np.ndarray, axis: np.ndarray) -> np.ndarray:
@@ -213,13 +205,14 @@ def carry_hold(keypoints: np.ndarray, valid: np.ndarray, contacts: np.ndarray, p
         fitted = (np.asarray(palm_fitted, bool) if palm_fitted is not None else np.zeros(T, bool)) & valid
         P = np.where((fitted | ~valid)[:, None], P, np.nan)  # a valid frame's palm is the fit's
     known = np.isfinite(P).all(1)
+    good = valid & fitted & known  # frames whose hand and palm the fit trusts
     for s, e in hold_runs(contacts):
-        cand = np.flatnonzero(valid[max(0, s - onset_window):min(T, s + after_window + 1)] & fitted[
-            max(0, s - onset_window):min(T, s + after_window + 1)] & known[max(0, s - onset_window):min(T, s + after_window + 1)])
+        lo = max(0, s - onset_window)
+        cand = np.flatnonzero(good[lo:min(T, s + after_window + 1)])
         if len(cand) == 0:
             continue
-        ref = max(0, s - onset_window) + int(cand[-1])
-        after = np.flatnonzero(valid[e:] & fitted[e:] & known[e:])
+        ref = lo + int(cand[-1])
+        after = np.flatnonzero(good[e:])
         end = e + int(after[0]) if len(after) else T - 1
         sl = slice(ref, end + 1)
         anchors = np.where(fitted[sl, None] & known[sl, None], P[sl], np.nan)

@@ -482,18 +482,11 @@ class HandFit:
         return self.joints[:, list(KP6), :]
 
 
-def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
-    """Half-open runs [a, b) of consecutive True."""
-    out, start = [], None
-    for i, m in enumerate(mask):
-        if m and start is None:
-            start = i
-        elif not m and start is not None:
-            out.append((start, i))
-            start = None
-    if start is not None:
-        out.append((start, len(mask)))
-    return out
+def runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """Half-open runs [a, b) of consecutive True in a 1-D bool array."""
+    padded = np.concatenate([[False], np.asarray(mask).astype(bool), [False]])
+    edges = np.flatnonzero(padded[1:] != padded[:-1])
+    return [(int(a), int(b)) for a, b in zip(edges[0::2], edges[1::2])]
 
 
 def kabsch(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -978,7 +971,7 @@ def interpolate_gaps(fit: HandFit, max_gap: int) -> HandFit:
     valid = fit.valid.copy()
     conf = fit.confidence.copy()
     interp = fit.interpolated.copy()
-    for a, b in _runs(~fit.valid):
+    for a, b in runs(~fit.valid):
         if a == 0 or b == len(valid) or b - a > max_gap:
             continue
         w = (np.arange(a, b) - (a - 1)) / (b - (a - 1))
