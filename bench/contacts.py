@@ -22,6 +22,12 @@ Figures (one JSON line each on stdout):
   extracted inputs, `grasp_visibility`), a finger touching if the ground truth has it in contact over
   half the interval; the AUC of "less visible = touching" (0.5: no information, 1: separates). Its
   settings give the fingertip keypoint error by visibility, inside and outside the grasp;
+- contact_flexion_auc: whether a finger folded further marks one that does not touch (a finger that finds
+  nothing in reach closes on to its joint limits): per episode and finger the median summed flexion
+  (`dppipe.contacts.finger_flexion`) of the extracted hand_track joints over the proposal's grasp frames,
+  a finger touching if the ground truth has it in contact over half of them; the AUC of "less flexed =
+  touching". Its settings give the same from the synthesizer's true joints on the same frames
+  (auc_true_joints) and how many grasp frames had extracted joints at all;
 - annotator_load_s: from opening the annotator page on a 10 s 640x360 episode until its first frame,
   overlay and timeline are drawn, in headless Chromium (goal < 1 s); annotator_all_frames_s: until every
   frame of it has loaded.
@@ -37,7 +43,9 @@ for contact_f1 (said on stderr and in `settings`).
 
 --synth-dir and --store keep the synthesized videos and the extraction's store for a rerun (both are
 temporary otherwise); a store made before the extraction code changed holds the old results. --stored
-scores proposals from the extraction already in --store without running it (the contact stage alone).
+scores proposals from the extraction already in --store without running it (the contact stage alone):
+the artifacts the current manifest makes where the store has them, else the ones its index recorded
+last (an experiment with other parameters may have run last; stderr and `settings.inputs` say how many).
 """
 
 from __future__ import annotations
@@ -252,28 +260,101 @@ def extract_and_propose(folder: Path, store_dir: Path, workers: int = 1, contact
     return store, keys
 
 
-def stored_and_propose(folder: Path, store_dir: Path):
+STORED_STEPS = ("ingest", "depth_lift", "hand_track")
+
+
+def manifest_keys(folder: Path, store) -> dict[str, dict[str, str]]:
+    """{episode: {step: key}} of the pick-and-place manifest's ingest .. hand_track steps on the episodes
+    in `folder` (current code and manifest, planned, not run), for the artifacts `store` already holds;
+    {} where the folder cannot be planned (no sidecars). A store's index records the extraction that
+    last ran, which may be an experiment with other parameters; these are the ones the manifest makes."""
+    from dppipe.errors import DppipeError
+    from dppipe.manifest import load_pipeline
+    from dppipe.run import plan
+
+    os.environ.setdefault("DPPIPE_MODELS", str(ROOT / "models"))  # the HandLandmarker `dppipe models fetch` built
+    pipe, _ = load_pipeline(ROOT / "manifests" / "pick_place.yaml")
+    want = ("segment",) + STORED_STEPS
+    pipe = pipe.model_copy(update={"steps": [s for s in pipe.steps if s.step_id in want], "synth": {}})
+    try:
+        pl = plan(pipe, store, {"task": Path(folder)})
+    except DppipeError as exc:
+        print(f"bench/contacts: cannot plan the manifest on {folder} ({exc}); using the store's index", file=sys.stderr)
+        return {}
+    keys: dict[str, dict[str, str]] = {}
+    for it in pl.items:
+        if it.episode and it.step.step_id in STORED_STEPS and store.exists(it.stage.name, it.key):
+            keys.setdefault(it.episode, {})[it.step.step_id] = it.key
+    return keys
+
+
+def stored_and_propose(folder: Path, store_dir: Path, from_index: dict[str, int] | None = None):
     """Proposals from the extraction already in a store, without running it again (so a change to an
     extraction stage's code elsewhere does not re-extract): per episode of `folder` the ingest,
-    depth_lift and hand_track artifacts its index last recorded, and contact_annotate (current code,
-    defaults) run on them -> (store, {episode: {step: key}})."""
+    depth_lift and hand_track artifacts that the current manifest makes where the store has them
+    (`manifest_keys`), else the ones its index last recorded (said on stderr), and contact_annotate
+    (current code, defaults) run on them -> (store, {episode: {step: key}}); `from_index`, if given,
+    gets {step: how many episodes took the index's artifact}."""
     from dppipe.run import run_stage
     from dppipe.store import Store
 
     store = Store(store_dir)
+    planned = manifest_keys(folder, store)
     keys: dict[str, dict[str, str]] = {}
+    from_index = {} if from_index is None else from_index
     for ep in sorted(p.parent.name for p in Path(folder).glob("*/ground_truth.zarr")):
-        specs = {step: store.last_spec(step, ep) for step in ("ingest", "depth_lift", "hand_track")}
-        missing = [step for step, spec in specs.items() if spec is None or not store.exists(step, spec.key)]
+        k, missing = {}, []
+        for step in STORED_STEPS:
+            key = planned.get(ep, {}).get(step)
+            if key is None:
+                spec = store.last_spec(step, ep)
+                key = spec.key if spec is not None and store.exists(step, spec.key) else None
+                if key is not None:
+                    from_index[step] = from_index.get(step, 0) + 1
+            if key is None:
+                missing.append(step)
+            k[step] = key
         if missing:
             print(f"bench/contacts: {store_dir} has no {', '.join(missing)} artifact for {ep}; it counts as no contact",
                   file=sys.stderr)
             continue
-        k = {step: spec.key for step, spec in specs.items()}
         k["contact_annotate"] = run_stage(store, "contact_annotate", {}, episode=ep, inputs={
             "objects": k["depth_lift"], "hand": k["hand_track"], "source": k["ingest"]})
         keys[ep] = k
+    if from_index:
+        print("bench/contacts: not made by the current manifest (its index's last artifact instead): "
+              + ", ".join(f"{step} {n} episodes" for step, n in from_index.items()), file=sys.stderr)
     return store, keys
+
+
+def flexion_evidence(grasp: np.ndarray, truth: np.ndarray, joints_gt: np.ndarray, joints_x: np.ndarray | None,
+                     valid_x: np.ndarray | None) -> dict | None:
+    """One episode's `contact_flexion_auc` inputs: over the proposal's grasp frames `grasp` (T,) bool, per
+    finger the median summed flexion (`dppipe.contacts.finger_flexion`) of the true joints and of the
+    extracted ones (frames where they are finite and valid; NaN without), whether it touches there (the
+    ground truth over half the frames), and how many grasp frames had extracted joints. None without a
+    grasp."""
+    g = np.asarray(grasp, bool)
+    if not g.any():
+        return None
+    out = {"touching": np.asarray(truth)[g].mean(0) > 0.5,
+           "gt": np.nanmedian(C.finger_flexion(joints_gt)[g], axis=0), "extracted": np.full(5, np.nan), "frames": 0,
+           "grasp_frames": int(g.sum())}
+    if joints_x is not None:
+        fx = C.finger_flexion(joints_x)
+        ok = g & np.isfinite(fx).all(1) & (np.ones(len(g), bool) if valid_x is None else np.asarray(valid_x, bool))
+        out["frames"] = int(ok.sum())
+        if ok.any():
+            out["extracted"] = np.median(fx[ok], axis=0)
+    return out
+
+
+def _flexion_auc(ev: list[dict], which: str) -> tuple[float, dict]:
+    """Pooled and per-finger AUC of "less flexed = touching" over episodes (NaN scores left out)."""
+    score = np.array([-e[which] for e in ev])  # (E, 5)
+    touch = np.array([e["touching"] for e in ev])
+    per = {f: auc(score[:, i], touch[:, i]) for i, f in enumerate(C.FINGERS)}
+    return auc(score.ravel(), touch.ravel()), {f: round(a, 3) if np.isfinite(a) else None for f, a in per.items()}
 
 
 def extracted_visibility(store, keys: dict[str, str]) -> np.ndarray | None:
@@ -360,6 +441,12 @@ def load_synthesized(dirs, seed: int = 0):
     return out
 
 
+def _true_joints(ep: Path) -> np.ndarray:
+    import zarr
+
+    return np.asarray(zarr.open_group(str(ep / "ground_truth.zarr"), mode="r")["joints"][...], np.float64)
+
+
 def _succeeded(ep: Path) -> bool:
     import zarr
 
@@ -394,14 +481,16 @@ def bench_f1_synth(n: int, seed: int, quick: bool, synth_dir: Path | None, store
         synth_dir = Path(synth_dir or Path(tmp) / "videos")
         store_dir = Path(store_dir or Path(tmp) / "store")
         dirs = synthesized(n, seed, res, synth_dir)
+        from_index: dict[str, int] = {}
         if stored:
-            store, keys = stored_and_propose(synth_dir, store_dir)
+            store, keys = stored_and_propose(synth_dir, store_dir, from_index)
         else:
             store, keys = extract_and_propose(synth_dir, store_dir, workers)
         gt = load_synthesized(dirs, seed)
         names, truths, preds, gt_preds, mixed_hand, mixed_pts, per_episode = [], [], [], [], [], [], {}
         inferred = [0, 0]  # proposed contact frames without a tracked hand, proposed contact frames
         vis_ev = []  # visibility_evidence per episode with finger_visibility
+        flex_ev = []  # flexion_evidence per episode with extracted joints
         for d, (kp_gt, pts_gt, pv_gt, hv_gt, truth) in zip(dirs, gt):
             k = keys.get(d.name, {})
             if "contact_annotate" not in k:
@@ -418,6 +507,10 @@ def bench_f1_synth(n: int, seed: int, quick: bool, synth_dir: Path | None, store
                 vis = extracted_visibility(store, k)
                 if vis is not None and (ev := visibility_evidence(kp_x, pts_x, pv_x, hv_x, vis, kp_gt, truth, kw)):
                     vis_ev.append(ev)
+                hand = store.open("hand_track", k["hand_track"])
+                if hand.has("joints") and (fe := flexion_evidence(pred.any(1), truth, _true_joints(d),
+                                                                   np.asarray(hand.array("joints"), np.float64), hv_x)):
+                    flex_ev.append(fe)
             g_pred, _ = C.propose_contacts(kp_gt, pts_gt, pv_gt, hv_gt, **kw)
             names.append(d.name)
             truths.append(truth)
@@ -441,8 +534,9 @@ def bench_f1_synth(n: int, seed: int, quick: bool, synth_dir: Path | None, store
             "episodes": len(names), "frames": int(truth.shape[0]), "seed": seed,
             "tuned_on": "seed 100 episodes (not these)", "params": _settings_params(p),
             "true_contact_fraction": round(float(truth.mean()), 4), "load_average": round(os.getloadavg()[0], 2)}
-    how = ("the store's existing ingest, depth_lift, hand_track artifacts (--stored: extraction not re-run), "
-           "contact_annotate (defaults)" if stored else
+    how = ("the store's existing ingest, depth_lift, hand_track artifacts (--stored: extraction not re-run; the "
+           "current manifest's where the store has them, " + (", ".join(f"{st} of {n} episodes" for st, n in from_index.items())
+           or "none") + " from the index's last run instead), contact_annotate (defaults)" if stored else
            "manifests/pick_place.yaml ingest, segment, depth_lift, hand_track, contact_annotate (defaults) through the engine")
     settings = {**base, "inputs": f"extracted: {how}", "per_episode_f1": per_episode,
                 "f1_extracted_hand_gt_points": round(_f1_of(mixed_hand, truths)["all"], 4),
@@ -466,6 +560,18 @@ def bench_f1_synth(n: int, seed: int, quick: bool, synth_dir: Path | None, store
           "per_finger": {k: round(v, 4) for k, v in f1_gt.items() if k != "all"},
           "onset_error_frames": round(C.edge_errors(np.concatenate(gt_preds), truth)["onset_mean"], 3)}
     emit("contact_f1_gt_inputs", round(f1_gt["all"], 4), "fraction", "(the proposal algorithm alone; no goal)", gs)
+    if flex_ev:
+        a_gt, per_gt = _flexion_auc(flex_ev, "gt")
+        a_x, per_x = _flexion_auc(flex_ev, "extracted")
+        fs = {**base, "inputs": "summed flexion (dppipe.contacts.finger_flexion) over the extracted proposal's grasp frames: "
+              "value from the extracted hand_track joints, auc_true_joints from the synthesizer's joints on the same frames",
+              "auc_true_joints": round(a_gt, 4) if np.isfinite(a_gt) else None, "per_finger_true_joints": per_gt,
+              "per_finger_extracted": per_x, "fingers_touching": int(sum(e["touching"].sum() for e in flex_ev)),
+              "fingers_not_touching": int(sum((~e["touching"]).sum() for e in flex_ev)),
+              "grasp_frames": int(sum(e["grasp_frames"] for e in flex_ev)),
+              "grasp_frames_with_extracted_joints": int(sum(e["frames"] for e in flex_ev))}
+        emit("contact_flexion_auc", round(a_x, 4) if np.isfinite(a_x) else None, "fraction",
+             "(diagnostic: does a finger folded further mark one that does not touch? 0.5 = no information)", fs)
     if vis_ev:
         med = np.concatenate([v["median"] for v in vis_ev])
         touch = np.concatenate([v["touching"] for v in vis_ev])

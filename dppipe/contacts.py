@@ -722,6 +722,33 @@ def finger_curl(keypoints: np.ndarray, hand_valid: np.ndarray | None = None, ext
     return out
 
 
+DIGIT_CHAINS = ((1, 2, 3, 4), (5, 6, 7, 8), (9, 10, 11, 12), (13, 14, 15, 16), (17, 18, 19, 20))
+"""Joints of each digit [thumb, index, middle, ring, pinky], base to tip, in the 21-joint order."""
+
+
+def finger_flexion(joints: np.ndarray) -> np.ndarray:
+    """(T, 21, 3) joints -> (T, 5): each digit's summed bend (radians) along wrist -> base -> ... -> tip,
+    the angles between consecutive bones; NaN where a joint is NaN.
+
+    A finger that closes on an object stops where it meets it; one that finds nothing goes on folding
+    to its joint limits (about 5 rad summed for a long finger) and takes no part in the grasp. Over a
+    grasp's frames this separates the touching fingers exactly when the joints are right (synthesized
+    pick-and-place, true joints: AUC 1.0 on seeds 0 and 100), but the tracked hand is lost or guessed
+    through most of a grasp (bench/contacts.py `contact_flexion_auc`), so the proposal does not use it."""
+    J = np.asarray(joints, dtype=np.float64)
+    if J.ndim != 3 or J.shape[1:] != (21, 3):
+        raise ValueError(f"joints must be (T, 21, 3), got {J.shape}")
+    out = np.zeros((J.shape[0], len(DIGIT_CHAINS)))
+    for f, chain in enumerate(DIGIT_CHAINS):
+        pts = [J[:, 0]] + [J[:, j] for j in chain]
+        for a, b, c in zip(pts, pts[1:], pts[2:]):
+            u, v = b - a, c - b
+            with np.errstate(invalid="ignore", divide="ignore"):
+                cos = (u * v).sum(-1) / (np.linalg.norm(u, axis=-1) * np.linalg.norm(v, axis=-1))
+            out[:, f] += np.arccos(np.clip(cos, -1.0, 1.0))
+    return out
+
+
 def trusted_frames(
     T: int,
     hand_confidence: np.ndarray | None = None,
