@@ -52,7 +52,7 @@ class Params(Protocol, DeployConfig):
 @register
 class Deploy(Stage):
     name = "deploy"
-    version = "1"
+    version = "2"  # 2: per-trial closest approach and lift
     Params = Params
     mode = "set"
     doc = "a policy -> closed-loop trials on the simulated robot, a success table, rollout videos"
@@ -72,6 +72,9 @@ class Deploy(Stage):
                                         doc="median worst-site IK residual over the trial's steps; NaN without IK"),
             "tracking_mm": ArraySpec("float32", (n,), compress=False,
                                      doc="median worst-site distance of the robot's keypoints to their targets; NaN without steps"),
+            "closest_mm": ArraySpec("float32", (n,), compress=False,
+                                    doc="the grasp point's (thumb and index tips' midpoint) closest approach to the target's centre"),
+            "lift_mm": ArraySpec("float32", (n,), compress=False, doc="the target's largest rise above where it started"),
         }
 
     def run(self, ctx: Context) -> Outputs:
@@ -105,6 +108,14 @@ class Deploy(Stage):
         res = ev.ik_residual_mm[np.isfinite(ev.ik_residual_mm)]
         if len(res):
             metrics["ik_residual_median_mm"] = float(np.median(res))
+        # where the failures happen: the hand never reached the target, reached it without lifting, or lifted
+        # it and did not place it (the reasons say which ended by a drop)
+        metrics["closest_mm_median"] = float(np.median(ev.closest_mm))
+        metrics["lifted_20mm_fraction"] = float(np.mean(ev.lift_mm > 20.0))
+        ends = ", ".join(f"{r} {ev.reasons.count(r)}" for r in dict.fromkeys(ev.reasons))
+        md += (f"\nHow the trials ended: {ends}. The grasp point came within "
+               f"{metrics['closest_mm_median']:.0f} mm of the target's centre (median); the target rose 2 cm or more "
+               f"in {int(np.sum(ev.lift_mm > 20.0))} of {len(ev.lift_mm)} trials.\n")
         attrs = {
             "table_markdown": md, "table": table, "method": method, "objects": ev.objects, "task": p.task,
             "reasons": ev.reasons, "policy": art.key, "arch": policy.cfg.arch,
@@ -113,6 +124,7 @@ class Deploy(Stage):
         return Outputs(
             arrays={"success": ev.success, "object_index": ev.object_index, "cell": ev.cell, "trial": ev.trial,
                     "seed": ev.seed, "steps": ev.steps, "policy_calls": ev.policy_calls,
-                    "ik_residual_mm": ev.ik_residual_mm, "tracking_mm": ev.tracking_mm},
+                    "ik_residual_mm": ev.ik_residual_mm, "tracking_mm": ev.tracking_mm,
+                    "closest_mm": ev.closest_mm, "lift_mm": ev.lift_mm},
             attrs=attrs, files=dict(ev.videos), metrics=metrics,
         )

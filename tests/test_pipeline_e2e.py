@@ -56,6 +56,9 @@ def test_video_to_policy_to_sim_and_back_again(tmp_path, models_dir, monkeypatch
     st = Store(store)
     dep = st.open(*st.get_ref("e2e/deploy"))
     assert dep.array("success").shape == (1,)
+    # why a trial failed: how close the grasp point came and how far the target rose
+    assert 0 < dep.array("closest_mm")[0] < 1000 and dep.array("lift_mm")[0] > -5
+    assert dep.manifest.metrics["closest_mm_median"] == float(dep.array("closest_mm")[0])
     assert "| Ball |" in dep.attrs["table_markdown"]
     hand = st.open("hand_track", dep_upstream(st, "hand_track"))
     assert hand.array("keypoints").shape[1:] == (6, 3)

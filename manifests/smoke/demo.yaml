@@ -7,8 +7,9 @@ sources:
 synth:
   pretrain: {task: pick-place, diverse: true, episodes: 6, seed: 100, resolution: [320, 180],
              objects: [bottle, box, ball, towel, teddy]}
-  # one per object, all from start cell 0 (episode i starts in cell (i // 5) % 4), where deploy tries them
-  task: {task: pick-place, episodes: 5, seed: 0, resolution: [320, 180],
+  # two per object, from start cells 0 and 1 (episode i starts in cell (i // 5) % 4), where deploy tries them;
+  # 640x360: at 320x180 what extraction makes of these demonstrations replays on the robot 0 times in 5
+  task: {task: pick-place, episodes: 10, seed: 0, resolution: [640, 360],
          objects: [bottle, box, ball, towel, teddy]}
 steps:
   # --- pretraining corpus: extraction without contacts, then pretrain
@@ -48,6 +49,7 @@ steps:
     stage: deploy
     # the demonstrations at half speed (policy_fps 15 for 30 fps videos: the arm tracks them better), so 30 s
     # per trial; the robot first moves to the demonstrations' mean first hand (start: demonstrations)
-    params: {cells: [0], trials_per_cell: 2, timeout_s: 30, policy_fps: 15, resolution: [320, 180], videos: 2}
+    # the robot's cameras at the demonstrations' resolution, so deploy perceives objects as extraction did
+    params: {cells: [0, 1], trials_per_cell: 2, timeout_s: 30, policy_fps: 15, resolution: [640, 360], videos: 2}
     inputs: {policy: finetune}
     ref: demo/deploy
