@@ -5,7 +5,9 @@ depth (monocular metric depth for internet video, stereo depth for own recording
 frame with the camera extrinsics. Depth here is one of:
 
 - `stereo`: SGBM on the rectified pair, only inside the masks' boxes, with the disparity search range
-  from the calibration (fx, baseline) and the working distance [z_min_m, z_max_m];
+  from the calibration (fx, baseline) and the working distance [z_min_m, z_max_m], and a left-right
+  consistency check (`lr_check_px`): object pixels the right camera cannot see (typically beside the
+  hand, which is nearer) have no true match and would otherwise take the hand's disparity;
 - `depth-anything`: transformers' Depth Anything with a metric checkpoint (`weights`);
 - `sensor`: the episode's own depth frames (layout rgbd).
 
@@ -53,6 +55,11 @@ class Params(Frozen):
     # --- stereo matching ---
     block_size: int = Field(5, ge=3, le=11, description="stereo: SGBM block size (odd).")
     roi_margin_px: int = Field(8, ge=0, description="stereo: pixels added around each mask's box.")
+    lr_check_px: float | None = Field(
+        1.0, gt=0, description="stereo: left-right consistency check; a left pixel keeps its disparity only if "
+        "matching the right view against the left gives the same within this many pixels (drops pixels the right "
+        "camera cannot see, e.g. beside the hand, which otherwise take the hand's depth). None: off (faster)."
+    )
 
     @model_validator(mode="after")
     def _check(self):
@@ -68,7 +75,7 @@ class Params(Frozen):
 @register
 class DepthLift(Stage):
     name = "depth_lift"
-    version = "1"
+    version = "2"  # 2: left-right consistency check (lr_check_px)
     Params = Params
     mode = "episode"
     doc = "Object points (T, K, 128, 3) in the world frame from masks and depth, with validity."
@@ -151,7 +158,7 @@ class DepthLift(Stage):
                 K, T_rl, src.size, zr, K_right=src.K_right,
                 dist_left=src.sidecar.intrinsics.distortion,
                 dist_right=(right.distortion if right is not None else src.sidecar.intrinsics.distortion),
-                roi_margin_px=p.roi_margin_px, sgbm=D.SGBMConfig(block_size=p.block_size),
+                roi_margin_px=p.roi_margin_px, sgbm=D.SGBMConfig(block_size=p.block_size, lr_check_px=p.lr_check_px),
             )
 
             def gen():

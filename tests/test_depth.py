@@ -105,6 +105,75 @@ def test_a_pair_that_is_not_rectified_is_rectified_first():
     assert np.median(np.abs(pts[ok, 2] - 0.5)) < 0.005
 
 
+def occlusion_scene(cx, z_near=0.4, z_far=0.8, plain_object=True, seed=0):
+    """A textured square (the hand, at z_near, x in [0, 0.1] m) in front of a textured wall (z_far) that
+    carries an object patch (x in [-0.16, 0.06] m on the wall; plain grey, or the wall's texture), seen
+    from a camera at (cx, 0, 0) with a small 160x120 image. The square hides the object's right part, and
+    a strip left of the square's edge is hidden from the right camera (at cx = 0.06) only. Returns the
+    image, the object's visible mask and the intrinsics."""
+    import cv2
+
+    w, h, f = 160, 120, 150.0
+    Km = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1.0]])
+    rng = np.random.default_rng(seed)
+    tex = [cv2.GaussianBlur(rng.integers(0, 255, (800, 800)).astype(np.float32), (0, 0), 1.5) for _ in range(2)]
+    u, v = np.meshgrid(np.arange(w) + 0.0, np.arange(h) + 0.0)
+    rx, ry = (u - w / 2) / f, (v - h / 2) / f
+
+    def look(t, X, Y):
+        return cv2.remap(t, (X * 1000 + 400).astype(np.float32), (Y * 1000 + 400).astype(np.float32), cv2.INTER_LINEAR)
+
+    Xn, Yn, Xf, Yf = cx + z_near * rx, z_near * ry, cx + z_far * rx, z_far * ry
+    near = (np.abs(Xn - 0.05) < 0.05) & (np.abs(Yn) < 0.05)
+    obj = (Xf > -0.16) & (Xf < 0.06) & (np.abs(Yf) < 0.04)
+    wall = look(tex[1], Xf, Yf)
+    img = np.where(obj, 170.0, wall) if plain_object else wall
+    img = np.where(near, look(tex[0], Xn, Yn), img)
+    return np.clip(img, 0, 255).astype(np.uint8), obj & ~near, Km
+
+
+def _occlusion_points(lr_check_px, plain_object=True):
+    left, mask, Km = occlusion_scene(0.0, plain_object=plain_object)
+    right, _, _ = occlusion_scene(0.06, plain_object=plain_object)
+    T = np.eye(4)
+    T[0, 3] = -0.06
+    geo = D.StereoDepth(Km, T, (160, 120), (0.3, 1.5), sgbm=D.SGBMConfig(lr_check_px=lr_check_px))
+    return geo, left, right, mask
+
+
+def test_a_plain_object_beside_a_nearer_hand_never_takes_the_hands_depth():
+    # without the left-right check SGBM gives the hidden strip (and the plain patch beside it) the
+    # square's disparity: the defect this check exists for
+    geo, left, right, mask = _occlusion_points(None)
+    (z,) = [p[:, 2] for p in geo.points_for_pixels(left, right, [D.mask_pixels(mask, 2)])]
+    assert np.count_nonzero(z < 0.5) >= 10
+    geo, left, right, mask = _occlusion_points(1.0)
+    uv = D.mask_pixels(mask, 2)
+    (pts,) = geo.points_for_pixels(left, right, [uv])
+    z = pts[:, 2]
+    assert np.count_nonzero(z >= 0.6) > 40  # the plain patch's left edge, seen by both views, keeps its depth
+    # what the check cannot catch: pixels whose 5x5 block straddles the square's edge (u = 80) look the same
+    # from both views; only those keep the square's depth, and the lifting's outlier removal drops them
+    assert np.all(uv[z < 0.6, 0] >= 80 - 3)
+    # lifted over a few frames: no point at the square's depth
+    masks = np.repeat(mask[None, None], 3, axis=0)
+    frames = [(t, lambda pix: geo.points_for_pixels(left, right, pix)) for t in range(3)]
+    out, ok, _ = D.lift_episode(masks, np.ones((3, 1), bool), frames, np.tile(np.eye(4), (3, 1, 1)))
+    assert ok.all() and np.all(out[..., 2] > 0.7)
+
+
+def test_a_textured_object_beside_a_nearer_hand_keeps_the_part_both_views_see():
+    for lr in (None, 1.0):
+        geo, left, right, mask = _occlusion_points(lr, plain_object=False)
+        (pts,) = geo.points_for_pixels(left, right, [D.mask_pixels(mask, 0)])
+        z = pts[:, 2]
+        ok = np.isfinite(z)
+        # 11 px (= f b (1/z_near - 1/z_far)) of the 30 px wide visible part are hidden from the right view
+        assert ok.mean() > 0.45
+        # 0.8 m is only 11 px of disparity here: 0.03 m is 0.4 px
+        assert np.median(np.abs(z[ok] - 0.8)) < 0.03 and np.mean(z[ok] < 0.6) < 0.02
+
+
 def test_no_baseline_is_a_clear_failure():
     with pytest.raises(StageError, match="no baseline"):
         D.StereoDepth(K, np.eye(4), (W, H))
@@ -251,6 +320,9 @@ def test_params_are_checked():
         stage.parse_params({"z_min_m": 1.0, "z_max_m": 0.5})
     with pytest.raises(ConfigError, match="needs 'weights'"):
         stage.parse_params({"backend": "depth-anything"})
+    assert stage.parse_params({}).lr_check_px == 1.0 and stage.parse_params({"lr_check_px": None}).lr_check_px is None
+    with pytest.raises(ConfigError):
+        stage.parse_params({"lr_check_px": 0})
 
 
 def test_filled_masks_stay_flagged_through_depth_lift(store, tmp_path):

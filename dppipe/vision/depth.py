@@ -7,7 +7,12 @@ Depth sources:
   range set from the calibration and the expected working distance: d = fx * baseline / z, so
   [z_min, z_max] gives [fx b / z_max, fx b / z_min]. A pair that is not already rectified (a rotation or
   vertical offset between the views, or lens distortion) is rectified with cv2.stereoRectify first, and
-  points are rotated back into the original left camera frame.
+  points are rotated back into the original left camera frame. A left-right consistency check
+  (`SGBMConfig.lr_check_px`, on by default; it costs a second, wider SGBM pass, about twice the stereo
+  time) drops the pixels the right camera cannot see: beside a nearer surface (the hand reaching for
+  the object) they have no true match, and SGBM gives them the nearer surface's disparity, most of all
+  on plain, textureless objects. Pixels within half a block of the nearer surface's edge can pass the
+  check (their block straddles the edge in both views); the outlier removal at lifting drops most.
 - `depth-anything`: transformers' Depth Anything with a *metric* checkpoint (metres per pixel).
 - `sensor`: depth frames recorded with the video (RGB-D).
 
@@ -68,6 +73,33 @@ class SGBMConfig:
     speckle_window: int = 100
     speckle_range: int = 2
     disp12_max_diff: int = 1
+    lr_check_px: float | None = 1.0
+    """Left-right consistency: also match the right view against the left and drop left pixels whose
+    disparity the right view does not confirm within this many pixels (None: SGBM's own check only)."""
+
+
+def _sgbm(num_disp: int, cfg: SGBMConfig):
+    import cv2
+
+    bs = cfg.block_size
+    return cv2.StereoSGBM_create(
+        minDisparity=0,
+        numDisparities=num_disp,
+        blockSize=bs,
+        P1=8 * bs * bs,
+        P2=32 * bs * bs,
+        disp12MaxDiff=cfg.disp12_max_diff,
+        uniquenessRatio=cfg.uniqueness,
+        speckleWindowSize=cfg.speckle_window,
+        speckleRange=cfg.speckle_range,
+        mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY,
+    )
+
+
+def _as_disparity(raw: np.ndarray) -> np.ndarray:
+    d = raw.astype(np.float32) / 16.0
+    d[(raw < 0) | (d <= 0)] = np.nan
+    return d
 
 
 def disparity_in_box(
@@ -82,32 +114,37 @@ def disparity_in_box(
 
     The left crop starts `num_disp` columns before the box, so that every pixel in the box has its whole
     search range; the right crop is the same window shifted left by `min_disp`, so SGBM searches
-    [0, num_disp) and the true disparity is that plus `min_disp`."""
-    import cv2
+    [0, num_disp) and the true disparity is that plus `min_disp`.
 
+    With `cfg.lr_check_px`, the right view is matched too (SGBM on the mirrored pair, over a window
+    `num_disp` columns wider so that every right pixel a box pixel can land on has its whole search
+    range), and a left pixel x keeps its disparity d only if the right pixel x - d has a disparity within
+    `lr_check_px` of d. This is the standard occlusion test: a background pixel beside a nearer object
+    (here, typically the hand) that the right camera cannot see has no true match, and SGM's smoothing or
+    the block's overlap with the nearer object gives it the nearer disparity (foreground fattening); the
+    right view, which sees background there, does not confirm it."""
     x0, y0, x1, y1 = box
     m = cfg.block_size // 2 + 2
     a = x0 - num_disp
     b = x1 + 2 * m  # a few columns past the box: SGBM's border and left-right check need them
     L = _crop(left_gray, a, b, y0 - m, y1 + m)
     R = _crop(right_gray, a - min_disp, b - min_disp, y0 - m, y1 + m)
-    bs = cfg.block_size
-    sgbm = cv2.StereoSGBM_create(
-        minDisparity=0,
-        numDisparities=num_disp,
-        blockSize=bs,
-        P1=8 * bs * bs,
-        P2=32 * bs * bs,
-        disp12MaxDiff=cfg.disp12_max_diff,
-        uniquenessRatio=cfg.uniqueness,
-        speckleWindowSize=cfg.speckle_window,
-        speckleRange=cfg.speckle_range,
-        mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY,
-    )
-    raw = sgbm.compute(L, R)  # int16, 16 x disparity; negative = none
-    d = raw[m : m + (y1 - y0), num_disp : num_disp + (x1 - x0)].astype(np.float32) / 16.0
-    d[raw[m : m + (y1 - y0), num_disp : num_disp + (x1 - x0)] < 0] = np.nan
-    d[d <= 0] = np.nan
+    sgbm = _sgbm(num_disp, cfg)
+    rows = slice(m, m + (y1 - y0))
+    d = _as_disparity(sgbm.compute(L, R)[rows, num_disp : num_disp + (x1 - x0)])  # crop disparity, box pixels
+    if cfg.lr_check_px is not None and np.isfinite(d).any():
+        b2 = b + num_disp
+        L2 = _crop(left_gray, a, b2, y0 - m, y1 + m)
+        R2 = _crop(right_gray, a - min_disp, b2 - min_disp, y0 - m, y1 + m)
+        # mirrored, the right view is the reference and its matches lie to its (mirrored) left
+        dr = _as_disparity(sgbm.compute(np.ascontiguousarray(R2[:, ::-1]), np.ascontiguousarray(L2[:, ::-1]))[:, ::-1])
+        dr = dr[rows]
+        h, w = d.shape
+        cols = num_disp + np.arange(w)[None, :] - np.where(np.isfinite(d), d, 0)  # right-crop column of x - d
+        j = np.clip(np.round(cols).astype(np.int64), 0, dr.shape[1] - 1)
+        back = dr[np.arange(h)[:, None], j]
+        with np.errstate(invalid="ignore"):
+            d[~(np.abs(back - d) <= cfg.lr_check_px)] = np.nan
     return d + min_disp
 
 
