@@ -116,13 +116,14 @@ def disparity_in_box(
     search range; the right crop is the same window shifted left by `min_disp`, so SGBM searches
     [0, num_disp) and the true disparity is that plus `min_disp`.
 
-    With `cfg.lr_check_px`, the right view is matched too (SGBM on the mirrored pair, over a window
-    `num_disp` columns wider so that every right pixel a box pixel can land on has its whole search
-    range), and a left pixel x keeps its disparity d only if the right pixel x - d has a disparity within
-    `lr_check_px` of d. This is the standard occlusion test: a background pixel beside a nearer object
-    (here, typically the hand) that the right camera cannot see has no true match, and SGM's smoothing or
-    the block's overlap with the nearer object gives it the nearer disparity (foreground fattening); the
-    right view, which sees background there, does not confirm it."""
+    With `cfg.lr_check_px`, the right view is matched too (SGBM on the mirrored pair, for the right
+    pixels that the box's pixels land on, over the same disparity range: a range narrowed to the
+    disparities found in the box lets wrong matches confirm each other), and a left pixel x keeps its
+    disparity d only if the right pixel x - d has a disparity within `lr_check_px` of d. This is the
+    standard occlusion test: a background pixel beside a nearer object (here, typically the hand) that
+    the right camera cannot see has no true match, and SGM's smoothing or the block's overlap with the
+    nearer object gives it the nearer disparity (foreground fattening); the right view, which sees
+    background there, does not confirm it."""
     x0, y0, x1, y1 = box
     m = cfg.block_size // 2 + 2
     a = x0 - num_disp
@@ -133,18 +134,22 @@ def disparity_in_box(
     rows = slice(m, m + (y1 - y0))
     d = _as_disparity(sgbm.compute(L, R)[rows, num_disp : num_disp + (x1 - x0)])  # crop disparity, box pixels
     if cfg.lr_check_px is not None and np.isfinite(d).any():
-        b2 = b + num_disp
-        L2 = _crop(left_gray, a, b2, y0 - m, y1 + m)
-        R2 = _crop(right_gray, a - min_disp, b2 - min_disp, y0 - m, y1 + m)
-        # mirrored, the right view is the reference and its matches lie to its (mirrored) left
-        dr = _as_disparity(sgbm.compute(np.ascontiguousarray(R2[:, ::-1]), np.ascontiguousarray(L2[:, ::-1]))[:, ::-1])
-        dr = dr[rows]
+        D = d + min_disp  # image disparity of the box pixels
+        xr = x0 + np.arange(x1 - x0)[None, :] - D  # the right pixels they land on
+        rx0 = int(np.floor(np.nanmin(xr))) - m
+        rx1 = int(np.ceil(np.nanmax(xr))) + 1 + m
+        # the right window, and the left one shifted by min_disp, num_disp columns wider so that every right
+        # pixel has its whole search range; mirrored, the right view is the reference and its matches lie
+        # to its (mirrored) left
+        R2 = _crop(right_gray, rx0, rx1 + num_disp, y0 - m, y1 + m)
+        L2 = _crop(left_gray, rx0 + min_disp, rx1 + num_disp + min_disp, y0 - m, y1 + m)
+        raw = sgbm.compute(np.ascontiguousarray(R2[:, ::-1]), np.ascontiguousarray(L2[:, ::-1]))[rows, ::-1]
+        dr = np.where(raw >= 0, raw.astype(np.float32) / 16.0 + min_disp, np.nan)
         h, w = d.shape
-        cols = num_disp + np.arange(w)[None, :] - np.where(np.isfinite(d), d, 0)  # right-crop column of x - d
-        j = np.clip(np.round(cols).astype(np.int64), 0, dr.shape[1] - 1)
-        back = dr[np.arange(h)[:, None], j]
+        q = np.round(np.where(np.isfinite(xr), xr, rx0)).astype(np.int64) - rx0
+        back = dr[np.arange(h)[:, None], np.clip(q, 0, dr.shape[1] - 1)]
         with np.errstate(invalid="ignore"):
-            d[~(np.abs(back - d) <= cfg.lr_check_px)] = np.nan
+            d[~(np.abs(back - D) <= cfg.lr_check_px)] = np.nan
     return d + min_disp
 
 
