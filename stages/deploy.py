@@ -52,7 +52,7 @@ class Params(Protocol, DeployConfig):
 @register
 class Deploy(Stage):
     name = "deploy"
-    version = "2"  # 2: per-trial closest approach and lift
+    version = "3"  # 2: per-trial closest approach and lift; 3: stereo perception with the left-right check
     Params = Params
     mode = "set"
     doc = "a policy -> closed-loop trials on the simulated robot, a success table, rollout videos"
