@@ -20,7 +20,8 @@ steps:
     inputs: {objects: depth_lift_pre, hand: hand_track_pre, source: ingest_pre}
   - id: pretrain
     stage: train
-    params: {stage: pretrain, steps: 20000, batch_size: 64}
+    # the demo's policy settings (manifests/smoke/demo.yaml): frame target+world, hand-token noise, pauses
+    params: {stage: pretrain, steps: 20000, batch_size: 64, frame: target+world, hand_noise: 0.05, idle_m: 0.001}
     inputs: {dataset: tokenize_pre}
     ref: pick_place/pretrain
   # --- task demonstrations: extraction, automatic contacts, fine-tuning with the contact channel
@@ -35,11 +36,13 @@ steps:
   - {id: tokenize, stage: tokenize}
   - id: finetune
     stage: train
-    params: {stage: finetune, steps: 40000, batch_size: 64}
+    params: {stage: finetune, steps: 40000, batch_size: 64, hand_noise: 0.05, idle_m: 0.001}
     inputs: {dataset: tokenize, init: pretrain}
     ref: pick_place/finetune
   # --- the robot in simulation, the paper's protocol (4 cells x 6 trials per object)
   - id: deploy
     stage: deploy
+    # the demonstrations at half speed, as in the demo; the paper's 1-minute timeout (the default)
+    params: {policy_fps: 15}
     inputs: {policy: finetune}
     ref: pick_place/deploy
