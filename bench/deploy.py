@@ -436,8 +436,9 @@ def main() -> None:
         if arch != "joint-space":
             common["tracking_mm_median"] = float(np.nanmedian(ev.tracking_mm))
         # graded progress where success is rare: how close the thumb-index midpoint came, how many lifted
-        common["closest_mm_median"] = round(float(np.nanmedian(ev.closest_mm)), 1)
-        common["lifted_20mm_fraction"] = round(float(np.mean(ev.lift_mm > 20)), 3)
+        prog = ev.progress()
+        common["closest_mm_median"] = round(prog["closest_mm_median"], 1)
+        common["lifted_20mm_fraction"] = round(prog["lifted_20mm_fraction"], 3)
         for o in objects:
             k, n = counts[o]
             figure(f"success_{row}_{o}", k / n, "fraction", "paper (real robot): dpp 0.958/0.75/0.708/0.875/0.792",

@@ -110,12 +110,11 @@ class Deploy(Stage):
             metrics["ik_residual_median_mm"] = float(np.median(res))
         # where the failures happen: the hand never reached the target, reached it without lifting, or lifted
         # it and did not place it (the reasons say which ended by a drop)
-        metrics["closest_mm_median"] = float(np.median(ev.closest_mm))
-        metrics["lifted_20mm_fraction"] = float(np.mean(ev.lift_mm > 20.0))
+        metrics.update(ev.progress())
         ends = ", ".join(f"{r} {ev.reasons.count(r)}" for r in dict.fromkeys(ev.reasons))
         md += (f"\nHow the trials ended: {ends}. The grasp point came within "
                f"{metrics['closest_mm_median']:.0f} mm of the target's centre (median); the target rose 2 cm or more "
-               f"in {int(np.sum(ev.lift_mm > 20.0))} of {len(ev.lift_mm)} trials.\n")
+               f"in {round(metrics['lifted_20mm_fraction'] * len(ev.success))} of {len(ev.success)} trials.\n")
         attrs = {
             "table_markdown": md, "table": table, "method": method, "objects": ev.objects, "task": p.task,
             "reasons": ev.reasons, "policy": art.key, "arch": policy.cfg.arch,

@@ -352,3 +352,18 @@ def test_frame_stride_of_the_checkpoint_stretches_the_chunk():
     env = RobotEnv("pick-place", "ball", cell=1, seed=3, resolution=RES)
     res = run_trial(pol, env, DeployConfig(timeout_s=1.0, resolution=RES, policy_fps=20.0, start="rest"), seed=3)
     assert res.policy_calls == 3  # re-plan every 8 control steps instead of 4
+
+
+def test_evaluation_progress_figures():
+    """The graded progress that the deploy stage and bench/deploy.py both report: the median closest
+    approach and the share of trials whose target rose more than 2 cm."""
+    from dppipe.sim.deploy import Evaluation
+
+    n = 4
+    z = np.zeros(n, np.int64)
+    ev = Evaluation(objects=["ball"], success=np.zeros(n, bool), object_index=z, cell=z, trial=np.arange(n), seed=z,
+                    steps=z, policy_calls=z, ik_residual_mm=np.full(n, np.nan, np.float32),
+                    tracking_mm=np.zeros(n, np.float32), reasons=["timeout"] * n, videos={},
+                    closest_mm=np.array([10, 30, 50, 200], np.float32), lift_mm=np.array([0, 20, 21, 90], np.float32))
+    assert ev.progress() == {"closest_mm_median": 40.0, "lifted_20mm_fraction": 0.5}
+    assert ev.progress(lifted_mm=5.0)["lifted_20mm_fraction"] == 0.75

@@ -678,6 +678,9 @@ def run_trial(policy, env, cfg: DeployConfig = DeployConfig(), *, seed: int = 0,
 # --- the protocol ----------------------------------------------------------------------------------------
 
 
+LIFTED_MM = 20.0  # a target that rose this far was picked up (the progress figures' threshold)
+
+
 @dataclasses.dataclass
 class Evaluation:
     """Every trial of a protocol run, in order (object, cell, trial)."""
@@ -700,6 +703,15 @@ class Evaluation:
     def counts(self) -> dict[str, tuple[int, int]]:
         return {o: (int(self.success[self.object_index == i].sum()), int((self.object_index == i).sum()))
                 for i, o in enumerate(self.objects)}
+
+    def progress(self, lifted_mm: float = LIFTED_MM) -> dict[str, float]:
+        """Graded progress where success is rare: the median closest approach of the grasp point (thumb and
+        index tips' midpoint) to the target's centre, mm, and the share of trials whose target rose more than
+        `lifted_mm`: a hand that never reached, reached without lifting, or lifted and did not place."""
+        closest = np.asarray(self.closest_mm, np.float64)
+        lift = np.asarray(self.lift_mm, np.float64)
+        return {"closest_mm_median": float(np.nanmedian(closest)) if np.isfinite(closest).any() else float("nan"),
+                "lifted_20mm_fraction": float(np.mean(lift > lifted_mm)) if len(lift) else float("nan")}
 
 
 def video_trials(protocol: Protocol, n: int) -> set[tuple[int, int, int]]:
