@@ -123,3 +123,38 @@ def test_traversal_from_outside_the_page_gets_4xx(served):
         with pytest.raises(urllib.error.HTTPError) as exc:
             urllib.request.urlopen(req, timeout=10)
         assert 400 <= exc.value.code < 500
+
+
+def test_drop_and_give_a_whole_finger_in_a_grasp(served, browser):
+    """D drops the selected finger from the grasp under the cursor, G gives it the whole grasp: the
+    correction a proposal needs most (it proposes every finger in every grasp)."""
+    srv, store, props = served
+    proposal = store.open("contact_annotate", props["ep1"]).array("contacts")
+    on = np.flatnonzero(proposal.any(1))
+    a, b = int(on[0]), int(on[-1]) + 1  # the fixture's one grasp
+    assert proposal[a:b, 0].all() and not proposal[:, 3].any()  # the thumb takes part, the ring does not
+    page = browser.new_page(viewport={"width": 1100, "height": 800})
+    errors = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(srv.url + "#ep1")
+    page.wait_for_selector("body[data-ready='ep1']", state="attached", timeout=20000)
+    assert page.evaluate(f"window.dppAnnot.graspAt(window.dppAnnot.S.labels, {a + 2})") == [a, b]
+    assert page.evaluate("window.dppAnnot.graspAt(window.dppAnnot.S.labels, 0)") == [a, b]  # the nearest one
+    page.keyboard.press("Home")
+    for _ in range((a + b) // 2):
+        page.keyboard.press("ArrowRight")
+    page.keyboard.press("1")
+    page.keyboard.press("d")
+    page.keyboard.press("4")
+    page.keyboard.press("g")
+    page.keyboard.press("Control+z")  # undo the ring, then give it again
+    assert page.evaluate(f"window.dppAnnot.S.labels[{a} * 5 + 3]") == 0
+    page.keyboard.press("g")
+    page.keyboard.press("Control+s")
+    page.wait_for_selector("body[data-saved-key]", state="attached", timeout=20000)
+    c = store.open("contact_annotate", page.evaluate("document.body.dataset.savedKey")).array("contacts")
+    expected = proposal.copy()
+    expected[a:b, 0] = 0
+    expected[a:b, 3] = 1
+    np.testing.assert_array_equal(c, expected)
+    assert not errors, errors

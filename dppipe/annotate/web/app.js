@@ -295,6 +295,32 @@ function setRange(f, a, b, value) {
   for (let t = lo; t <= hi; t++) S.labels[t * 5 + f] = value;
 }
 
+// The grasp under frame t: the run of frames where any finger is marked that holds t (else the nearest
+// such run); [start, stop) or null. Which fingers take part is what a proposal gets wrong most (every
+// finger is proposed in every grasp), so a whole finger is dropped from or added to a grasp with one key.
+function graspAt(lab, t) {
+  const any = (u) => lab[u * 5] || lab[u * 5 + 1] || lab[u * 5 + 2] || lab[u * 5 + 3] || lab[u * 5 + 4];
+  const runs = [];
+  let s = -1;
+  for (let u = 0; u <= S.T; u++) {
+    const on = u < S.T && any(u);
+    if (on && s < 0) s = u;
+    if (!on && s >= 0) { runs.push([s, u]); s = -1; }
+  }
+  let best = null, bestD = Infinity;
+  for (const [a, b] of runs) {
+    const d = t < a ? a - t : t >= b ? t - b + 1 : 0;
+    if (d < bestD) { best = [a, b]; bestD = d; }
+  }
+  return best;
+}
+
+function setFingerInGrasp(f, value) {
+  const g = graspAt(S.labels, S.frame);
+  if (!g) { status("no grasp marked to " + (value ? "add the finger to" : "drop the finger from")); return; }
+  pushUndo(); setRange(f, g[0], g[1] - 1, value); draw();
+}
+
 function seek(t) {
   S.frame = Math.max(0, Math.min(S.T - 1, t));
   draw();
@@ -415,6 +441,8 @@ window.addEventListener("keydown", (ev) => {
   else if ((k === "]" || k === "x" || k === "X") && S.mark !== null) {
     pushUndo(); setRange(S.finger, S.mark, S.frame, k === "]" ? 1 : 0); S.mark = null; draw();
   }
+  else if (k === "d" || k === "D") setFingerInGrasp(S.finger, 0);
+  else if (k === "g" || k === "G") setFingerInGrasp(S.finger, 1);
   else if (k === "Enter") acceptAndNext();
   else return;
   ev.preventDefault();
@@ -423,7 +451,7 @@ window.addEventListener("keydown", (ev) => {
 window.addEventListener("resize", resizeTimeline);
 
 // for tests and scripts: the state and the timeline's geometry
-window.dppAnnot = { S, geometry, openEpisode, save, toIntervals };
+window.dppAnnot = { S, geometry, openEpisode, save, toIntervals, graspAt };
 
 (async () => {
   await loadEpisodes();
