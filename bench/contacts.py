@@ -40,6 +40,7 @@ for contact_f1 (said on stderr and in `settings`).
 
     python bench/contacts.py [--quick] [--no-browser] [--episodes N] [--seed S] [--synth-dir DIR]
                              [--store DIR] [--workers J] [--fixture] [--stored]
+    python bench/contacts.py --synth-dir DIR --grasp-views JPG   # what the camera sees of each grasp
 
 --synth-dir and --store keep the synthesized videos and the extraction's store for a rerun (both are
 temporary otherwise); a store made before the extraction code changed holds the old results. --stored
@@ -712,6 +713,49 @@ def bench_load(quick: bool) -> None:
     emit("annotator_all_frames_s", med(full), "s", "(all 300 frames decoded and loaded; no goal)", settings)
 
 
+def grasp_views(synth_dir: Path, out: Path, after_frames: int = 15) -> Path:
+    """A picture of what the camera sees of each demonstration's grasp: the left view around the true hand
+    `after_frames` frames after its first contact, captioned with the object and the fingers that touch
+    (the ground truth: th in mi ri pi). In most, the fingers are behind the back of the hand, which is
+    why no extracted signal tells which of them touch (docs/BENCHMARKS.md, "Contacts, seventh session")."""
+    import av
+    import cv2
+    import zarr
+
+    from dppipe.io.sidecar import Sidecar
+
+    tiles = []
+    for ep in sorted(p.parent for p in Path(synth_dir).glob("*/ground_truth.zarr")):
+        g = zarr.open_group(str(ep / "ground_truth.zarr"), mode="r")
+        c = np.asarray(g["contacts"][...])
+        on = np.flatnonzero(c.any(1))
+        if not len(on):
+            continue
+        t = min(int(on[0]) + after_frames, len(c) - 1)
+        K = Sidecar.model_validate_json((ep / "episode.json").read_text()).intrinsics.matrix()
+        J = np.asarray(g["joints"][t], np.float64)
+        uv = (J @ K.T)[:, :2] / J[:, 2:3]
+        with av.open(str(ep / "left.mp4")) as f:
+            img = next(fr.to_ndarray(format="rgb24") for i, fr in enumerate(f.decode(video=0)) if i == t)
+        cx, cy = uv.mean(0)
+        H, W = img.shape[:2]
+        x0, y0 = int(np.clip(cx - 60, 0, W - 120)), int(np.clip(cy - 60, 0, H - 120))
+        tile = cv2.resize(img[y0:y0 + 120, x0:x0 + 120], (240, 240), interpolation=cv2.INTER_LINEAR)
+        touch = [f for f, v in zip(C.FINGERS, c[on[0]:on[-1] + 1].mean(0) > 0.5) if v]
+        tile = np.concatenate([tile, np.full((34, 240, 3), 255, np.uint8)])
+        cv2.putText(tile, g.attrs["target"], (4, 254), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(tile, " ".join(f[:2] for f in touch), (4, 270), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
+        tiles.append(tile)
+    if not tiles:
+        raise SystemExit(f"bench/contacts: no synthesized demonstrations with contacts in {synth_dir}")
+    cols = 5
+    tiles += [np.full_like(tiles[0], 255)] * (-len(tiles) % cols)
+    grid = np.concatenate([np.concatenate(tiles[i:i + cols], 1) for i in range(0, len(tiles), cols)], 0)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(out), grid[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 85])
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer episodes and one browser run")
@@ -724,7 +768,14 @@ def main() -> None:
     ap.add_argument("--fixture", action="store_true", help="use the trajectory fixture, not the synthesizer")
     ap.add_argument("--stored", action="store_true", help="propose from the extraction already in --store (the artifacts "
                     "its index last recorded per episode) instead of running it: measures a contact change alone")
+    ap.add_argument("--grasp-views", type=Path, default=None, metavar="JPG",
+                    help="only draw what the camera sees of each grasp in --synth-dir (with the touching fingers) to an image file")
     a = ap.parse_args()
+    if a.grasp_views is not None:
+        if a.synth_dir is None:
+            ap.error("--grasp-views needs --synth-dir (the synthesized demonstrations)")
+        print(f"bench/contacts: wrote {grasp_views(a.synth_dir, a.grasp_views)}", file=sys.stderr)
+        return
     if a.stored and (a.store is None or a.synth_dir is None):
         ap.error("--stored needs --store and --synth-dir (the extraction to reuse and its demonstrations)")
     bench_f1(a.episodes or (5 if a.quick else 10), a.seed, a.quick, a.synth_dir, a.store, a.workers, a.fixture, a.stored)
