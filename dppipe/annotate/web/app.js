@@ -275,16 +275,19 @@ function drawTimeline() {
   tctx.beginPath(); tctx.moveTo(x, g.axisH - 4); tctx.lineTo(x, tl.height); tctx.stroke();
 }
 
-function runsOf(lab, f) {
+// Half-open [start, stop) runs of the frames where on(t) holds.
+function runsWhere(on) {
   const runs = [];
   let s = -1;
   for (let t = 0; t <= S.T; t++) {
-    const on = t < S.T && lab[t * 5 + f] === 1;
-    if (on && s < 0) s = t;
-    if (!on && s >= 0) { runs.push([s, t]); s = -1; }
+    const yes = t < S.T && on(t);
+    if (yes && s < 0) s = t;
+    if (!yes && s >= 0) { runs.push([s, t]); s = -1; }
   }
   return runs;
 }
+
+function runsOf(lab, f) { return runsWhere((t) => lab[t * 5 + f] === 1); }
 
 // --- editing -------------------------------------------------------------------------------------
 
@@ -299,14 +302,7 @@ function setRange(f, a, b, value) {
 // such run); [start, stop) or null. Which fingers take part is what a proposal gets wrong most (every
 // finger is proposed in every grasp), so a whole finger is dropped from or added to a grasp with one key.
 function graspAt(lab, t) {
-  const any = (u) => lab[u * 5] || lab[u * 5 + 1] || lab[u * 5 + 2] || lab[u * 5 + 3] || lab[u * 5 + 4];
-  const runs = [];
-  let s = -1;
-  for (let u = 0; u <= S.T; u++) {
-    const on = u < S.T && any(u);
-    if (on && s < 0) s = u;
-    if (!on && s >= 0) { runs.push([s, u]); s = -1; }
-  }
+  const runs = runsWhere((u) => lab[u * 5] || lab[u * 5 + 1] || lab[u * 5 + 2] || lab[u * 5 + 3] || lab[u * 5 + 4]);
   let best = null, bestD = Infinity;
   for (const [a, b] of runs) {
     const d = t < a ? a - t : t >= b ? t - b + 1 : 0;
