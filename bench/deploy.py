@@ -238,6 +238,8 @@ def main() -> None:
                     help="training: metres per frame under which the hand rests; a pause's frames but its last start no sample (0: off)")
     ap.add_argument("--hand-history", choices=("fk", "commanded"), default="fk",
                     help="deploy: the hand token from the robot's FK (paper) or from the commanded keypoints")
+    ap.add_argument("--init-mix", type=float, default=1.0,
+                    help="training: the pretrained checkpoint's share of dpp's / no-ar's starting weights, the rest fresh (1: as it is)")
     ap.add_argument("--lr", type=float, default=5e-4, help="training: AdamW learning rate (default 5e-4)")
     ap.add_argument("--frame", choices=("world", "target", "target+world"), default="world",
                     help="policy frame of the keypoint archs: world (paper), target (relative to the target's start), target+world")
@@ -372,8 +374,10 @@ def main() -> None:
     if need & {"no-ar"}:
         pre["no-ar"] = fit("pretrain-no-ar", pre_arrays, pre_lang, stage="pretrain", arch="no-ar", steps=steps_pre)
     recipes = {
-        "dpp": lambda: fit("dpp", ft_arrays, ft_lang, stage="finetune", arch="dpp", init=pre["dpp"], steps=steps_ft),
-        "no-ar": lambda: fit("no-ar", ft_arrays, ft_lang, stage="finetune", arch="no-ar", init=pre["no-ar"], steps=steps_ft),
+        "dpp": lambda: fit("dpp", ft_arrays, ft_lang, stage="finetune", arch="dpp", init=pre["dpp"], steps=steps_ft,
+                            init_mix=args.init_mix),
+        "no-ar": lambda: fit("no-ar", ft_arrays, ft_lang, stage="finetune", arch="no-ar", init=pre["no-ar"], steps=steps_ft,
+                             init_mix=args.init_mix),
         "point-policy": lambda: fit("point-policy", ft_arrays, ft_lang, stage="finetune", arch="point-policy",
                                     steps=steps_ft),
         "no-pretrain": lambda: fit("no-pretrain", ft_arrays, ft_lang, stage="finetune", arch="dpp", steps=steps_ft),
@@ -428,6 +432,7 @@ def main() -> None:
                       resolution=list(res), control=cfg.control, replan_every=cfg.replan_every, start=args.start,
                       model=dict(sizes, frame=runner.cfg.frame),
                       steps_pretrain=steps_pre if arch in ("dpp", "no-ar") else 0, steps_finetune=steps_ft,
+                      init_mix=args.init_mix if arch in ("dpp", "no-ar") else None,
                       batch_size=opt["batch_size"], lr=opt["lr"], hand_noise=opt["hand_noise"], idle_m=opt["idle_m"],
                       hand_history=cfg.hand_history, demos_finetune=len(demos),
                       demos_pretrain=len(diverse) if arch in ("dpp", "no-ar") else 0,

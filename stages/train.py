@@ -91,6 +91,11 @@ class Params(Frozen):
         "stay where a demonstration paused)."
     )
 
+    init_mix: float = Field(
+        1.0, ge=0, le=1, description="Fine-tuning from `init`: the checkpoint's share of the starting weights, the rest a "
+        "fresh initialisation's (1: the checkpoint as it is, the paper; not in the paper otherwise)."
+    )
+
     # --- bookkeeping ---
     checkpoint_every: int = Field(500, ge=1, description="Steps between resumable states.")
     val_samples: int = Field(512, ge=1, description="Held-out samples for the final val metrics.")

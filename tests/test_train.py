@@ -82,6 +82,29 @@ def test_finetune_at_step_0_predicts_exactly_what_the_pretrained_model_does(pret
     assert ft.generate(b)["contact_logits"].shape == (b["lang"].shape[0], 8, 5)
 
 
+def test_init_mix_starts_between_the_checkpoint_and_a_fresh_model(pretrained, data, tmp_path):
+    """init_mix w: the starting weights are w * the checkpoint's + (1 - w) * a fresh initialisation's of the
+    run's seed; the normalisation stays the checkpoint's; 1 is the checkpoint itself."""
+    from dppipe.policy.train import fresh_parameters, mix_with_fresh
+
+    pre = load_policy(pretrained)
+    runs = {}
+    for w in (0.0, 0.5):
+        train(data, tmp_path / str(w), stage="finetune", arch="dpp", init=pretrained, steps=0, init_mix=w, **FAST)
+        runs[w] = dict(load_policy(tmp_path / str(w)).named_parameters())
+    fresh = fresh_parameters(pre.cfg, 0)  # the run's seed
+    assert not torch.equal(next(iter(fresh.values())), next(pre.parameters()))
+    for name, p in pre.named_parameters():
+        torch.testing.assert_close(runs[0.0][name], fresh[name])
+        torch.testing.assert_close(runs[0.5][name], 0.5 * p + 0.5 * fresh[name])
+    assert torch.equal(load_policy(tmp_path / "0.5").norm_scale, pre.norm_scale)
+    same = load_policy(pretrained)
+    mix_with_fresh(same, 1.0)
+    assert all(torch.equal(a, b) for a, b in zip(same.parameters(), pre.parameters()))
+    with pytest.raises(ConfigError, match="init_mix must be within"):
+        train(data, tmp_path / "bad", stage="finetune", init=pretrained, steps=0, init_mix=1.5, **FAST)
+
+
 def test_finetune_trains_the_contact_head(pretrained, data, tmp_path):
     res = train(data, tmp_path, stage="finetune", arch="dpp", init=pretrained, steps=10, **FAST)
     assert 0.0 <= res.metrics["val_contact_acc"] <= 1.0

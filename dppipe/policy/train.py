@@ -67,6 +67,11 @@ class TrainConfig:
     # frames between the policy's steps (history and chunk): k > 1 makes a chunk of H steps span k times
     # the demonstration time (the deploy loop reads it from the checkpoint); 1: the demonstrations' rate
     frame_stride: int = 1
+    # fine-tuning from a checkpoint: its weights w become init_mix * w + (1 - init_mix) * a fresh
+    # initialisation's (1: the checkpoint as it is, the paper; 0: a fresh model with the checkpoint's
+    # normalisation). A warm start from a checkpoint trained on little data can fit as well and generalise
+    # worse than a fresh start; pulling it part way back to a fresh initialisation keeps some of it (not in the paper)
+    init_mix: float = 1.0
 
     def __post_init__(self):
         if self.stage not in STAGES:
@@ -85,6 +90,8 @@ class TrainConfig:
             raise ConfigError(f"idle_m must be >= 0 metres per frame, got {self.idle_m}")
         if not self.hand_noise >= 0:
             raise ConfigError(f"hand_noise must be >= 0 (a std in normalisation units), got {self.hand_noise}")
+        if not 0.0 <= self.init_mix <= 1.0:
+            raise ConfigError(f"init_mix must be within [0, 1] (the checkpoint's share of the weights), got {self.init_mix}")
         if self.contact_pos_weight is not None and len(self.contact_pos_weight) != 5:
             raise ConfigError(f"contact_pos_weight needs 5 values, got {self.contact_pos_weight}")
 
@@ -241,6 +248,29 @@ def add_hand_noise(batch: dict, targets: dict, std: float, rng: np.random.Genera
     targets["hand_fut_in"] = noised(targets["hand_fut"])
 
 
+def fresh_parameters(cfg, seed: int) -> dict:
+    """{name: tensor} of a freshly initialised model of `cfg`, drawn from `seed` (torch's global random
+    state is left as it was)."""
+    import torch
+
+    from dppipe.policy.model import PointPolicy
+
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return dict(PointPolicy(cfg).named_parameters())
+
+
+def mix_with_fresh(model, share: float, seed: int = 0) -> None:
+    """In place: every parameter of `model` becomes share * itself + (1 - share) * a fresh initialisation's
+    of the same config (`fresh_parameters` with `seed`); buffers (the normalisation) stay."""
+    import torch
+
+    fresh = fresh_parameters(model.cfg, seed)
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            p.mul_(share).add_(fresh[name].to(p.device, p.dtype), alpha=1.0 - share)
+
+
 def build_model(tc: TrainConfig, sizes: Mapping[str, Any], init: str | Path | None, ds_stats, joint_stats=None):
     """The model to train: fresh (`init` None) or from a pretrained checkpoint, with the contact channel
     added for fine-tuning. Returns (model, normalisation (mean, scale)). A joint-space model takes its
@@ -255,6 +285,8 @@ def build_model(tc: TrainConfig, sizes: Mapping[str, Any], init: str | Path | No
         clash = {k: (v, getattr(model.cfg, k)) for k, v in sizes.items() if getattr(model.cfg, k) != v}
         if clash:
             raise ConfigError(f"{init}: sizes differ from the init checkpoint's (given, checkpoint): {clash}")
+        if tc.init_mix < 1.0:
+            mix_with_fresh(model, tc.init_mix, tc.seed)
         if tc.use_contact and not model.cfg.use_contact:
             model.add_contact_channel()
         elif model.cfg.use_contact and not tc.use_contact:
