@@ -103,6 +103,8 @@ def test_init_mix_starts_between_the_checkpoint_and_a_fresh_model(pretrained, da
     assert all(torch.equal(a, b) for a, b in zip(same.parameters(), pre.parameters()))
     with pytest.raises(ConfigError, match="init_mix must be within"):
         train(data, tmp_path / "bad", stage="finetune", init=pretrained, steps=0, init_mix=1.5, **FAST)
+    with pytest.raises(ConfigError, match="this run has no init checkpoint"):
+        train(data, tmp_path / "none", stage="finetune", steps=0, init_mix=0.5, **FAST)
 
 
 def test_finetune_trains_the_contact_head(pretrained, data, tmp_path):

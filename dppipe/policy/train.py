@@ -356,6 +356,9 @@ def train(
             raise StageError(f"arch 'joint-space' trains on IK-retargeted joints; the tokenized dataset lacks {lack} "
                              "(tokenize with the 'joints' slot fed by ik_retarget)")
         joint_stats = (np.asarray(arrays["joint_mean"], np.float32), np.asarray(arrays["joint_scale"], np.float32))
+    if init is None and tc.init_mix < 1.0:
+        raise ConfigError(f"init_mix {tc.init_mix} mixes a checkpoint with a fresh initialisation; this run has no "
+                          "init checkpoint (leave init_mix at 1)")
     model, (mean, scale) = build_model(tc, sizes, init, stats, joint_stats)
     model.to(device)
     cfg = model.cfg
