@@ -183,6 +183,20 @@ def test_annotator_lists_states_and_loads_an_episode(tmp_path):
         ann.entry("zz")
 
 
+def test_a_review_handed_in_as_the_proposal_resolves_to_the_auto_one(tmp_path):
+    """A pipeline step with `prefer_ref: contacts/{episode}` plans a person's review in place of the auto
+    step, and `dppipe annotate-contacts` hands those keys on: the annotator still shows (and derives new
+    reviews from) the automatic proposal, with the person's labels as the newest review."""
+    store, props = build_store(tmp_path, episodes=("a",), n_frames=12, proposal={"grasp_min_frames": 3})
+    first = Annotator(store).save("a", {"index": [[2, 5]]})
+    ann = Annotator(store, {"a": first})
+    e = ann.entry("a")
+    assert e.proposal == props["a"] and e.state == "reviewed" and e.labels_key == first
+    second = ann.save("a", {"index": [[2, 7]]})
+    assert store.manifest("contact_annotate", second).derived["proposal"] == props["a"]
+    assert Annotator(store, {"a": second}).entry("a").labels_key == second
+
+
 def test_export_then_import_round_trips(tmp_path):
     store, props = build_store(tmp_path, episodes=("a",), n_frames=36)
     out = export_labels(store, None, tmp_path / "labels.csv")

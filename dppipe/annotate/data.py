@@ -136,7 +136,8 @@ class Annotator:
     """Episodes with a contact proposal in `store`, their labels, overlays and frames; saving reviews."""
 
     def __init__(self, store, proposals: Mapping[str, str] | None = None, jpeg_quality: int = 80):
-        """`proposals` maps episode -> auto artifact key; default: every auto artifact in the store (the
+        """`proposals` maps episode -> auto artifact key (a review's key stands for the proposal it was derived
+        from, else the newest one over the same inputs); default: every auto artifact in the store (the
         newest per episode)."""
         self.store = store
         self.jpeg_quality = jpeg_quality
@@ -158,6 +159,7 @@ class Annotator:
 
         autos: dict[str, list[tuple[str, str]]] = {}
         inputs_of: dict[str, str] = {}
+        auto_by_inputs: dict[str, list[tuple[str, str]]] = {}
         by_proposal: dict[str, list[tuple[str, str, str]]] = {}
         by_inputs: dict[str, list[tuple[str, str, str]]] = {}
         for _, key in self.store.iter_keys(STAGE):
@@ -168,6 +170,7 @@ class Annotator:
             inputs = canonical_json(m.spec.inputs)
             if origin == "auto":
                 autos.setdefault(m.episode or "", []).append((m.ended or "", key))
+                auto_by_inputs.setdefault(inputs, []).append((m.ended or "", key))
                 inputs_of[key] = inputs
             elif origin in ("manual", "import"):
                 item = (m.ended or "", key, origin)
@@ -179,6 +182,13 @@ class Annotator:
             for ep, key in chosen.items():
                 if not self.store.exists(STAGE, key):
                     raise StoreError(f"episode '{ep}': no contact_annotate artifact {key[:12]} in {self.store.url}")
+                # a review given in place of the proposal (a step that prefers `contacts/<episode>`): the
+                # proposal it was derived from, else the newest one over the same inputs
+                m = self.store.manifest(STAGE, key)
+                if m.attrs.get("origin") != "auto":
+                    up = m.derived.get("proposal")
+                    same = auto_by_inputs.get(canonical_json(m.spec.inputs))
+                    key = chosen[ep] = up if up in inputs_of else (max(same)[1] if same else key)
                 inputs_of.setdefault(key, canonical_json(self.store.manifest(STAGE, key).spec.inputs))
         else:
             chosen = {ep: max(found)[1] for ep, found in autos.items() if ep}
