@@ -236,13 +236,16 @@ def main() -> None:
                     help="training: std of the noise on the hand input tokens, normalisation units (0: none, as before)")
     ap.add_argument("--idle-m", type=float, default=0.001,
                     help="training: metres per frame under which the hand rests; a pause's frames but its last start no sample (0: off)")
-    ap.add_argument("--hand-history", choices=("fk", "commanded"), default="fk",
+    ap.add_argument("--hand-history", choices=("fk", "commanded", "fk+residual"), default="fk",
                     help="deploy: the hand token from the robot's FK (paper) or from the commanded keypoints")
     ap.add_argument("--init-mix", type=float, default=1.0,
                     help="training: the pretrained checkpoint's share of dpp's / no-ar's starting weights, the rest fresh (1: as it is)")
     ap.add_argument("--lr", type=float, default=5e-4, help="training: AdamW learning rate (default 5e-4)")
     ap.add_argument("--frame", choices=("world", "target", "target+world"), default="world",
                     help="policy frame of the keypoint archs: world (paper), target (relative to the target's start), target+world")
+    ap.add_argument("--hand-token", choices=("human", "robot"), default="human",
+                    help="training: the observed hand token of the keypoint archs: the demonstrated keypoints (paper) or "
+                         "the robot's view of them (FK of their IK), which deploy observes")
     ap.add_argument("--eval-only", action="store_true",
                     help="deploy the checkpoints an earlier run left in --work (another control setting on the same seeds)")
     args = ap.parse_args()
@@ -280,6 +283,7 @@ def main() -> None:
     sizes = dict(n_layer=2, n_head=2, n_embd=64, pointnet_width=64, horizon=16)
     opt = dict(batch_size=32, lr=args.lr, warmup_steps=50, checkpoint_every=10**6, val_samples=64, seed=0,
                hand_noise=args.hand_noise, idle_m=args.idle_m)
+    token = {"hand_token": args.hand_token}
     work = Path(args.work or tempfile.mkdtemp(prefix="dppipe-bench-deploy-"))
     load = os.getloadavg()[0]
     t_all = time.perf_counter()
@@ -375,12 +379,13 @@ def main() -> None:
         pre["no-ar"] = fit("pretrain-no-ar", pre_arrays, pre_lang, stage="pretrain", arch="no-ar", steps=steps_pre)
     recipes = {
         "dpp": lambda: fit("dpp", ft_arrays, ft_lang, stage="finetune", arch="dpp", init=pre["dpp"], steps=steps_ft,
-                            init_mix=args.init_mix),
+                            init_mix=args.init_mix, **token),
         "no-ar": lambda: fit("no-ar", ft_arrays, ft_lang, stage="finetune", arch="no-ar", init=pre["no-ar"], steps=steps_ft,
-                             init_mix=args.init_mix),
+                             init_mix=args.init_mix, **token),
         "point-policy": lambda: fit("point-policy", ft_arrays, ft_lang, stage="finetune", arch="point-policy",
-                                    steps=steps_ft),
-        "no-pretrain": lambda: fit("no-pretrain", ft_arrays, ft_lang, stage="finetune", arch="dpp", steps=steps_ft),
+                                    steps=steps_ft, **token),
+        "no-pretrain": lambda: fit("no-pretrain", ft_arrays, ft_lang, stage="finetune", arch="dpp", steps=steps_ft,
+                                   **token),
         "joint-space": lambda: fit("joint-space", js_arrays, ft_lang, stage="finetune", arch="joint-space",
                                    steps=steps_ft, joint_names=list(kin.joint_names)),
     }
@@ -435,6 +440,7 @@ def main() -> None:
                       init_mix=args.init_mix if arch in ("dpp", "no-ar") else None,
                       batch_size=opt["batch_size"], lr=opt["lr"], hand_noise=opt["hand_noise"], idle_m=opt["idle_m"],
                       hand_history=cfg.hand_history, demos_finetune=len(demos),
+                      hand_token=args.hand_token if arch != "joint-space" else None,
                       demos_pretrain=len(diverse) if arch in ("dpp", "no-ar") else 0,
                       s_per_trial=round(wall / len(ev.success), 1), load_avg_start=round(load, 1),
                       demos_per_object=n_per_object, **data_notes)

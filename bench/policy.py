@@ -1,7 +1,11 @@
 """Policy benchmarks: training throughput, chunk latency with and without the KV cache, held-out L1.
 
 Figures (one JSON line each on stdout):
-- train_samples_per_s: training samples per second at the default size (batch 64, fp32 on a CPU);
+- train_samples_per_s: training samples per second of the demo's model (2 layers, width 64, frame
+  target+world, fine-tuning with the contact channel; batch 64, fp32 on a CPU) through `train()`, the
+  median of alternated runs; train_samples_per_s_reference: the same loop with the reference object
+  encoder (every slot through the PointNet), and train_speedup_vs_reference their ratio;
+  train_samples_per_s_2threads (two torch threads) and train_samples_per_s_default_size (4 x 128);
 - chunk_latency_ms_kv / chunk_latency_ms_nokv: one 16-step autoregressive chunk (batch 1, default size,
   contact channel on), with the KV cache and recomputing the whole sequence per step (goal <= 20 ms
   with the cache, so 20 Hz control has room); the median of repeated runs, the best run in settings;
@@ -137,12 +141,49 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        # --- training throughput at the default size ---
-        steps = 8 if args.quick else 30
-        res = train(arrays, tmp / "speed", stage="pretrain", arch="dpp", steps=steps, batch_size=64, log_every=steps)
-        figure("train_samples_per_s", round(res.metrics["train_samples_per_s"], 1), "samples/s",
-               "(measure; paper: 100k steps x 256 in 36 A100-hours)", batch=64, steps=steps,
-               precision=res.metrics["precision"], n_params=res.metrics["n_params"], **common)
+        # --- training throughput: the demo's model through train() (the stage's own loop), batch 64 ---
+        steps = 12 if args.quick else 60
+        demo_sizes = dict(n_layer=2, n_head=2, n_embd=64, pointnet_width=64, frame="target+world")
+        tp_arrays, _ = make_arrays(n=8, T=60, val_fraction=0.0, seed=3)
+        valid_share = float(np.asarray(tp_arrays["obj_valid"]).mean())
+
+        def throughput(name, sizes_, reference=False, threads=args.threads):
+            from dppipe.policy.model import PointPolicy as PP
+
+            fast = PP.encode_objects
+            if reference:  # every object slot through the PointNet, empty ones masked afterwards
+                PP.encode_objects = lambda self, pts, v: self.pointnet(pts) * v[..., None].to(pts.dtype)
+            torch.set_num_threads(threads)
+            try:
+                r = train(tp_arrays, tmp / name, stage="finetune", arch="dpp", sizes=sizes_, steps=steps,
+                          batch_size=64, log_every=steps, val_samples=8, hand_noise=0.05)
+            finally:
+                PP.encode_objects = fast
+                torch.set_num_threads(args.threads)
+            return r.metrics["train_samples_per_s"], r.metrics
+
+        # alternate the two paths so a load change on this shared machine hits both alike
+        fast_runs, ref_runs = [], []
+        for rep in range(1 if args.quick else 3):
+            fast_runs.append(throughput(f"fast{rep}", demo_sizes)[0])
+            ref_runs.append(throughput(f"ref{rep}", demo_sizes, reference=True)[0])
+        fast_sps, ref_sps = float(np.median(fast_runs)), float(np.median(ref_runs))
+        tp = dict(common, batch=64, steps=steps, model=demo_sizes, stage="finetune (contact channel)",
+                  object_slots_valid_share=round(valid_share, 3), runs=len(fast_runs),
+                  data="dppipe.policy.synthetic episodes (1-2 objects of 4 slots)")
+        figure("train_samples_per_s", round(fast_sps, 1), "samples/s", ">= 2,000 (demo model, batch 64, 2-core CPU)",
+               all_runs=[round(x, 1) for x in fast_runs], **tp)
+        figure("train_samples_per_s_reference", round(ref_sps, 1), "samples/s",
+               "(the same loop encoding every object slot: the reference path)",
+               all_runs=[round(x, 1) for x in ref_runs], **tp)
+        figure("train_speedup_vs_reference", round(fast_sps / ref_sps, 3), "ratio", "> 1", **tp)
+        two, _ = throughput("fast_2threads", demo_sizes, threads=2)
+        figure("train_samples_per_s_2threads", round(two, 1), "samples/s", "(report: both cores, one process)",
+               **dict(tp, threads=2, runs=1))
+        big, mt = throughput("default_size", {})
+        figure("train_samples_per_s_default_size", round(big, 1), "samples/s",
+               "(measure; paper: 100k steps x 256 in 36 A100-hours)",
+               **dict(tp, model=PolicyConfig().to_dict(), n_params=mt["n_params"], runs=1))
 
         # --- held-out L1 per arch ---
         s_pre, s_ft = (40, 40) if args.quick else (args.pretrain_steps, args.finetune_steps)

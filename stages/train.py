@@ -91,9 +91,23 @@ class Params(Frozen):
         "stay where a demonstration paused)."
     )
 
+    hand_token: Literal["human", "robot"] = Field(
+        "human", description="The observed hand token in training: human, the demonstrated keypoints (paper); robot, "
+        "the robot's view of them (forward kinematics of their IK on `robot`), which is what deploy observes. "
+        "Targets stay the human keypoints (not in the paper; see docs/closed_loop.md)."
+    )
+    robot: str = Field("manifests/robots/openarm_inspire.yaml", description="Robot manifest of hand_token robot.")
+
     init_mix: float = Field(
         1.0, ge=0, le=1, description="Fine-tuning from `init`: the checkpoint's share of the starting weights, the rest a "
         "fresh initialisation's (1: the checkpoint as it is, the paper; not in the paper otherwise)."
+    )
+
+    # --- how long ---
+    eval_every: int = Field(0, ge=0, description="Steps between held-out evaluations (0: only at the end).")
+    patience: int = Field(
+        0, ge=0, description="Early stopping: evaluations without a new best held-out loss (teacher-forced L1) before "
+        "the run stops and keeps its best weights; needs eval_every and held-out episodes (0: all steps run)."
     )
 
     # --- bookkeeping ---

@@ -331,6 +331,31 @@ def test_hand_history_commanded_feeds_the_plan_and_fk_the_robot():
     assert not np.allclose(seen["fk"][1:], seen["commanded"][1:], atol=1e-3)
 
 
+def test_hand_history_fk_plus_residual_is_the_fk_moved_by_the_ik_residual():
+    """fk+residual: the robot's FK plus what its IK could not reach of the last command, so a hand the robot
+    cannot shape is seen as the commanded one where the robot tracks it."""
+    class Spread(_Recorder):  # asks for a hand spread wider than this one can be (an unreachable shape)
+        def predict(self, *, hand, **kw):
+            ch = super().predict(hand=hand, **kw)
+            kp = ch.keypoints.copy()
+            kp[:, 1:] += 0.5 * (kp[:, 1:] - kp[:, :1])
+            ch.keypoints = kp if len(self.hands) == 1 else ch.keypoints
+            return ch
+
+    seen = {}
+    for h in ("fk", "fk+residual", "commanded"):
+        pol = Spread()
+        env = RobotEnv("pick-place", "ball", cell=0, seed=2, resolution=RES)
+        cfg = DeployConfig(timeout_s=0.6, resolution=RES, policy_fps=20.0, hand_history=h, start="rest")
+        run_trial(pol, env, cfg, seed=2)
+        seen[h] = np.stack(pol.hands)  # (calls, 6, 3)
+    np.testing.assert_allclose(seen["fk+residual"][0], seen["fk"][0])  # at rest nothing was commanded yet
+    gap = lambda a: np.linalg.norm(a - seen["commanded"][1:], axis=-1).max()  # noqa: E731
+    # nearer the commanded hand than the bare FK, but not equal to it: the robot lags the plan
+    assert gap(seen["fk+residual"][1:]) < 0.5 * gap(seen["fk"][1:])
+    assert gap(seen["fk+residual"][1:]) > 1e-4
+
+
 def test_start_demonstrations_homes_to_the_checkpoints_first_hand():
     from dppipe.sim.deploy import start_pose
 

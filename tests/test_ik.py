@@ -225,3 +225,27 @@ def test_errors_name_what_exists(tmp_path):
         retarget(np.zeros((2, 6, 3)), TEST_ROBOT, solver="scipy")
     with pytest.raises(ConfigError, match=r"expected keypoints of shape \(None, 6, 3\), got \(2, 5, 3\)"):
         retarget(np.zeros((2, 5, 3)), TEST_ROBOT)
+
+
+def test_robot_view_is_the_fk_of_the_ik_per_episode(kin):
+    from dppipe.robot.ik import robot_view
+
+    rng = np.random.default_rng(3)
+    _, a = smooth_trajectory(kin, rng, T=12)  # reachable: the robot's view is the trajectory itself
+    _, b = smooth_trajectory(kin, rng, T=10)
+    b_far = b.copy()
+    b_far[:, 1:] *= 1.5  # fingertips half again as far from the origin: not this hand's shape
+    kp = np.concatenate([a, b_far])
+    kp[3] = np.nan  # a frame without a hand
+    T = np.eye(4)
+    T[:3, 3] = [0.1, -0.2, 0.3]  # the keypoints' world in the robot's frame
+    world = kp - T[:3, 3]
+    rv = robot_view(world, kin, T, episode_ends=np.array([12, 22]), config=IKConfig(restarts=2))
+    assert rv.shape == kp.shape and np.isnan(rv[3]).all() and np.isfinite(np.delete(rv, 3, axis=0)).all()
+    err_a = np.linalg.norm(rv[:12] - world[:12], axis=-1)
+    assert np.nanmedian(err_a) < 1e-3  # reachable frames map onto themselves
+    err_b = np.linalg.norm(rv[12:] - world[12:], axis=-1)[:, 1:]
+    assert np.median(err_b) > 5e-3  # what the hand cannot take is replaced by what it can
+    # and it is reachable: the robot's view of the robot's view is itself
+    again = robot_view(rv[12:], kin, T, config=IKConfig(restarts=2))
+    assert np.median(np.linalg.norm(again - rv[12:], axis=-1)) < 2e-3

@@ -224,3 +224,68 @@ def test_episode_origin_is_the_targets_first_seen_centroid():
     bt, _ = ds.batch(np.arange(len(ds)))
     want = (o[ds.ep[ds.index]] - ds.mean) / ds.scale
     np.testing.assert_allclose(bt["origin"].numpy(), want, atol=1e-5)
+
+
+@pytest.mark.parametrize("arch", ["dpp", "no-ar", "point-policy"])
+def test_encoding_only_valid_slots_gives_the_reference_loss_and_gradients(batch, arch):
+    """The training fast path (PointNet over the valid object slots only) against the reference (every
+    slot encoded, empty ones masked to zero): the same tokens, loss and gradients to float tolerance."""
+    b, t = batch
+    b = dict(b)
+    valid = b["obj_valid"].clone()
+    valid[::2, 1:] = False  # a batch with empty slots in some samples, full ones in others
+    valid[1::3] = True
+    b["obj_valid"] = valid
+    m = _model(arch, contact=arch != "point-policy").train()
+
+    def reference(pts, v):
+        return m.pointnet(pts) * v[..., None].to(pts.dtype)  # (B, K, C): every slot encoded
+
+    grads = []
+    for encode in (m.encode_objects, reference):
+        m.zero_grad(set_to_none=True)
+        tok = encode(b["obj_pts"], b["obj_valid"])
+        assert tok.shape == (*valid.shape, TINY["n_embd"])
+        assert torch.all(tok[~valid] == 0)
+        orig = m.encode_objects
+        m.encode_objects = encode
+        try:
+            _, loss = m(b, t)
+        finally:
+            m.encode_objects = orig
+        loss["total"].backward()
+        grads.append((loss["total"].detach(), tok.detach(), {n: p.grad.clone() for n, p in m.named_parameters()
+                                                              if p.grad is not None}))
+    (l_fast, tok_fast, g_fast), (l_ref, tok_ref, g_ref) = grads
+    torch.testing.assert_close(tok_fast, tok_ref, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(l_fast, l_ref, rtol=1e-5, atol=1e-7)
+    assert set(g_fast) == set(g_ref) and any("pointnet" in n for n in g_fast)
+    for n in g_ref:
+        torch.testing.assert_close(g_fast[n], g_ref[n], rtol=1e-4, atol=1e-6, msg=n)
+
+
+def test_encoding_with_no_valid_slot_is_all_zero_tokens(batch):
+    b, _ = batch
+    m = _model()
+    tok = m.encode_objects(b["obj_pts"], torch.zeros_like(b["obj_valid"]))
+    assert tok.shape == (*b["obj_valid"].shape, TINY["n_embd"]) and torch.all(tok == 0)
+
+
+def test_robot_hand_token_feeds_the_robots_view_and_keeps_human_targets():
+    arrays, _ = make_arrays(n=2, T=20)
+    shift = np.array([0.0, 0.01, 0.0], np.float32)
+    arrays = dict(arrays, robot_keypoints=arrays["keypoints"] + shift)
+    arrays["robot_keypoints"][5] = np.nan  # unknown there: the human hand stands in
+    human = PolicyDataset(arrays, split="all", n_obs=2)
+    robot = PolicyDataset(arrays, split="all", n_obs=2, hand_token="robot")
+    idx = np.arange(len(human))
+    (bh, th), (br, tr) = human.batch(idx), robot.batch(idx)
+    for k in th:  # the targets, the teacher-forced future hands among them, are the human keypoints
+        assert torch.equal(th[k], tr[k]), k
+    d = (br["hand_obs"] - bh["hand_obs"]).numpy().reshape(len(idx), 2, 6, 3)
+    frames = robot.index[idx]
+    hist = np.stack([np.clip(frames - 1, robot.ep_start[frames], None), frames], 1)  # (B, 2) history frames
+    expect = np.where((hist == 5)[..., None, None], 0.0, shift / human.scale)
+    np.testing.assert_allclose(d, np.broadcast_to(expect, d.shape), atol=1e-5)
+    with pytest.raises(Exception, match="robot_keypoints"):
+        PolicyDataset({k: v for k, v in arrays.items() if k != "robot_keypoints"}, hand_token="robot")

@@ -315,3 +315,24 @@ def test_noise_trained_rollout_tracks_its_demonstration_across_chunks(tmp_path):
     gap = np.linalg.norm(kp[:, None, 0] - path[None, :, 0], axis=-1).min(1)
     assert gap.max() < 0.02, gap.max()
     assert np.linalg.norm(path[-1, 0] - kp[-1, 0]) < 0.02
+
+
+def test_early_stopping_keeps_the_best_held_out_weights(tmp_path):
+    arrays = make_arrays(n=6, T=24, val_fraction=0.34, seed=5)[0]
+    res = train(arrays, tmp_path, stage="pretrain", arch="dpp", sizes=TINY, steps=2000, lr=2e-2, warmup_steps=5,
+                eval_every=10, patience=3, val_samples=64, **{k: v for k, v in FAST.items() if k != "val_samples"})
+    m = res.metrics
+    assert m["stopped_early"] and m["steps"] < 2000
+    assert m["steps"] - m["best_step"] == 3 * 10  # three evaluations without a better one
+    vals = dict(zip(res.history["val_step"], res.history["val_l1_tf"]))
+    assert m["best_val_l1_tf"] == min(vals.values()) == vals[m["best_step"]]
+    # the saved weights are the best ones: their held-out loss is the best one, not the last evaluation's
+    val = PolicyDataset(arrays, split="val", horizon=8)
+    ev = evaluate(load_policy(tmp_path), val, n_samples=64)
+    assert ev["val_l1_tf"] == pytest.approx(m["best_val_l1_tf"], rel=1e-5)
+
+
+def test_patience_needs_evaluations(tmp_path):
+    arrays = make_arrays(n=2, T=12, val_fraction=0.5)[0]
+    with pytest.raises(ConfigError, match="needs eval_every"):
+        train(arrays, tmp_path, sizes=TINY, steps=5, patience=2)

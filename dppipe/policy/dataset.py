@@ -15,6 +15,11 @@ Every batch carries `origin` (B, 3), normalised: the episode's origin for a poli
 "world", where its target (the first object slot) stood at the start (`episode_origins`); a world-frame
 policy ignores it.
 
+`hand_token="robot"`: the observed hand (`hand_obs`) is the robot's own view of the demonstrated hand,
+`robot_keypoints` (N, 6, 3): forward kinematics of the IK solution (`dppipe.robot.ik.robot_view`), which
+is what deploy feeds the policy (the robot's FK); the targets and the teacher-forced future hands stay
+the human keypoints, which the policy predicts and the robot's IK follows (not in the paper).
+
 `idle_m` > 0: frames inside a pause of the hand (no keypoint moving more than idle_m per frame), except
 its last, start no sample (see `idle_frames`; not in the paper).
 """
@@ -95,7 +100,8 @@ class PolicyDataset:
 
     def __init__(self, arrays: Mapping[str, np.ndarray], *, split: str = "train", n_obs: int = 1,
                  horizon: int = 16, mean=None, scale=None, action: str = "keypoints",
-                 joint_mean=None, joint_scale=None, idle_m: float = 0.0, stride: int = 1):
+                 joint_mean=None, joint_scale=None, idle_m: float = 0.0, stride: int = 1,
+                 hand_token: str = "human"):
         missing = [k for k in REQUIRED if k not in arrays]
         if missing:
             raise ConfigError(f"tokenized dataset lacks arrays {missing}; it has {sorted(arrays)}")
@@ -106,6 +112,12 @@ class PolicyDataset:
             if lack:
                 raise ConfigError(f"a joint-space dataset needs arrays {lack} (tokenize with the 'joints' slot, "
                                   f"ik_retarget artifacts); it has {sorted(arrays)}")
+        if hand_token not in ("human", "robot"):
+            raise ConfigError(f"hand_token '{hand_token}' is not one of human, robot")
+        if hand_token == "robot" and action != "keypoints":
+            raise ConfigError("hand_token 'robot' is for keypoint policies (a joint-space policy observes joints)")
+        if hand_token == "robot" and "robot_keypoints" not in arrays:
+            raise ConfigError("hand_token 'robot' needs the dataset's robot_keypoints (dppipe.robot.ik.robot_view)")
         if split not in ("train", "val", "all"):
             raise ConfigError(f"split '{split}' is not one of train, val, all")
         self.a = {k: np.asarray(v) for k, v in arrays.items()}  # views, no copies
@@ -142,6 +154,13 @@ class PolicyDataset:
             self.kp = (q - jm) / js  # (N, A): the hand token is the joint state
         else:
             self.kp = ((np.asarray(arrays["keypoints"], np.float32) - self.mean) / self.scale).reshape(-1, 18)
+        self.kp_obs = self.kp  # the observed hand token: the same as the targets' unless hand_token is "robot"
+        if hand_token == "robot":
+            rk = ((np.asarray(arrays["robot_keypoints"], np.float32) - self.mean) / self.scale).reshape(-1, 18)
+            if rk.shape != self.kp.shape:
+                raise ConfigError(f"robot_keypoints have {rk.shape[0]} frames, keypoints {self.kp.shape[0]}")
+            self.kp_obs = np.where(np.isfinite(rk).all(1, keepdims=True), rk, self.kp)  # unknown: the human hand
+        self.hand_token = hand_token
         emb = np.asarray(arrays["text_emb"], np.float32)
         self.emb = np.concatenate([emb, np.zeros((1, emb.shape[1]), np.float32)])  # row -1 = zeros
         X = np.asarray(arrays["T_world_from_cam"], np.float32)
@@ -188,7 +207,7 @@ class PolicyDataset:
             "obj_pts": pts,
             "obj_valid": valid,
             "extr": self.extr[t],  # (B, 12)
-            "hand_obs": self.kp[hist],  # (B, n, 18) or (B, n, A)
+            "hand_obs": self.kp_obs[hist],  # (B, n, 18) or (B, n, A)
             "contact_obs": contacts[hist].astype(np.float32),  # (B, n, 5)
             "origin": self.origins[self.ep[t]],  # (B, 3)
         }

@@ -132,7 +132,11 @@ class PolicyConfig:
 
 
 class PointNet(nn.Module):
-    """Shared per-point MLP, then a max over the points: (B, K, N, 3) -> (B, K, n_embd)."""
+    """Shared per-point MLP, then a max over the points: (..., N, 3) -> (..., n_embd), one token per cloud.
+
+    The policy encodes only the object slots that hold an object (`PointPolicy.embed_prefix`): an empty
+    slot's token is a zero embedding whatever its points, so encoding it was wasted work (on pick and
+    place half to three quarters of the per-point cost, the largest share of a training step)."""
 
     def __init__(self, cfg: PolicyConfig):
         super().__init__()
@@ -143,9 +147,9 @@ class PointNet(nn.Module):
         self.out = nn.Sequential(nn.LayerNorm(w), nn.Linear(w, cfg.n_embd))
 
     def forward(self, pts):
-        feat = self.mlp(pts)  # (B, K, N, w)
-        feat = feat.max(dim=2).values  # (B, K, w)
-        return self.out(feat)  # (B, K, n_embd)
+        feat = self.mlp(pts)  # (..., N, w)
+        feat = feat.amax(dim=-2)  # (..., w): max over the points (amax: no argmax indices to keep)
+        return self.out(feat)  # (..., n_embd)
 
 
 # --- the transformer ---------------------------------------------------------------------------------
@@ -318,10 +322,24 @@ class PointPolicy(nn.Module):
         lang = self.lang_proj(batch["lang"])[:, None]  # (B, 1, C)
         valid = batch["obj_valid"][..., None].to(lang.dtype)  # (B, K, 1)
         sem = self.sem_proj(batch["obj_sem"]) * valid  # (B, K, C)
-        geo = self.pointnet(batch["obj_pts"]) * valid  # (B, K, C)
+        geo = self.encode_objects(batch["obj_pts"], batch["obj_valid"])  # (B, K, C)
         objs = torch.stack([sem, geo], dim=2).reshape(B, 2 * K, -1)  # (B, 2K, C): sem_1, geo_1, sem_2, ...
         extr = self.extr_proj(batch["extr"])[:, None]  # (B, 1, C)
         return torch.cat([lang, objs, extr], dim=1)  # (B, P, C)
+
+    def encode_objects(self, pts, valid) -> torch.Tensor:
+        """Geometry tokens (B, K, C) of points (B, K, N, 3): the PointNet over the valid slots only,
+        zeros elsewhere (the same tokens as encoding every slot and masking, at the cost of the valid ones)."""
+        B, K = valid.shape
+        C = self.cfg.n_embd
+        v = valid.reshape(-1)  # (B K,)
+        flat = pts.reshape(B * K, *pts.shape[2:])  # (B K, N, 3)
+        if bool(v.all()):
+            return self.pointnet(flat).view(B, K, C)
+        idx = v.nonzero().squeeze(1)  # (M,)
+        enc = self.pointnet(flat.index_select(0, idx))  # (M, C)
+        out = enc.new_zeros(B * K, C).index_copy(0, idx, enc)  # (B K, C)
+        return out.view(B, K, C)
 
     def embed_hand(self, hand, contact=None, o18=None) -> torch.Tensor:
         """hand (B, n, 18), contact (B, n, 5) -> (B, n, C); the contact embedding is ADDED."""

@@ -55,6 +55,9 @@ class TrainConfig:
     checkpoint_every: int = 500
     log_every: int = 10
     eval_every: int = 0  # 0: only at the end
+    # early stopping: after this many evaluations (every eval_every steps) without a new best held-out
+    # loss (teacher-forced L1), the run stops and keeps the best weights; 0: every step runs
+    patience: int = 0
     val_samples: int = 512
     # Gaussian noise on the hand input tokens (the observed hand and, for the causal archs, the
     # teacher-forced future hands), std in normalisation units (the keypoint scale, ~9 cm on pick and
@@ -72,6 +75,11 @@ class TrainConfig:
     # normalisation). A warm start from a checkpoint trained on little data can fit as well and generalise
     # worse than a fresh start; pulling it part way back to a fresh initialisation keeps some of it (not in the paper)
     init_mix: float = 1.0
+    # the observed hand token: "human", the demonstrated keypoints (the paper), or "robot", the robot's
+    # view of them (forward kinematics of their IK on `robot`, `dppipe.robot.ik.robot_view`), which is
+    # what deploy observes; targets stay the human keypoints either way (not in the paper)
+    hand_token: str = "human"
+    robot: str = "manifests/robots/openarm_inspire.yaml"
 
     def __post_init__(self):
         if self.stage not in STAGES:
@@ -92,6 +100,12 @@ class TrainConfig:
             raise ConfigError(f"hand_noise must be >= 0 (a std in normalisation units), got {self.hand_noise}")
         if not 0.0 <= self.init_mix <= 1.0:
             raise ConfigError(f"init_mix must be within [0, 1] (the checkpoint's share of the weights), got {self.init_mix}")
+        if self.patience < 0 or (self.patience and not self.eval_every):
+            raise ConfigError(f"patience {self.patience} counts evaluations: it needs eval_every > 0 (got {self.eval_every})")
+        if self.hand_token not in ("human", "robot"):
+            raise ConfigError(f"hand_token '{self.hand_token}' is not one of human, robot")
+        if self.hand_token == "robot" and self.arch == "joint-space":
+            raise ConfigError("hand_token 'robot' is for keypoint policies; arch 'joint-space' observes joint angles")
         if self.contact_pos_weight is not None and len(self.contact_pos_weight) != 5:
             raise ConfigError(f"contact_pos_weight needs 5 values, got {self.contact_pos_weight}")
 
@@ -362,7 +376,10 @@ def train(
     model, (mean, scale) = build_model(tc, sizes, init, stats, joint_stats)
     model.to(device)
     cfg = model.cfg
-    ds_kw = dict(n_obs=cfg.n_obs, horizon=cfg.horizon, mean=mean, scale=scale, idle_m=tc.idle_m, stride=tc.frame_stride)
+    if tc.hand_token == "robot" and "robot_keypoints" not in arrays:
+        arrays = dict(arrays, robot_keypoints=robot_keypoints(arrays, tc.robot))
+    ds_kw = dict(n_obs=cfg.n_obs, horizon=cfg.horizon, mean=mean, scale=scale, idle_m=tc.idle_m, stride=tc.frame_stride,
+                 hand_token=tc.hand_token)
     if cfg.joint_space:
         ds_kw.update(action="joints", joint_mean=model.act_mean.cpu().numpy(), joint_scale=model.act_scale.cpu().numpy())
     train_ds = PolicyDataset(arrays, split="train", **ds_kw)
@@ -379,9 +396,11 @@ def train(
 
     decay = [p for p in model.parameters() if p.dim() >= 2]
     no_decay = [p for p in model.parameters() if p.dim() < 2]
+    # fused AdamW (one kernel over all parameters; CPU and CUDA): at the demo's size the per-tensor
+    # optimizer step was ~8% of a CPU training step
     opt = torch.optim.AdamW(
         [{"params": decay, "weight_decay": tc.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
-        lr=tc.lr,
+        lr=tc.lr, fused=device.type in ("cpu", "cuda"),
     )
     sched = torch.optim.lr_scheduler.LinearLR(
         opt, start_factor=tc.warmup_start, end_factor=1.0, total_iters=max(tc.warmup_steps, 1)
@@ -389,6 +408,12 @@ def train(
 
     history: dict[str, list] = {"step": [], "loss": [], "l1": [], "bce": []}
     step = 0
+    if tc.patience and world > 1:
+        raise ConfigError("patience (early stopping) runs on one process; under torchrun set a fixed number of steps")
+    if tc.patience and not len(val_ds):
+        raise ConfigError("patience (early stopping) needs held-out episodes (a dataset tokenized with val_fraction > 0)")
+    # early stopping: the best held-out loss so far, its step, its weights, and evaluations since
+    best: dict[str, Any] = {"val": math.inf, "step": 0, "model": None, "since": 0}
     state_path = out / STATE
     if state_path.is_file():
         st = _load_state(state_path)
@@ -399,6 +424,8 @@ def train(
         sched.load_state_dict(st["sched"])
         step = int(st["step"])
         history = {k: list(v) for k, v in st["history"].items()}
+        if "best" in st:
+            best = dict(st["best"])
 
     ddp_model = model
     if world > 1:
@@ -417,7 +444,7 @@ def train(
             _save_state(state_path, {
                 "model": model.state_dict(), "optim": opt.state_dict(), "sched": sched.state_dict(),
                 "step": step, "history": history, "train": _jsonable(dataclasses.asdict(tc)),
-                "model_cfg": cfg.to_dict(),
+                "model_cfg": cfg.to_dict(), **({"best": best} if tc.patience else {}),
             })
 
     ac_dtype = torch.bfloat16 if precision == "bf16" else None
@@ -454,20 +481,38 @@ def train(
                 writer.add_scalar("train/lr", sched.get_last_lr()[0], step)
             if progress is not None and rank == 0:
                 progress(step / max(tc.steps, 1), f"step {step} loss {vals['total']:.4f}")
+        stop = False
         if tc.eval_every and step % tc.eval_every == 0 and rank == 0 and len(val_ds):
-            for k, v in evaluate(model, val_ds, n_samples=tc.val_samples, device=device).items():
+            ev = evaluate(model, val_ds, n_samples=tc.val_samples, device=device)
+            for k, v in ev.items():
                 writer.add_scalar(f"val/{k}", v, step)
-        if step % tc.checkpoint_every == 0:
+            history.setdefault("val_step", []).append(step)
+            history.setdefault("val_l1_tf", []).append(ev["val_l1_tf"])
+            if tc.patience:
+                if ev["val_l1_tf"] < best["val"]:
+                    best.update(val=ev["val_l1_tf"], step=step, since=0,
+                                model={k: v.detach().clone() for k, v in model.state_dict().items()})
+                else:
+                    best["since"] += 1
+                stop = best["since"] >= tc.patience
+        if step % tc.checkpoint_every == 0 or stop:
             save_state()
+        if stop:
+            break
         if stop_after is not None and step >= stop_after:
             if writer is not None:
                 writer.close()
             return TrainResult(out, out / WEIGHTS, {}, {"stopped_at": step})
     save_state()
+    if tc.patience and best["model"] is not None:  # the weights of the best held-out loss
+        model.load_state_dict(best["model"])
 
     metrics: dict[str, Any] = {"steps": step, "precision": precision, "n_params": model.n_params(),
                                "world_size": world, "device": device.type,
                                "train_samples": len(train_ds), "val_samples": len(val_ds)}
+    if tc.patience:
+        metrics["best_step"], metrics["best_val_l1_tf"] = int(best["step"]), float(best["val"])
+        metrics["stopped_early"] = step < tc.steps
     if history["loss"]:
         metrics["final_loss"] = history["loss"][-1]
         metrics["final_l1"] = history["l1"][-1]
@@ -498,6 +543,27 @@ def train(
     if world > 1:
         dist.barrier()
     return TrainResult(out, out / WEIGHTS, doc, metrics, history)
+
+
+def robot_keypoints(arrays: Mapping[str, np.ndarray], robot: str) -> np.ndarray:
+    """(N, 6, 3): the robot's view of the dataset's hands (`dppipe.robot.ik.robot_view`, with deploy's online
+    IK settings), the keypoints in the simulated world's camera frame (the frame deploy works in)."""
+    from dppipe.robot.ik import IKConfig, robot_view
+    from dppipe.robot.kinematics import RobotKinematics
+    from dppipe.sim.deploy import DeployConfig
+    from dppipe.sim.env import ROOT
+    from dppipe.sim.world import Camera
+
+    path = Path(robot)
+    if not path.is_absolute() and not path.is_file():
+        path = ROOT / path  # relative to the project, like the manifests it names
+    if not path.is_file():
+        raise ConfigError(f"hand_token 'robot': robot manifest '{robot}' not found")
+    kin = RobotKinematics.load(path)
+    d = DeployConfig()
+    cfg = IKConfig(iterations=d.ik_iterations, polish_iterations=d.ik_polish_iterations)
+    return robot_view(np.asarray(arrays["keypoints"]), kin, kin.T_base_from_camera(Camera().T_mj_from_cam()),
+                      np.asarray(arrays["episode_ends"]), solver="mujoco", config=cfg).astype(np.float32)
 
 
 def first_hand(arrays: Mapping[str, np.ndarray], joints: bool = False) -> list | None:

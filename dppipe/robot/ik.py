@@ -50,7 +50,7 @@ from pydantic import Field
 
 from dppipe.errors import ConfigError, StageError
 from dppipe.manifest import Frozen
-from dppipe.robot.kinematics import MujocoKinematics, RobotKinematics, TorchKinematics
+from dppipe.robot.kinematics import MujocoKinematics, RobotKinematics, TorchKinematics, transform_points
 
 N_SITES = 6
 
@@ -154,6 +154,7 @@ class MujocoIK:
         self._mk = MujocoKinematics(self.kin)
         self._w = np.asarray(self.config.site_weights, dtype=np.float64)
         self.last_residual = np.full(N_SITES, np.nan)
+        self.last_offset = np.full((N_SITES, 3), np.nan)  # per site: target - FK of the last solution (m)
         self.last_iterations = 0
 
     @property
@@ -171,6 +172,7 @@ class MujocoIK:
         u = kin.clip(np.array(kin.rest if q_init is None else q_init, dtype=np.float64))
         if not valid.any():
             self.last_residual, self.last_iterations = np.full(N_SITES, np.nan), 0
+            self.last_offset = np.full((N_SITES, 3), np.nan)
             return u
         w = (self._w * valid)[:, None]  # (6, 1)
         x_star = np.where(valid[:, None], x_star, 0.0)
@@ -198,6 +200,7 @@ class MujocoIK:
             u = u_new
         x = self.fk(u)
         self.last_residual = np.where(valid, np.linalg.norm(x_star - x, axis=1), np.nan)
+        self.last_offset = np.where(valid[:, None], x_star - x, np.nan)  # (6, 3) target - FK(solution)
         self.last_iterations = it
         return u
 
@@ -622,3 +625,43 @@ def retarget(
     arm = _arm_reach(kin, kp, q, has & ~reachable, cfg) if cfg.diagnose else None
     report = feasibility_report(res, cfg.reach_tolerance_m, arm)
     return RetargetResult(q.astype(np.float32), res.astype(np.float32), reachable, list(kin.joint_names), report, arm)
+
+
+# --- the robot's view of a human hand --------------------------------------------------------------------
+
+
+def robot_view(
+    keypoints: np.ndarray,
+    robot: RobotKinematics | str | Path,
+    T_base_from_world: np.ndarray,
+    episode_ends: np.ndarray | None = None,
+    solver: Literal["mujoco", "torch"] = "torch",
+    config: IKConfig | None = None,
+) -> np.ndarray:
+    """The robot's own six keypoints where it follows a human keypoint trajectory: forward kinematics of
+    the IK solution, (N, 6, 3) in the keypoints' frame. `keypoints` (N, 6, 3) world frame (NaN where
+    unknown: NaN out), `T_base_from_world` maps them into the robot model's frame, `episode_ends` cuts
+    them into trajectories solved separately (each warm-started frame to frame, as `retarget` does).
+
+    On the robot a policy's hand token is the forward kinematics of its joint state; a human hand it
+    cannot take the shape of shows up there as another hand (10-35 mm off per site on the synthesized
+    demonstrations). Training on this view gives the policy the token it will observe."""
+    kin = _resolve(robot)
+    kp = np.asarray(keypoints, np.float64)
+    if kp.ndim != 3 or kp.shape[1:] != (N_SITES, 3):
+        raise ConfigError(f"robot_view: keypoints must be (N, {N_SITES}, 3), got {kp.shape}")
+    T_bw = np.asarray(T_base_from_world, np.float64)
+    T_wb = np.linalg.inv(T_bw)
+    ends = np.asarray([len(kp)] if episode_ends is None else episode_ends, np.int64)
+    cfg = (config or IKConfig()).model_copy(update={"diagnose": False})
+    out = np.full_like(kp, np.nan)
+    start = 0
+    for end in ends:
+        seg = kp[start:end]
+        has = np.isfinite(seg).all(axis=(1, 2))
+        if has.any():
+            r = retarget(transform_points(T_bw, seg), kin, solver=solver, config=cfg)
+            fk = transform_points(T_wb, kin.fk(r.q.astype(np.float64)))
+            out[start:end][has] = fk[has]
+        start = int(end)
+    return out

@@ -115,11 +115,15 @@ class DeployConfig(Frozen):
     home_s: float = Field(1.5, gt=0, description="Seconds of the move to the start keypoints.")
 
     # --- the hand token ---
-    hand_history: Literal["fk", "commanded"] = Field(
+    hand_history: Literal["fk", "commanded", "fk+residual"] = Field(
         "fk", description="The hand the policy observes: fk, the robot's keypoints from forward kinematics of its "
         "joint state (paper); commanded, the keypoints it was last commanded to (its own plan, human-shaped: the "
         "robot hand cannot take the human hand's shape, so its FK is outside the training distribution), from "
-        "start_keypoints (or the FK at rest) before the first command. A joint-space policy: its joint targets."
+        "start_keypoints (or the FK at rest) before the first command; fk+residual, the FK plus the last IK "
+        "residual per site (the commanded keypoints minus the FK of their IK solution): the robot's actual state "
+        "seen as the human-shaped hand it was asked to be, so it follows the robot where it lags or is blocked "
+        "and has the training data's shape where it tracks (not in the paper). A joint-space policy: fk or its "
+        "joint targets."
     )
 
     @model_validator(mode="after")
@@ -480,6 +484,7 @@ class _Robot:
         self.q = env.qpos()
         self.residuals: list[float] = []
         self.errors: list[float] = []
+        self.offset = np.zeros((6, 3))  # camera frame: the last IK target minus the FK of its solution
         self.env = env
         self._last_target = None
 
@@ -494,6 +499,10 @@ class _Robot:
         res = self.ik.last_residual
         if np.isfinite(res).any():
             self.residuals.append(float(np.nanmax(res)))
+        off = getattr(self.ik, "last_offset", None)
+        if off is not None:  # into the camera frame (a rotation: offsets are differences of points)
+            off = np.nan_to_num(off) @ np.linalg.inv(self.T_base_from_cam)[:3, :3].T
+            self.offset = off
         if bits is not None:
             return self.inject.update_bits(bits, self.q)
         return self.q.copy()
@@ -597,10 +606,13 @@ def run_trial(policy, env, cfg: DeployConfig = DeployConfig(), *, seed: int = 0,
     hold = max(1, int(round(cfg.success_hold_s * CONTROL_HZ)))
     # per control step, at its start: the hand token (keypoints, or the joint state of a joint-space policy)
     commanded = cfg.hand_history == "commanded"
+    residual = cfg.hand_history == "fk+residual" and not joint_space
     if joint_space:
         first = robot.q.copy() if commanded else env.qpos()
     elif commanded and start is not None:
         first = start
+    elif residual:
+        first = env.keypoints() + robot.offset  # the home move's last residual (zeros without one)
     else:
         first = env.keypoints()
     hist_kp, hist_c = [first], [np.zeros(5, np.uint8)]
@@ -650,6 +662,8 @@ def run_trial(policy, env, cfg: DeployConfig = DeployConfig(), *, seed: int = 0,
         kp = robot.after_step()
         if commanded:
             hist_kp.append(robot.q.copy() if joint_space else np.asarray(target, np.float64).copy())
+        elif residual:
+            hist_kp.append(kp + robot.offset)
         else:
             hist_kp.append(env.qpos() if joint_space else kp)
         hist_c.append(robot.inject.grip.astype(np.uint8))

@@ -1,0 +1,265 @@
+"""The scaling study: closed-loop success and the offline loss against the amount of data, side by side.
+
+On the ground-truth route (the synthesizer's keypoints and contacts, object points lifted from its masks
+and depth maps, deploy perceiving through the rendered depth: the policy and the loop without
+extraction's errors), for each number of demonstrations per object in `--demos` and each method in
+`--archs` (dpp: pretrained on the diverse corpus, then fine-tuned; no-pretrain: fine-tuned from scratch),
+a policy is trained until its held-out loss stops falling (evaluations every `--eval-every` steps, stopping
+after `--patience` without a new best, at most `--max-steps`; the best weights are kept) and tried in the
+simulated world with the paper's protocol. Then, at the largest task set, dpp with pretraining corpora of
+`--pretrain-sizes` episodes (0: no-pretrain).
+
+The demonstration sets are nested (the first n per object of one synthesized set; episode i has object
+i mod 5 and start cell (i div 5) mod 4), and so are the pretraining corpora (the first m of one diverse
+corpus: random tasks, objects, cells, camera poses and hands, `dppipe.sim.synth` with diverse=True).
+
+Figures (one JSON line each):
+- scaling_success_<arch>_<n>: closed-loop success over every object, cell and trial, with its Wilson
+  interval, the offline losses (final training L1, best held-out L1, normalised; held-out rollout L1 mm),
+  the steps trained and the graded progress (closest approach, share lifted) in its settings;
+- scaling_val_l1_mm_<arch>_<n>: the held-out autoregressive rollout error of the same policy;
+- scaling_pretrain_success_<m>: dpp at the largest set with m pretraining episodes (m = 0: no-pretrain);
+- and the picture (`--plot`, default <work>/scaling.png): success against demonstrations per object, one
+  line per method, Wilson bars, beside the held-out loss.
+
+    python bench/scaling.py [--quick] [--work DIR] [--demos 4,20,100] [--archs dpp,no-pretrain]
+                            [--pretrain-sizes 0,100,1000] [--trials 1] [--hand-token robot] [--plot PNG]
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench.common import figure, note, parser  # noqa: E402
+
+OBJECTS = ("bottle", "box", "ball", "towel", "teddy")
+ARCHS = ("dpp", "no-pretrain")
+
+
+def ints(text: str) -> list[int]:
+    return [int(x) for x in text.split(",") if x.strip()]
+
+
+def synth(folder: Path, episodes: int, diverse: bool, seed: int, resolution) -> list[Path]:
+    """`episodes` synthesized demonstrations in `folder` (reused when a run left them there)."""
+    from dppipe.sim.synth import synthesize
+
+    have = sorted(p for p in folder.iterdir() if (p / "ground_truth.zarr").is_dir()) if folder.is_dir() else []
+    meta = folder / "synth.json"
+    if meta.is_file() and len(have) >= episodes:
+        old = json.loads(meta.read_text())
+        if old.get("diverse") == diverse and old.get("seed") == seed and list(old.get("resolution")) == list(resolution):
+            return have[:episodes]
+    t0 = time.perf_counter()
+    eps = synthesize(folder, objects=OBJECTS, episodes=episodes, seed=seed, diverse=diverse, resolution=resolution,
+                     progress=lambda i, n, name: note(f"synth {folder.name} {i}/{n} {name}") if i % 10 == 0 else None)
+    note(f"synth {folder.name}: {episodes} episodes in {time.perf_counter() - t0:.0f}s")
+    return eps
+
+
+def datasets(folders: list[Path], contacts: bool, val_fraction: float, cache: Path, targets_only: bool):
+    """Ground-truth episodes (lifted once, cached as .npz per episode) -> a tokenized dataset."""
+    from bench.deploy import lifted_episode
+    from dppipe.policy import language as L
+    from dppipe.policy.tokenize import EpisodeData, tokenize
+
+    cache.mkdir(parents=True, exist_ok=True)
+    eps = []
+    for d in folders:
+        f = cache / f"{d.name}.npz"
+        if f.is_file():
+            z = np.load(f, allow_pickle=False)
+            ep = EpisodeData(name=d.name, keypoints=z["keypoints"], instruction=str(z["instruction"]),
+                             points=z["points"], obj_valid=z["obj_valid"], obj_names=list(z["obj_names"]),
+                             contacts=z["contacts"])
+        else:
+            ep = lifted_episode(d, 0, targets_only, True)
+            np.savez(f, keypoints=ep.keypoints, instruction=np.array(ep.instruction), points=ep.points,
+                     obj_valid=ep.obj_valid, obj_names=np.array(ep.obj_names), contacts=ep.contacts)
+        if not contacts:
+            ep.contacts = None
+        eps.append(ep)
+    return tokenize(eps, embed=L.embed, val_fraction=val_fraction, seed=0)[0]
+
+
+def wilson(k: int, n: int) -> tuple[float, float]:
+    from dppipe.sim.deploy import wilson_interval
+
+    return wilson_interval(k, n)
+
+
+def plot(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(10, 4), dpi=100)
+    for arch in sorted({r["arch"] for r in rows}):
+        rs = sorted((r for r in rows if r["arch"] == arch), key=lambda r: r["n"])
+        n = np.array([r["n"] for r in rs], float)
+        p = np.array([r["rate"] for r in rs])
+        lo = np.array([r["ci95"][0] for r in rs])
+        hi = np.array([r["ci95"][1] for r in rs])
+        ax.errorbar(n, p, yerr=[p - lo, hi - p], marker="o", capsize=4, label=arch)
+        bx.plot(n, [r["val_l1_mm"] for r in rs], marker="o", label=f"{arch} held-out rollout L1")
+    for a in (ax, bx):
+        a.set_xscale("log")
+        a.set_xlabel("demonstrations per object")
+        a.grid(alpha=0.3)
+        a.legend()
+    ax.set_ylim(0, 1)
+    ax.set_ylabel("closed-loop success [Wilson 95%]")
+    bx.set_ylabel("mm")
+    ax.set_title("success (ground-truth route)")
+    bx.set_title("offline loss")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def main() -> None:
+    ap = parser(__doc__.split("\n\n")[0])
+    ap.add_argument("--work", help="folder for demonstrations, checkpoints and the plot (default: a temp folder)")
+    ap.add_argument("--demos", help="demonstrations per object (default 4,20,100; quick 1)")
+    ap.add_argument("--archs", default=",".join(ARCHS), help="methods (dpp, no-pretrain)")
+    ap.add_argument("--pretrain-sizes", help="pretraining corpus sizes at the largest set (default 0,100,1000; quick none)")
+    ap.add_argument("--pretrain-episodes", type=int, help="dpp's pretraining corpus in the demonstrations sweep "
+                                                           "(default 100; quick 4)")
+    ap.add_argument("--trials", type=int, default=1, help="closed-loop trials per object and cell (paper 6)")
+    ap.add_argument("--cells", default="0,1,2,3", help="closed-loop start cells")
+    ap.add_argument("--objects", default=",".join(OBJECTS))
+    ap.add_argument("--timeout", type=float, help="seconds per trial (default 30; quick 3)")
+    ap.add_argument("--max-steps", type=int, help="most optimizer steps per training (default 40000; quick 20)")
+    ap.add_argument("--pretrain-steps", type=int, help="pretraining steps (default 5000; quick 20)")
+    ap.add_argument("--eval-every", type=int, help="steps between held-out evaluations (default 500; quick 10)")
+    ap.add_argument("--patience", type=int, default=4, help="evaluations without a better held-out loss before stopping")
+    ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--lr", type=float, default=5e-4)
+    ap.add_argument("--hand-token", choices=("human", "robot"), default="robot",
+                    help="training's observed hand token (see dppipe.policy.dataset)")
+    ap.add_argument("--size", choices=("demo", "tiny"), help="model size (default demo; quick tiny)")
+    ap.add_argument("--resolution", type=int, nargs=2, help="synthesized and rendered size (default 160 90; quick 64 36)")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--plot", help="the picture (default <work>/scaling.png)")
+    args = ap.parse_args()
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import torch
+
+    torch.set_num_threads(args.threads)
+    from dppipe.policy.inference import PolicyRunner
+    from dppipe.policy.train import train
+    from dppipe.sim.deploy import DeployConfig, Protocol, embedder, evaluate
+
+    q = args.quick
+    demos_n = ints(args.demos) if args.demos else ([1] if q else [4, 20, 100])
+    archs = [a for a in args.archs.split(",") if a]
+    bad = [a for a in archs if a not in ARCHS]
+    if bad:
+        raise SystemExit(f"--archs: unknown {bad}; choose from {', '.join(ARCHS)}")
+    pre_sizes = ints(args.pretrain_sizes) if args.pretrain_sizes is not None else ([] if q else [0, 100, 1000])
+    n_pre = args.pretrain_episodes if args.pretrain_episodes is not None else (4 if q else 100)
+    res = tuple(args.resolution or ((64, 36) if q else (160, 90)))
+    timeout = args.timeout or (3.0 if q else 30.0)
+    max_steps = args.max_steps or (20 if q else 40000)
+    pre_steps = args.pretrain_steps or (20 if q else 5000)
+    eval_every = args.eval_every or (10 if q else 500)
+    sizes = (dict(n_layer=1, n_head=1, n_embd=16, pointnet_width=16) if (args.size or ("tiny" if q else "demo")) == "tiny"
+             else dict(n_layer=2, n_head=2, n_embd=64, pointnet_width=64))
+    sizes["frame"] = "target+world"
+    cells = tuple(ints(args.cells))
+    objects = tuple(o for o in args.objects.split(",") if o)
+    work = Path(args.work or tempfile.mkdtemp(prefix="dppipe-bench-scaling-"))
+    load = os.getloadavg()[0]
+    t_all = time.perf_counter()
+
+    demos = synth(work / "demos", 5 * max(demos_n), False, 0, res)
+    need_pre = max([n_pre if "dpp" in archs else 0, *pre_sizes])
+    diverse = synth(work / "diverse", need_pre, True, 100, res) if need_pre else []
+    opt = dict(batch_size=args.batch_size, lr=args.lr, warmup_steps=50, checkpoint_every=10**6, val_samples=256,
+               hand_noise=0.05, idle_m=0.001, seed=0)
+    embed = embedder("minilm")
+    start = {}
+
+    def pretrain(m: int):
+        out = work / "ckpt" / f"pretrain-{m}"
+        if not (out / "policy.safetensors").is_file():
+            arrays = datasets(diverse[:m], False, 0.0, work / "lifted", False)
+            t0 = time.perf_counter()
+            train(arrays, out, stage="pretrain", arch="dpp", sizes=sizes, steps=pre_steps, **opt)
+            note(f"pretrain on {m} episodes: {time.perf_counter() - t0:.0f}s")
+        return out
+
+    def finetune(n: int, m: int):
+        """dpp fine-tuned on n demonstrations per object from a pretraining on m episodes (0: none)."""
+        name = f"ft-n{n}-pre{m}-{args.hand_token}"
+        out = work / "ckpt" / name
+        if not (out / "policy.safetensors").is_file():
+            arrays = datasets(demos[: 5 * n], True, 0.1 if n > 1 else 0.0, work / "lifted", True)
+            init = pretrain(m) if m else None  # fine-tuning keeps the pretrained model's normalisation
+            es = dict(eval_every=eval_every, patience=args.patience) if np.asarray(arrays["is_val"]).any() else {}
+            t0 = time.perf_counter()
+            r = train(arrays, out, stage="finetune", arch="dpp", init=init, sizes=None if init else sizes,
+                      steps=max_steps, hand_token=args.hand_token, **es, **opt)
+            note(f"{name}: {time.perf_counter() - t0:.0f}s, {r.metrics['steps']} steps, best val "
+                 f"{r.metrics.get('best_val_l1_tf')}, final L1 {r.metrics.get('final_l1')}")
+        return out
+
+    def trial(ckpt: Path):
+        doc = json.loads((ckpt / "policy.json").read_text())
+        runner = PolicyRunner.load(ckpt, embed=embed)
+        cfg = DeployConfig(timeout_s=timeout, policy_fps=15.0, perception="depth", observe="target", resolution=res)
+        proto = Protocol(task="pick-place", objects=objects, cells=cells, trials_per_cell=args.trials, seed=0)
+        t0 = time.perf_counter()
+        ev = evaluate(runner, proto, cfg)
+        k, n = int(ev.success.sum()), len(ev.success)
+        lo, hi = wilson(k, n)
+        m = doc["metrics"]
+        prog = ev.progress()
+        return dict(successes=k, trials=n, rate=k / n, ci95=[round(lo, 4), round(hi, 4)],
+                    per_object={o: list(v) for o, v in ev.counts().items()},
+                    steps=m["steps"], best_step=m.get("best_step"), final_l1=m.get("final_l1"),
+                    best_val_l1_tf=m.get("best_val_l1_tf"), val_l1_mm=m.get("val_l1_mm"),
+                    train_samples=m.get("train_samples"), closest_mm_median=round(prog["closest_mm_median"], 1),
+                    lifted_20mm_fraction=round(prog["lifted_20mm_fraction"], 3),
+                    s_per_trial=round((time.perf_counter() - t0) / n, 1))
+
+    common = dict(route="ground-truth", hand_token=args.hand_token, model=sizes, batch_size=opt["batch_size"],
+                  lr=opt["lr"], max_steps=max_steps, eval_every=eval_every, patience=args.patience,
+                  pretrain_steps=pre_steps, trials_per_cell=args.trials, cells=list(cells), objects=list(objects),
+                  timeout_s=timeout, resolution=list(res), load_avg_start=round(load, 2))
+    rows = []
+    for n in demos_n:
+        for arch in archs:
+            r = trial(finetune(n, n_pre if arch == "dpp" else 0))
+            rows.append(dict(arch=arch, n=n, **r))
+            note(f"{arch} at {n} per object: {r['successes']}/{r['trials']} {r['ci95']}, val {r['val_l1_mm']} mm, "
+                 f"steps {r['steps']}")
+            figure(f"scaling_success_{arch}_{n}", round(r["rate"], 4), "fraction",
+                   "rises with the data toward the replay ceiling (0.8-1.0); dpp >= 0.9 at 100 per object",
+                   demos_per_object=n, pretrain_episodes=n_pre if arch == "dpp" else 0, **r, **common)
+            figure(f"scaling_val_l1_mm_{arch}_{n}", r["val_l1_mm"], "mm", "falls with the data",
+                   demos_per_object=n, steps=r["steps"], **common)
+    top = max(demos_n)
+    for m in pre_sizes:
+        r = trial(finetune(top, m))
+        figure(f"scaling_pretrain_success_{m}", round(r["rate"], 4), "fraction",
+               "rises with the pretraining corpus (paper: pretraining lifts pick and place 0.675 -> 0.817)",
+               demos_per_object=top, pretrain_episodes=m, **r, **common)
+    plot_path = Path(args.plot or work / "scaling.png")
+    plot(rows, plot_path)
+    (work / "scaling.json").write_text(json.dumps({"rows": rows, "settings": common}, indent=1))
+    note(f"bench/scaling.py done in {(time.perf_counter() - t_all) / 60:.1f} min; plot {plot_path}; work {work}")
+
+
+if __name__ == "__main__":
+    main()
