@@ -23,7 +23,8 @@ Figures (one JSON line each):
   line per method, Wilson bars, beside the held-out loss.
 
     python bench/scaling.py [--quick] [--work DIR] [--demos 4,20,100] [--archs dpp,no-pretrain]
-                            [--pretrain-sizes 0,100,1000] [--trials 1] [--hand-token robot] [--plot PNG]
+                            [--pretrain-sizes 0,100,1000] [--trials 1] [--hand-token human|robot]
+                            [--hand-history fk|commanded|fk+residual] [--plot PNG]
 """
 
 from __future__ import annotations
@@ -145,8 +146,10 @@ def main() -> None:
     ap.add_argument("--patience", type=int, default=4, help="evaluations without a better held-out loss before stopping")
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--lr", type=float, default=5e-4)
-    ap.add_argument("--hand-token", choices=("human", "robot"), default="robot",
+    ap.add_argument("--hand-token", choices=("human", "robot"), default="human",
                     help="training's observed hand token (see dppipe.policy.dataset)")
+    ap.add_argument("--hand-history", choices=("fk", "commanded", "fk+residual"), default="fk",
+                    help="deploy's observed hand token (see dppipe.sim.deploy.DeployConfig)")
     ap.add_argument("--size", choices=("demo", "tiny"), help="model size (default demo; quick tiny)")
     ap.add_argument("--resolution", type=int, nargs=2, help="synthesized and rendered size (default 160 90; quick 64 36)")
     ap.add_argument("--threads", type=int, default=1)
@@ -217,7 +220,8 @@ def main() -> None:
     def trial(ckpt: Path):
         doc = json.loads((ckpt / "policy.json").read_text())
         runner = PolicyRunner.load(ckpt, embed=embed)
-        cfg = DeployConfig(timeout_s=timeout, policy_fps=15.0, perception="depth", observe="target", resolution=res)
+        cfg = DeployConfig(timeout_s=timeout, policy_fps=15.0, perception="depth", observe="target", resolution=res,
+                           hand_history=args.hand_history)
         proto = Protocol(task="pick-place", objects=objects, cells=cells, trials_per_cell=args.trials, seed=0)
         t0 = time.perf_counter()
         ev = evaluate(runner, proto, cfg)
@@ -233,7 +237,7 @@ def main() -> None:
                     lifted_20mm_fraction=round(prog["lifted_20mm_fraction"], 3),
                     s_per_trial=round((time.perf_counter() - t0) / n, 1))
 
-    common = dict(route="ground-truth", hand_token=args.hand_token, model=sizes, batch_size=opt["batch_size"],
+    common = dict(route="ground-truth", hand_token=args.hand_token, hand_history=args.hand_history, model=sizes, batch_size=opt["batch_size"],
                   lr=opt["lr"], max_steps=max_steps, eval_every=eval_every, patience=args.patience,
                   pretrain_steps=pre_steps, trials_per_cell=args.trials, cells=list(cells), objects=list(objects),
                   timeout_s=timeout, resolution=list(res), load_avg_start=round(load, 2))

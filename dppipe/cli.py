@@ -502,15 +502,33 @@ def verify_cmd(
 def gc_cmd(
     store: StoreOpt = "cache",
     dry_run: Annotated[bool, typer.Option("--dry-run", help="List what would be removed.")] = False,
+    yes: Annotated[bool, typer.Option("--yes", "-y", help="Do not ask for confirmation on a terminal.")] = False,
+    everything: Annotated[bool, typer.Option("--all", help="With no refs in the store: remove every artifact.")] = False,
 ):
-    """Remove everything no ref reaches (refs and their upstream trees are kept)."""
+    """Remove everything no ref reaches (refs and their upstream trees are kept).
+
+    With no ref in the store it would remove every artifact: it refuses unless --all is given. Without
+    --dry-run it asks for confirmation on a terminal (--yes skips the question)."""
+    import sys
+
     from dppipe.verify import gc_store
 
     st = _store(store)
-    removed, kept = gc_store(st, dry_run=dry_run)
+    n_refs = len(st.refs())
+    removed, kept = gc_store(st, dry_run=True)
+    if not dry_run and removed and n_refs == 0 and not everything:
+        typer.echo(f"gc: the store at {st.root} has no refs, so every one of its {len(removed)} artifacts is "
+                   "unreachable; nothing removed (name results with a ref, or pass --all to remove them all)", err=True)
+        raise typer.Exit(2)
+    if not dry_run and removed and not yes and sys.stdin.isatty():
+        if not typer.confirm(f"remove {len(removed)} artifacts that no ref reaches ({len(kept)} kept)?"):
+            typer.echo("gc: nothing removed", err=True)
+            raise typer.Exit(1)
+    if not dry_run:
+        removed, kept = gc_store(st, dry_run=False)
     for stage, key in removed:
         typer.echo(f"{'would remove' if dry_run else 'removed'} {stage}/{key}")
-    typer.echo(f"{len(kept)} kept (reachable from {len(st.refs())} refs), {len(removed)} "
+    typer.echo(f"{len(kept)} kept (reachable from {n_refs} refs), {len(removed)} "
                f"{'to remove' if dry_run else 'removed'}")
 
 

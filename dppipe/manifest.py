@@ -85,14 +85,50 @@ def parse(cls: type[M], data: Any, where: str) -> M:
         raise ConfigError(format_validation_error(cls, exc, where)) from None
 
 
+YAML_MAX_NODES = 1_000_000  # nodes of a document with its aliases expanded (an alias bomb has billions)
+
+
+def _expanded_nodes(node, memo: dict) -> int:
+    """Nodes in `node` with every alias expanded, counted without expanding (shared nodes once each)."""
+    k = id(node)
+    if k not in memo:
+        if isinstance(node, yaml.SequenceNode):
+            memo[k] = 1 + sum(_expanded_nodes(c, memo) for c in node.value)
+        elif isinstance(node, yaml.MappingNode):
+            memo[k] = 1 + sum(_expanded_nodes(a, memo) + _expanded_nodes(b, memo) for a, b in node.value)
+        else:
+            memo[k] = 1
+    return memo[k]
+
+
+def _one_line(text: str, limit: int = 300) -> str:
+    line = " ".join(str(text).split())
+    return line if len(line) <= limit else line[: limit - 3] + "..."
+
+
 def load_yaml(path: str | Path) -> Any:
+    """A YAML file's one document (safe types only). Aliases are allowed as long as the document they
+    expand to stays under YAML_MAX_NODES nodes; errors are one line naming the file."""
     path = Path(path)
     try:
-        return yaml.safe_load(path.read_text())
+        loader = yaml.SafeLoader(path.read_text())
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: cannot read ({_one_line(exc)})") from None
+    try:
+        node = loader.get_single_node()
+        if node is None:
+            return None
+        n = _expanded_nodes(node, {})
+        if n > YAML_MAX_NODES:
+            raise ConfigError(f"{path}: its aliases expand to {n:,} nodes (at most {YAML_MAX_NODES:,}); "
+                              "not loaded")
+        return loader.construct_document(node)
     except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML: {exc}") from exc
+        raise ConfigError(f"{path}: not valid YAML: {_one_line(exc)}") from None
+    finally:
+        loader.dispose()
 
 
 def load_json(path: str | Path) -> Any:

@@ -42,7 +42,8 @@ steps:
   # --- the robot in simulation, the paper's protocol (4 cells x 6 trials per object)
   - id: deploy
     stage: deploy
-    # the demonstrations at half speed, as in the demo; the paper's 1-minute timeout (the default)
-    params: {policy_fps: 15}
+    # the demonstrations at half speed and the hand token of the demo (docs/closed_loop.md); the paper's
+    # 1-minute timeout (the default)
+    params: {policy_fps: 15, hand_history: fk+residual}
     inputs: {policy: finetune}
     ref: pick_place/deploy

@@ -121,7 +121,7 @@ class Params(Frozen):
 @register
 class Train(Stage):
     name = "train"
-    version = "1"
+    version = "2"  # 2: fused AdamW and the PointNet over valid object slots only (same model, other bytes)
     Params = Params
     mode = "set"
     doc = "tokenized dataset (+ a pretrained checkpoint) -> a policy checkpoint"

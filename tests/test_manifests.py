@@ -39,3 +39,25 @@ def test_full_settings_run_the_demos_path_with_its_policy_settings():
         for n in names:
             assert getattr(full[step], n) == getattr(demo[step], n), (step, n)
     assert full_pipe.synth["task"].episodes == 500 and full["deploy"].trials_per_cell == 6
+
+
+def test_a_yaml_alias_bomb_is_refused_in_one_line(tmp_path):
+    from dppipe.errors import ConfigError
+    from dppipe.manifest import load_yaml
+
+    lines = ['a0: &a0 ["lol","lol","lol","lol","lol","lol","lol","lol","lol"]']
+    lines += [f"a{i}: &a{i} [" + ",".join([f"*a{i - 1}"] * 9) + "]" for i in range(1, 10)]
+    bomb = tmp_path / "bomb.yaml"
+    bomb.write_text("\n".join(lines) + "\n")
+    with pytest.raises(ConfigError) as exc:
+        load_yaml(bomb)
+    msg = str(exc.value)
+    assert str(bomb) in msg and "aliases expand to" in msg and "\n" not in msg and len(msg) < 300
+    ok = tmp_path / "ok.yaml"  # a few aliases, as people write them, still load
+    ok.write_text("base: &b {x: 1, y: [1, 2]}\none: *b\ntwo: *b\n")
+    assert load_yaml(ok) == {"base": {"x": 1, "y": [1, 2]}, "one": {"x": 1, "y": [1, 2]}, "two": {"x": 1, "y": [1, 2]}}
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("a: [1, 2\nb: {\n" + "x" * 2000)
+    with pytest.raises(ConfigError) as exc:
+        load_yaml(bad)
+    assert "\n" not in str(exc.value) and len(str(exc.value)) < 400 and "not valid YAML" in str(exc.value)

@@ -267,3 +267,22 @@ def test_a_file_in_the_store_root_is_no_stage(tmp_path):
     res = CliRunner().invoke(app, ["show", spec.key[:12], "--store", str(tmp_path / "s")])
     assert res.exit_code == 0, res.output
     assert spec.key in res.output
+
+
+def test_cli_gc_refuses_to_empty_a_store_without_refs(tmp_path):
+    from typer.testing import CliRunner
+
+    from dppipe.cli import app
+
+    store = Store(tmp_path / "s")
+    spec = _spec(factor=3.0)
+    with store.writer(spec) as w:
+        w.write_array("x", np.ones(1))
+    run = CliRunner().invoke
+    res = run(app, ["gc", "--store", str(tmp_path / "s")])
+    assert res.exit_code == 2 and "has no refs" in res.output and "--all" in res.output
+    assert store.exists(spec.stage, spec.key)  # nothing lost
+    res = run(app, ["gc", "--store", str(tmp_path / "s"), "--dry-run"])
+    assert res.exit_code == 0 and "would remove" in res.output and store.exists(spec.stage, spec.key)
+    res = run(app, ["gc", "--store", str(tmp_path / "s"), "--all"])
+    assert res.exit_code == 0 and not store.exists(spec.stage, spec.key)

@@ -1,0 +1,124 @@
+"""Where the closed loop loses success: a policy deployed in its own training demonstrations' scenes, with
+one part of the loop at a time replaced by the demonstration's own (docs/closed_loop.md).
+
+Each scene is set to a synthesized demonstration's first frame (`dppipe.sim.deploy.env_for_demo`); the
+policy was trained on those demonstrations, so a policy that reproduced its data would reach the open-loop
+replay of the same demonstrations. Modes (one figure each, `closed_loop_in_scene_success_<mode>`):
+
+- replay: the demonstration's keypoints and contacts open loop, at half speed (the ceiling);
+- fk: the closed loop as deployed (the hand token is the robot's forward kinematics, the paper's);
+- commanded, fk+residual: the other hand tokens of `DeployConfig.hand_history`;
+- teacher-obs: the demonstration's hand and contacts as the observation, on its clock (a chunk frame is
+  one demonstration frame at the policy rate);
+- oracle-contacts: the demonstration's contacts as the grip bits, on its clock.
+
+    python bench/closed_loop.py --ckpt POLICY --demos DIR [--modes replay,fk,...] [--episodes 0,1,2]
+                                [--resolution 160 90] [--policy-fps 15] [--timeout 30]
+
+`--ckpt` is a policy trained on the demonstrations in `--demos` (for example by `bench/deploy.py --data
+ground-truth --work W`: W/ckpt<tag>/ground-truth/<arch>, demonstrations in W/demos). Without both the
+bench says so and prints nothing.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench.common import figure, note, parser  # noqa: E402
+
+MODES = ("replay", "fk", "commanded", "fk+residual", "teacher-obs", "oracle-contacts")
+
+
+class DemoClock:
+    """A policy wrapper that replaces parts of the observation or the chunk with the demonstration's own,
+    at the demonstration frame the trial has reached by its clock (frames at the policy rate)."""
+
+    def __init__(self, inner, env, demo, mode: str, fps: float):
+        self.inner, self.env, self.demo, self.mode, self.fps = inner, env, demo, mode, fps
+        self.cfg, self.start_hand, self.frame_stride = inner.cfg, inner.start_hand, inner.frame_stride
+        self.needs_origin, self.joint_names, self.t0 = inner.needs_origin, inner.joint_names, None
+
+    def predict(self, **obs):
+        t = float(self.env.data.time)
+        self.t0 = t if self.t0 is None else self.t0
+        T = len(self.demo.keypoints)
+        f = int(np.clip(round((t - self.t0) * self.fps), 0, T - 1))
+        if self.mode == "teacher-obs":
+            obs["hand"] = self.demo.keypoints[f][None].astype(np.float32)
+            obs["contacts"] = (self.demo.contacts[f][None] > 0).astype(np.float32)
+        chunk = self.inner.predict(**obs)
+        if self.mode == "oracle-contacts" and chunk.contact_prob is not None:
+            fut = np.clip(np.arange(f + 1, f + 1 + len(chunk.contact_prob)), 0, T - 1)
+            chunk.contact_prob = (self.demo.contacts[fut] > 0).astype(np.float32)
+        return chunk
+
+
+def main() -> None:
+    ap = parser(__doc__.split("\n\n")[0])
+    ap.add_argument("--ckpt", help="the policy (policy.safetensors or its folder)")
+    ap.add_argument("--demos", help="the synthesized demonstrations it was trained on")
+    ap.add_argument("--modes", default=",".join(MODES))
+    ap.add_argument("--episodes", help="indices of the demonstrations to use (default all; quick the first 2)")
+    ap.add_argument("--resolution", type=int, nargs=2, default=(160, 90))
+    ap.add_argument("--policy-fps", type=float, default=15.0)
+    ap.add_argument("--timeout", type=float, default=30.0)
+    args = ap.parse_args()
+    if not args.ckpt or not args.demos or not Path(args.ckpt).exists() or not Path(args.demos).is_dir():
+        note("bench/closed_loop.py: needs --ckpt (a policy) and --demos (the demonstrations it was trained on); skipped")
+        return
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import torch
+
+    torch.set_num_threads(1)
+    from dppipe.policy.inference import PolicyRunner
+    from dppipe.sim.deploy import DeployConfig, embedder, env_for_demo, load_demo, replay_demo, run_trial
+
+    modes = [m for m in args.modes.split(",") if m]
+    bad = [m for m in modes if m not in MODES]
+    if bad:
+        raise SystemExit(f"--modes: unknown {bad}; choose from {', '.join(MODES)}")
+    demos = sorted(p for p in Path(args.demos).iterdir() if (p / "ground_truth.zarr").is_dir())
+    idx = [int(i) for i in args.episodes.split(",")] if args.episodes else list(range(2 if args.quick else len(demos)))
+    runner = PolicyRunner.load(args.ckpt, embed=embedder("minilm"))
+    res = tuple(args.resolution)
+    load = os.getloadavg()[0]
+    for mode in modes:
+        t0 = time.perf_counter()
+        per: dict[str, list[bool]] = {}
+        reasons = []
+        for i in idx:
+            d = demos[i]
+            demo = load_demo(d)
+            if mode == "replay":
+                r = replay_demo(d, DeployConfig(resolution=(64, 36)), speed=args.policy_fps / demo.fps)
+            else:
+                hh = mode if mode in ("commanded", "fk+residual") else "fk"
+                cfg = DeployConfig(timeout_s=args.timeout, policy_fps=args.policy_fps, perception="depth",
+                                   observe="target", resolution=res, hand_history=hh)
+                env = env_for_demo(demo, res)
+                try:
+                    r = run_trial(DemoClock(runner, env, demo, mode, args.policy_fps), env, cfg, seed=0)
+                finally:
+                    env.close()
+            per.setdefault(demo.target, []).append(bool(r.success))
+            reasons.append(f"{d.name}: {r.reason}")
+            note(f"{mode} {d.name}: {r.reason}")
+        ok = sum(sum(v) for v in per.values())
+        n = sum(len(v) for v in per.values())
+        figure(f"closed_loop_in_scene_success_{mode}", round(ok / n, 4), "fraction",
+               "reaches the replay's (the loop keeps what the policy learnt)", successes=ok, trials=n,
+               per_object={o: [sum(v), len(v)] for o, v in per.items()}, ckpt=str(args.ckpt),
+               resolution=list(res), policy_fps=args.policy_fps, timeout_s=args.timeout,
+               s_per_trial=round((time.perf_counter() - t0) / n, 1), load_avg_start=round(load, 2),
+               reasons=reasons)
+
+
+if __name__ == "__main__":
+    main()
