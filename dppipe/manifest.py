@@ -29,7 +29,8 @@ M = TypeVar("M", bound=BaseModel)
 class Frozen(BaseModel):
     """Base of every manifest model: immutable, no unknown keys."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid", protected_namespaces=())
+    # non-finite numbers (NaN, inf, 1e999) are refused at the door: JSON would store them as null
+    model_config = ConfigDict(frozen=True, extra="forbid", protected_namespaces=(), allow_inf_nan=False)
 
 
 def _valid_keys(cls: type[BaseModel], loc: tuple) -> list[str]:

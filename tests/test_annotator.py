@@ -244,9 +244,11 @@ def ro_server(tmp_path_factory):
     srv.server_close()
 
 
-def _req(srv, method, path, body=None, headers=None):
+def _req(srv, method, path, body=None, headers=None, token=True):
     conn = http.client.HTTPConnection("127.0.0.1", srv.port, timeout=30)
     hdrs = {"Host": f"127.0.0.1:{srv.port}", **(headers or {})}
+    if method == "POST" and token:  # what the page sends with every write
+        hdrs.setdefault("X-Dppipe-Token", srv.token)
     conn.putrequest(method, path, skip_host=True, skip_accept_encoding=True)
     for k, v in hdrs.items():
         conn.putheader(k, v)
@@ -416,3 +418,80 @@ def test_serve_prints_its_url_and_stops_on_interrupt(tmp_path, capsys, monkeypat
     out, err = capsys.readouterr()
     assert out.startswith("http://127.0.0.1:") and out.strip().endswith("/")
     assert "annotating 1 episode(s)" in err
+
+
+# --- the server under hostile clients ------------------------------------------------------------------
+
+
+def _raw(srv, data: bytes, wait_s: float = 2.0) -> bytes:
+    import socket
+
+    with socket.create_connection(("127.0.0.1", srv.port), timeout=wait_s) as sk:
+        sk.sendall(data)
+        out = b""
+        try:
+            while True:
+                chunk = sk.recv(65536)
+                if not chunk:
+                    break
+                out += chunk
+        except socket.timeout:
+            pass
+    return out
+
+
+def test_a_refused_request_cannot_smuggle_a_save_in_its_body(server):
+    srv, store, props = server
+    before = store.refs()
+    save = json.dumps({"intervals": {"index": [[0, 2]]}})
+    inner = (f"POST /api/episodes/ep0/labels HTTP/1.1\r\nHost: 127.0.0.1:{srv.port}\r\n"
+             f"Content-Type: application/json\r\nX-Dppipe-Token: {srv.token}\r\n"
+             f"Content-Length: {len(save)}\r\n\r\n{save}").encode()
+    outer = (f"POST /api/episodes/ep0/labels HTTP/1.1\r\nHost: 127.0.0.1:{srv.port}\r\n"
+             f"Content-Type: text/plain\r\nContent-Length: {len(inner)}\r\n\r\n").encode() + inner
+    out = _raw(srv, outer)
+    assert out.startswith(b"HTTP/1.1 415") and out.count(b"HTTP/1.1 ") == 1, out[:300]
+    assert b"Connection: close" in out
+    st, _, body = _req(srv, "GET", "/api/episodes/ep0")
+    assert json.loads(body)["state"] != "reviewed"  # nothing was saved
+    assert store.refs() == before  # no ref moved (the demo's prefer_ref trains on refs/contacts/<episode>)
+
+
+def test_writes_need_the_pages_token_and_this_origin(server):
+    srv, _, _ = server
+    payload = json.dumps({"intervals": {"index": [[1, 3]]}})
+    json_h = {"Content-Type": "application/json"}
+    st, _, body = _req(srv, "POST", "/api/episodes/ep0/labels", payload, json_h, token=False)
+    assert st == 403 and "X-Dppipe-Token" in json.loads(body)["error"]
+    st, _, _ = _req(srv, "POST", "/api/episodes/ep0/labels", payload, {**json_h, "X-Dppipe-Token": "guess"})
+    assert st == 403
+    st, _, body = _req(srv, "POST", "/api/episodes/ep0/labels", payload, {**json_h, "Origin": "http://evil.example"})
+    assert st == 403 and "cross-site" in json.loads(body)["error"]
+    st, _, _ = _req(srv, "POST", "/api/episodes/ep0/labels", payload, {**json_h, "Sec-Fetch-Site": "cross-site"})
+    assert st == 403
+    st, _, page = _req(srv, "GET", "/")
+    assert st == 200 and f'name="dppipe-token" content="{srv.token}"'.encode() in page
+    st, _, _ = _req(srv, "POST", "/api/episodes/ep0/labels", payload,
+                    {**json_h, "Origin": f"http://127.0.0.1:{srv.port}", "Sec-Fetch-Site": "same-origin"})
+    assert st == 200
+
+
+def test_deep_json_and_stalled_clients_are_refused(server):
+    import time
+
+    srv, _, _ = server
+    deep = "[" * 5000 + "]" * 5000
+    st, _, body = _req(srv, "POST", "/api/episodes/ep0/labels", deep, {"Content-Type": "application/json"})
+    assert st == 400 and "deeper" in json.loads(body)["error"]
+    from dppipe.annotate import server as S
+
+    old, S.Handler.timeout = S.Handler.timeout, 0.5
+    try:
+        t0 = time.perf_counter()
+        head = (f"POST /api/episodes/ep0/labels HTTP/1.1\r\nHost: 127.0.0.1:{srv.port}\r\n"
+                f"Content-Type: application/json\r\nX-Dppipe-Token: {srv.token}\r\nContent-Length: 100\r\n\r\n{{")
+        out = _raw(srv, head.encode(), wait_s=5.0)  # 1 of 100 bytes, then silence: the server hangs up
+        assert time.perf_counter() - t0 < 4.0 and b"200 OK" not in out
+    finally:
+        S.Handler.timeout = old
+    assert _req(srv, "GET", "/api/episodes")[0] == 200  # and still serves everyone else

@@ -87,6 +87,11 @@ def _break(videos: Path):
     (videos / "badjson.json").write_text("{not json")
     make_episode(videos, "mismatch", layout="stereo_pair", n_frames=3, size=(32, 24))
     write_mp4(videos / "mismatch" / "right.mp4", synthetic_frames(3, 48, 24), 30)
+    make_episode(videos, "nonfinite", n_frames=3, size=(32, 24))  # NaN and an overflowing fps: JSON null otherwise
+    text = (videos / "nonfinite.json").read_text()
+    doc = json.loads(text)
+    doc["intrinsics"]["cx"] = float("nan")
+    (videos / "nonfinite.json").write_text(json.dumps(doc).replace('"fps": 30', '"fps": 1e999'))
     make_episode(videos, "nobaseline", layout="stereo_pair", n_frames=3, size=(32, 24))
     doc = json.loads((videos / "nobaseline" / "episode.json").read_text())
     del doc["stereo"]
@@ -98,7 +103,9 @@ def test_broken_episodes_fail_alone_with_reasons_naming_the_file(tmp_path):
     _break(videos)
     store, s = _ingest(tmp_path, videos)
     reasons = {e.episode: e.reason for e in s.failed}
-    assert set(reasons) == {"corrupt", "empty", "nosidecar", "malformed", "badjson", "mismatch", "nobaseline"}
+    assert set(reasons) == {"corrupt", "empty", "nosidecar", "malformed", "badjson", "mismatch", "nobaseline",
+                            "nonfinite"}
+    assert "nonfinite.json: malformed sidecar" in reasons["nonfinite"] and "finite" in reasons["nonfinite"]
     assert ("ingest", "good") in s.keys
     assert "corrupt.mp4" in reasons["corrupt"]
     assert "empty.mp4" in reasons["empty"]
@@ -108,7 +115,7 @@ def test_broken_episodes_fail_alone_with_reasons_naming_the_file(tmp_path):
     assert "badjson.json: malformed sidecar" in reasons["badjson"]
     assert "left.mp4 is 32x24 but right.mp4 is 48x24" in reasons["mismatch"]
     assert "needs 'stereo'" in reasons["nobaseline"]
-    assert len(store.failures()) == 7
+    assert len(store.failures()) == 8
 
 
 def test_cli_exits_1_with_a_summary_and_a_rerun_retries(tmp_path):
@@ -118,11 +125,11 @@ def test_cli_exits_1_with_a_summary_and_a_rerun_retries(tmp_path):
     store = str(tmp_path / "cache")
     r = CliRunner().invoke(app, ["run", str(tmp_path / "p.yaml"), "--store", store])
     assert r.exit_code == 1
-    assert "7 failed" in r.output and "corrupt.mp4" in r.output
+    assert "8 failed" in r.output and "corrupt.mp4" in r.output
     # fix one episode: the rerun retries the failed ones; the fixed one now succeeds
     make_episode(videos, "corrupt", n_frames=3, size=(32, 24))
     r = CliRunner().invoke(app, ["run", str(tmp_path / "p.yaml"), "--store", store])
-    assert r.exit_code == 1 and "6 failed" in r.output
+    assert r.exit_code == 1 and "7 failed" in r.output
     r = CliRunner().invoke(app, ["plan", str(tmp_path / "p.yaml"), "--store", store])
     assert "failed before: " in r.output
 

@@ -12,13 +12,19 @@ Routes (everything else is 404; nothing maps a URL onto a file path):
     POST /api/episodes/<ep>/labels           {"intervals": {finger: [[start, stop)]]} -> a new manual artifact
 
 Episode names in URLs are percent-encoded and looked up among the store's proposals. Requests whose
-`Host` is not this server's (DNS rebinding) get 403, and a POST must be JSON (no cross-site form posts).
+`Host` is not this server's (DNS rebinding) get 403. A POST must be JSON, carry the page's per-server
+token in `X-Dppipe-Token` (the page has it in a meta tag; another site cannot read it), and come from
+this origin where the browser says (`Origin`, `Sec-Fetch-Site`). Every error response closes the
+connection, so a body the server did not read is never parsed as a next request; bodies are at most
+MAX_BODY bytes and JSON_MAX_DEPTH deep; a client that stalls for TIMEOUT_S is dropped.
 """
 
 from __future__ import annotations
 
+import hmac
 import json
 import re
+import secrets
 import sys
 import threading
 from http import HTTPStatus
@@ -32,6 +38,9 @@ from dppipe.errors import DppipeError
 
 ASSETS = {"index.html": "text/html; charset=utf-8", "app.js": "text/javascript; charset=utf-8", "style.css": "text/css; charset=utf-8"}
 MAX_BODY = 1 << 20
+JSON_MAX_DEPTH = 16  # labels are {"intervals": {finger: [[start, stop], ...]}}: depth 4
+TIMEOUT_S = 10.0  # seconds a client may take to send a request (line, headers, body)
+TOKEN_HEADER = "X-Dppipe-Token"
 EPISODES_CACHED = 8  # descriptions and overlays kept in memory (a 10 s episode's overlay is ~0.3 MB)
 
 _EP = r"/api/episodes/(?P<ep>[^/]+)"
@@ -60,7 +69,10 @@ class AnnotatorServer(ThreadingHTTPServer):
         import cv2  # noqa: F401
 
         self.annotator = annotator
+        self.token = secrets.token_urlsafe(24)  # the page carries it; every write must send it back
         self.assets = _load_assets()
+        self.assets["index.html"] = self.assets["index.html"].replace(
+            b"<head>\n", b'<head>\n<meta name="dppipe-token" content="' + self.token.encode() + b'">\n', 1)
         self.log = log
         super().__init__((host, port), Handler)
         self.host = host
@@ -124,6 +136,7 @@ class Handler(BaseHTTPRequestHandler):
     server: AnnotatorServer
     protocol_version = "HTTP/1.1"
     disable_nagle_algorithm = True  # headers and body go out at once, no 40 ms delayed-ACK stalls
+    timeout = TIMEOUT_S  # the socket's: a client that stalls mid-request is dropped
     server_version = "dppipe-annotate"
     sys_version = ""
 
@@ -140,6 +153,8 @@ class Handler(BaseHTTPRequestHandler):
         self.send_header("X-Content-Type-Options", "nosniff")
         self.send_header("Content-Security-Policy", "default-src 'self'; frame-ancestors 'none'")
         self.send_header("Cache-Control", "max-age=3600" if cache else "no-store")
+        if self.close_connection:
+            self.send_header("Connection", "close")
         self.end_headers()
         if self.command != "HEAD":
             self.wfile.write(body)
@@ -148,7 +163,18 @@ class Handler(BaseHTTPRequestHandler):
         self._send(status, json.dumps(obj).encode(), "application/json")
 
     def _error(self, status: int, message: str) -> None:
+        # close after every error: whatever of the request was not read (a body sent with a refused
+        # request) must never be read as the next request on this connection
+        self.close_connection = True
         self._json({"error": message}, status)
+
+    def _same_origin(self) -> bool:
+        """The browser's own word on where a request comes from, where it gives one."""
+        origin = self.headers.get("Origin")
+        if origin is not None and urlsplit(origin).netloc != (self.headers.get("Host") or ""):
+            return False
+        site = self.headers.get("Sec-Fetch-Site")
+        return site is None or site in ("same-origin", "none")
 
     def _route(self, table) -> tuple[str, dict[str, str]] | None:
         path = urlsplit(self.path).path
@@ -217,15 +243,24 @@ class Handler(BaseHTTPRequestHandler):
             return self._error(HTTPStatus.NOT_FOUND, "no such route")
         if (self.headers.get("Content-Type") or "").split(";")[0].strip() != "application/json":
             return self._error(HTTPStatus.UNSUPPORTED_MEDIA_TYPE, "send labels as application/json")
+        if not self._same_origin():
+            return self._error(HTTPStatus.FORBIDDEN, "cross-site request")
+        if not hmac.compare_digest((self.headers.get(TOKEN_HEADER) or "").encode(), self.server.token.encode()):
+            return self._error(HTTPStatus.FORBIDDEN, f"missing or wrong {TOKEN_HEADER} (reload the page)")
         try:
             n = int(self.headers.get("Content-Length") or 0)
         except ValueError:
             n = -1
         if not 0 < n <= MAX_BODY:
             return self._error(HTTPStatus.BAD_REQUEST, f"body must be 1..{MAX_BODY} bytes of JSON")
+        raw = self.rfile.read(n)
+        if len(raw) < n:
+            return self._error(HTTPStatus.BAD_REQUEST, f"body ended after {len(raw)} of {n} bytes")
+        if _json_depth(raw) > JSON_MAX_DEPTH:
+            return self._error(HTTPStatus.BAD_REQUEST, f"JSON nested deeper than {JSON_MAX_DEPTH}")
         try:
-            body = json.loads(self.rfile.read(n))
-        except (json.JSONDecodeError, UnicodeDecodeError):
+            body = json.loads(raw)
+        except (json.JSONDecodeError, UnicodeDecodeError, RecursionError):
             return self._error(HTTPStatus.BAD_REQUEST, "body is not valid JSON")
         ep = hit[1]["ep"]
         if ep not in {e["episode"] for e in self.server.annotator.episodes()}:
@@ -238,6 +273,28 @@ class Handler(BaseHTTPRequestHandler):
             return self._error(HTTPStatus.UNPROCESSABLE_ENTITY, str(exc))
         entry = self.server.annotator.entry(ep)
         return self._json({"key": key, "state": entry.state, "next": self.server.annotator.next_episode(ep)})
+
+
+def _json_depth(raw: bytes) -> int:
+    """The deepest bracket nesting of a JSON text (outside strings), without parsing it."""
+    depth = deepest = 0
+    in_str = esc = False
+    for b in raw:
+        if in_str:
+            if esc:
+                esc = False
+            elif b == 0x5C:  # backslash
+                esc = True
+            elif b == 0x22:  # quote
+                in_str = False
+        elif b == 0x22:
+            in_str = True
+        elif b in (0x5B, 0x7B):  # [ {
+            depth += 1
+            deepest = max(deepest, depth)
+        elif b in (0x5D, 0x7D):
+            depth -= 1
+    return deepest
 
 
 def make_server(

@@ -359,13 +359,19 @@ window.addEventListener("mouseup", () => { S.drag = null; });
 
 // --- saving --------------------------------------------------------------------------------------
 
+// the server's per-session token, in the page it served: every write sends it back (no cross-site writes)
+function pageToken() {
+  const m = document.querySelector('meta[name="dppipe-token"]');
+  return m ? m.content : "";
+}
+
 async function save() {
   if (!S.ep) return null;
   const ep = S.ep;
   status("saving…");
   const r = await fetch("/api/episodes/" + encodeURIComponent(ep) + "/labels", {
     method: "POST",
-    headers: { "Content-Type": "application/json" },
+    headers: { "Content-Type": "application/json", "X-Dppipe-Token": pageToken() },
     body: JSON.stringify({ intervals: toIntervals(S.labels, S.T) }),
   });
   const out = await r.json();
