@@ -113,8 +113,11 @@ def plot(rows: list[dict], path: Path) -> None:
         hi = np.array([r["ci95"][1] for r in rs])
         ax.errorbar(n, p, yerr=[p - lo, hi - p], marker="o", capsize=4, label=arch)
         bx.plot(n, [r["val_l1_mm"] for r in rs], marker="o", label=f"{arch} held-out rollout L1")
+    ns = sorted({r["n"] for r in rows})
     for a in (ax, bx):
         a.set_xscale("log")
+        a.set_xticks(ns, [str(n) for n in ns])
+        a.minorticks_off()
         a.set_xlabel("demonstrations per object")
         a.grid(alpha=0.3)
         a.legend()
