@@ -50,11 +50,19 @@ def ints(text: str) -> list[int]:
     return [int(x) for x in text.split(",") if x.strip()]
 
 
+def episode_index(folder: Path) -> int:
+    """A synthesized episode's index, the number its name ends with (`pick-place_ball_0002` -> 2): the
+    nested subsets are the first episodes in this order (by name they would be one object's first)."""
+    tail = folder.name.rsplit("_", 1)[-1]
+    return int(tail) if tail.isdigit() else 10**9
+
+
 def synth(folder: Path, episodes: int, diverse: bool, seed: int, resolution) -> list[Path]:
     """`episodes` synthesized demonstrations in `folder` (reused when a run left them there)."""
     from dppipe.sim.synth import synthesize
 
-    have = sorted(p for p in folder.iterdir() if (p / "ground_truth.zarr").is_dir()) if folder.is_dir() else []
+    have = sorted((p for p in folder.iterdir() if (p / "ground_truth.zarr").is_dir()), key=episode_index) \
+        if folder.is_dir() else []
     meta = folder / "synth.json"
     if meta.is_file() and len(have) >= episodes:
         old = json.loads(meta.read_text())
@@ -147,6 +155,8 @@ def main() -> None:
     ap.add_argument("--pretrain-steps", type=int, help="pretraining steps (default 5000; quick 20)")
     ap.add_argument("--eval-every", type=int, help="steps between held-out evaluations (default 500; quick 10)")
     ap.add_argument("--patience", type=int, default=4, help="evaluations without a better held-out loss before stopping")
+    ap.add_argument("--keep", choices=("best", "last"), default="best",
+                    help="an early-stopped run's weights: its best held-out loss's, or its last (docs/closed_loop.md)")
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--lr", type=float, default=5e-4)
     ap.add_argument("--hand-token", choices=("human", "robot"), default="human",
@@ -207,12 +217,13 @@ def main() -> None:
 
     def finetune(n: int, m: int):
         """dpp fine-tuned on n demonstrations per object from a pretraining on m episodes (0: none)."""
-        name = f"ft-n{n}-pre{m}-{args.hand_token}"
+        name = f"ft-n{n}-pre{m}-{args.hand_token}" + ("-last" if args.keep == "last" else "")
         out = work / "ckpt" / name
         if not (out / "policy.safetensors").is_file():
             arrays = datasets(demos[: 5 * n], True, 0.1 if n > 1 else 0.0, work / "lifted", True)
             init = pretrain(m) if m else None  # fine-tuning keeps the pretrained model's normalisation
-            es = dict(eval_every=eval_every, patience=args.patience) if np.asarray(arrays["is_val"]).any() else {}
+            es = (dict(eval_every=eval_every, patience=args.patience, restore_best=args.keep == "best")
+                  if np.asarray(arrays["is_val"]).any() else {})
             t0 = time.perf_counter()
             r = train(arrays, out, stage="finetune", arch="dpp", init=init, sizes=None if init else sizes,
                       steps=max_steps, hand_token=args.hand_token, **es, **opt)
@@ -240,7 +251,8 @@ def main() -> None:
                     lifted_20mm_fraction=round(prog["lifted_20mm_fraction"], 3),
                     s_per_trial=round((time.perf_counter() - t0) / n, 1))
 
-    common = dict(route="ground-truth", hand_token=args.hand_token, hand_history=args.hand_history, model=sizes, batch_size=opt["batch_size"],
+    common = dict(route="ground-truth", hand_token=args.hand_token, hand_history=args.hand_history, keep=args.keep,
+                  model=sizes, batch_size=opt["batch_size"],
                   lr=opt["lr"], max_steps=max_steps, eval_every=eval_every, patience=args.patience,
                   pretrain_steps=pre_steps, trials_per_cell=args.trials, cells=list(cells), objects=list(objects),
                   timeout_s=timeout, resolution=list(res), load_avg_start=round(load, 2))

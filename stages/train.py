@@ -110,6 +110,11 @@ class Params(Frozen):
         "the run stops and keeps its best weights; needs eval_every and held-out episodes (0: all steps run)."
     )
 
+    restore_best: bool = Field(
+        True, description="Early stopping: keep the weights of the best held-out loss (true) or the last ones "
+        "(false; an offline loss can rank closed-loop behaviour badly, see docs/closed_loop.md)."
+    )
+
     # --- bookkeeping ---
     checkpoint_every: int = Field(500, ge=1, description="Steps between resumable states.")
     val_samples: int = Field(512, ge=1, description="Held-out samples for the final val metrics.")

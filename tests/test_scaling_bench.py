@@ -32,3 +32,16 @@ def test_scaling_bench_smallest_setting_prints_every_figure(tmp_path):
     assert (tmp_path / "scaling.png").stat().st_size > 5000
     rows = json.loads((tmp_path / "scaling.json").read_text())["rows"]
     assert {(r["arch"], r["n"]) for r in rows} == {("dpp", 1), ("no-pretrain", 1)}
+
+
+def test_nested_sets_take_episodes_in_index_order_not_by_name(tmp_path):
+    sys.path.insert(0, str(ROOT))
+    from bench.scaling import episode_index
+
+    names = ["pick-place_ball_0002", "pick-place_ball_0007", "pick-place_bottle_0000", "pick-place_box_0001",
+             "pick-place_towel_0003", "pick-place_teddy_0004", "diverse_push_box_00011"]
+    order = [p.name for p in sorted((tmp_path / n for n in names), key=episode_index)]
+    # the first five are one per object (by name they were two balls, a bottle, a box and a teddy)
+    assert order[:5] == ["pick-place_bottle_0000", "pick-place_box_0001", "pick-place_ball_0002",
+                         "pick-place_towel_0003", "pick-place_teddy_0004"]
+    assert order[-1] == "diverse_push_box_00011"

@@ -336,3 +336,18 @@ def test_patience_needs_evaluations(tmp_path):
     arrays = make_arrays(n=2, T=12, val_fraction=0.5)[0]
     with pytest.raises(ConfigError, match="needs eval_every"):
         train(arrays, tmp_path, sizes=TINY, steps=5, patience=2)
+
+
+def test_early_stopping_can_keep_the_last_weights(tmp_path):
+    arrays = make_arrays(n=6, T=24, val_fraction=0.34, seed=5)[0]
+    kw = dict(stage="pretrain", arch="dpp", sizes=TINY, steps=2000, lr=2e-2, warmup_steps=5, eval_every=10, patience=3,
+              val_samples=64, **{k: v for k, v in FAST.items() if k != "val_samples"})
+    last = train(arrays, tmp_path / "last", restore_best=False, **kw)
+    best = train(arrays, tmp_path / "best", **kw)
+    assert last.metrics["steps"] == best.metrics["steps"] < 2000  # the same run, stopped at the same step
+    val = PolicyDataset(arrays, split="val", horizon=8)
+    ev_last = evaluate(load_policy(tmp_path / "last"), val, n_samples=64)
+    ev_best = evaluate(load_policy(tmp_path / "best"), val, n_samples=64)
+    assert ev_best["val_l1_tf"] == pytest.approx(best.metrics["best_val_l1_tf"], rel=1e-5)
+    assert ev_last["val_l1_tf"] > ev_best["val_l1_tf"]  # the last evaluation was not the best one
+    assert ev_last["val_l1_tf"] == pytest.approx(last.history["val_l1_tf"][-1], rel=1e-5)

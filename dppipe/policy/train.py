@@ -58,6 +58,10 @@ class TrainConfig:
     # early stopping: after this many evaluations (every eval_every steps) without a new best held-out
     # loss (teacher-forced L1), the run stops and keeps the best weights; 0: every step runs
     patience: int = 0
+    # what an early-stopped run keeps: the weights of its best held-out loss (true) or its last (false).
+    # The held-out loss is an offline one: on 4 demonstrations per object its best weights (step 1,000)
+    # never lifted an object in closed loop where the last (step 3,000) succeeded in 16 of 40
+    restore_best: bool = True
     val_samples: int = 512
     # Gaussian noise on the hand input tokens (the observed hand and, for the causal archs, the
     # teacher-forced future hands), std in normalisation units (the keypoint scale, ~9 cm on pick and
@@ -504,7 +508,7 @@ def train(
                 writer.close()
             return TrainResult(out, out / WEIGHTS, {}, {"stopped_at": step})
     save_state()
-    if tc.patience and best["model"] is not None:  # the weights of the best held-out loss
+    if tc.patience and tc.restore_best and best["model"] is not None:  # the weights of the best held-out loss
         model.load_state_dict(best["model"])
 
     metrics: dict[str, Any] = {"steps": step, "precision": precision, "n_params": model.n_params(),
