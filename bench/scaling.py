@@ -5,7 +5,8 @@ and depth maps, deploy perceiving through the rendered depth: the policy and the
 extraction's errors), for each number of demonstrations per object in `--demos` and each method in
 `--archs` (dpp: pretrained on the diverse corpus, then fine-tuned; no-pretrain: fine-tuned from scratch),
 a policy is trained until its held-out loss stops falling (evaluations every `--eval-every` steps, stopping
-after `--patience` without a new best, at most `--max-steps`; the best weights are kept) and tried in the
+after `--patience` without a new best, at most `--max-steps`; `--keep` last (the default) or best weights:
+the best held-out loss's weights were far worse policies, docs/closed_loop.md) and tried in the
 simulated world with the paper's protocol. Then, at the largest task set, dpp with pretraining corpora of
 `--pretrain-sizes` episodes (0: no-pretrain).
 
@@ -155,7 +156,7 @@ def main() -> None:
     ap.add_argument("--pretrain-steps", type=int, help="pretraining steps (default 5000; quick 20)")
     ap.add_argument("--eval-every", type=int, help="steps between held-out evaluations (default 500; quick 10)")
     ap.add_argument("--patience", type=int, default=4, help="evaluations without a better held-out loss before stopping")
-    ap.add_argument("--keep", choices=("best", "last"), default="best",
+    ap.add_argument("--keep", choices=("best", "last"), default="last",
                     help="an early-stopped run's weights: its best held-out loss's, or its last (docs/closed_loop.md)")
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--lr", type=float, default=5e-4)
