@@ -509,8 +509,6 @@ def gc_cmd(
 
     With no ref in the store it would remove every artifact: it refuses unless --all is given. Without
     --dry-run it asks for confirmation on a terminal (--yes skips the question)."""
-    import sys
-
     from dppipe.verify import gc_store
 
     st = _store(store)

@@ -18,14 +18,14 @@ the simulated scene (`dppipe.sim.world.Camera`, or `T_scene_from_cam`) and the m
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Literal
 
 import numpy as np
 from pydantic import Field, field_validator
 
-from dppipe.errors import ConfigError, StageError
+from dppipe.errors import StageError
 from dppipe.manifest import Backend, Frozen, sha256_hex
+from dppipe.robot.manifest import resolve_robot_path
 from dppipe.stage import ArraySpec, Context, Outputs, Slot, Stage, register
 
 DEFAULT_ROBOT = "manifests/robots/openarm_inspire.yaml"
@@ -74,16 +74,6 @@ class Params(Frozen):
             reach_tolerance_m=self.reach_tolerance_m,
             restarts=self.restarts,
         )
-
-
-def resolve_robot_path(path: str) -> Path:
-    """The manifest file: absolute, else relative to the working directory, else to the project root."""
-    p = Path(path)
-    candidates = [p] if p.is_absolute() else [Path.cwd() / p, Path(__file__).resolve().parents[1] / p]
-    for c in candidates:
-        if c.is_file():
-            return c
-    raise ConfigError(f"ik_retarget: robot manifest '{path}' not found (looked at {', '.join(map(str, candidates))})")
 
 
 def robot_digest(path: str) -> str:

@@ -160,7 +160,6 @@ class PolicyDataset:
             if rk.shape != self.kp.shape:
                 raise ConfigError(f"robot_keypoints have {rk.shape[0]} frames, keypoints {self.kp.shape[0]}")
             self.kp_obs = np.where(np.isfinite(rk).all(1, keepdims=True), rk, self.kp)  # unknown: the human hand
-        self.hand_token = hand_token
         emb = np.asarray(arrays["text_emb"], np.float32)
         self.emb = np.concatenate([emb, np.zeros((1, emb.shape[1]), np.float32)])  # row -1 = zeros
         X = np.asarray(arrays["T_world_from_cam"], np.float32)

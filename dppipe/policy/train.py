@@ -554,16 +554,11 @@ def robot_keypoints(arrays: Mapping[str, np.ndarray], robot: str) -> np.ndarray:
     IK settings), the keypoints in the simulated world's camera frame (the frame deploy works in)."""
     from dppipe.robot.ik import IKConfig, robot_view
     from dppipe.robot.kinematics import RobotKinematics
+    from dppipe.robot.manifest import resolve_robot_path
     from dppipe.sim.deploy import DeployConfig
-    from dppipe.sim.env import ROOT
     from dppipe.sim.world import Camera
 
-    path = Path(robot)
-    if not path.is_absolute() and not path.is_file():
-        path = ROOT / path  # relative to the project, like the manifests it names
-    if not path.is_file():
-        raise ConfigError(f"hand_token 'robot': robot manifest '{robot}' not found")
-    kin = RobotKinematics.load(path)
+    kin = RobotKinematics.load(resolve_robot_path(robot))
     d = DeployConfig()
     cfg = IKConfig(iterations=d.ik_iterations, polish_iterations=d.ik_polish_iterations)
     return robot_view(np.asarray(arrays["keypoints"]), kin, kin.T_base_from_camera(Camera().T_mj_from_cam()),

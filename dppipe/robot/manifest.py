@@ -91,3 +91,15 @@ def load_robot(path: str | Path) -> tuple[RobotManifest, Path]:
     if not model.exists():
         raise ConfigError(f"{path}: model file '{robot.model}' not found (looked at {model})")
     return robot, model
+
+
+def resolve_robot_path(path: str | Path) -> Path:
+    """A robot manifest named in params: absolute, else relative to the working directory, else to the
+    project root (where the shipped manifests live)."""
+    p = Path(path)
+    root = Path(__file__).resolve().parents[2]
+    candidates = [p] if p.is_absolute() else [Path.cwd() / p, root / p]
+    for c in candidates:
+        if c.is_file():
+            return c
+    raise ConfigError(f"robot manifest '{path}' not found (looked at {', '.join(map(str, candidates))})")

@@ -485,6 +485,7 @@ class _Robot:
         self.residuals: list[float] = []
         self.errors: list[float] = []
         self.offset = np.zeros((6, 3))  # camera frame: the last IK target minus the FK of its solution
+        self._R_cam_from_base = np.linalg.inv(self.T_base_from_cam)[:3, :3]
         self.env = env
         self._last_target = None
 
@@ -499,10 +500,8 @@ class _Robot:
         res = self.ik.last_residual
         if np.isfinite(res).any():
             self.residuals.append(float(np.nanmax(res)))
-        off = getattr(self.ik, "last_offset", None)
-        if off is not None:  # into the camera frame (a rotation: offsets are differences of points)
-            off = np.nan_to_num(off) @ np.linalg.inv(self.T_base_from_cam)[:3, :3].T
-            self.offset = off
+        # into the camera frame (a rotation: offsets are differences of points)
+        self.offset = np.nan_to_num(self.ik.last_offset) @ self._R_cam_from_base.T
         if bits is not None:
             return self.inject.update_bits(bits, self.q)
         return self.q.copy()
