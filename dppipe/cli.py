@@ -550,6 +550,7 @@ def synth_cmd(
     seed: Annotated[int, typer.Option(help="Same seed, same bytes.")] = 0,
     diverse: Annotated[bool, typer.Option(help="A pretraining corpus of many shapes and tasks.")] = False,
     resolution: Annotated[str, typer.Option(help="WxH of one view.")] = "640x360",
+    attempts: Annotated[int, typer.Option(min=1, help="Runs of a pick whose grasp fails, each with a fresh draw of its script.")] = 4,
 ):
     """Film human-hand demonstrations in the simulated world as ordinary stereo videos with ground truth."""
     from dppipe.sim.synth import synthesize
@@ -559,8 +560,9 @@ def synth_cmd(
     except ValueError:
         raise DppipeError(f"--resolution must look like 640x360, got '{resolution}'") from None
     dirs = synthesize(out, task=task, objects=[o.strip() for o in objects.split(",") if o.strip()], episodes=episodes,
-                      seed=seed, diverse=diverse, resolution=(w, h))
-    typer.echo(f"wrote {len(dirs)} episodes to {out}")
+                      seed=seed, diverse=diverse, resolution=(w, h), attempts=attempts)
+    failed = [d.name for d in dirs if not json.loads((d / "episode.json").read_text()).get("meta", {}).get("success", True)]
+    typer.echo(f"wrote {len(dirs)} episodes to {out}" + (f"; {len(failed)} failed every attempt: {', '.join(failed)}" if failed else ""))
 
 
 @app.command("demo")

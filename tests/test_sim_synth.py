@@ -115,3 +115,75 @@ def test_fingers_close_until_they_touch_or_stay_clear(ball_episode):
     # one contact per finger and grasp: no flicker, no touching again while the hand opens and leaves
     starts = (np.diff(contacts.astype(int), axis=0) == 1).sum(0) + contacts[0]
     assert (starts <= 1).all(), starts
+
+
+def _ball_demo():
+    from dppipe.sim.synth import Demo, HumanHand, plan_episode
+    from dppipe.sim import world as W
+
+    plan = plan_episode(0, "pick-place", ["ball"], 1, False)
+    scene = W.Scene(plan.placements, agent="human", appearance=plan.appearance, camera=W.Camera(32, 18),
+                    human=HumanHand())
+    return Demo(scene, render=False)
+
+
+def test_the_hold_needs_the_thumb_and_lets_go_when_it_slips(monkeypatch):
+    """The weld that stands in for skin friction engages only on an opposed grasp (thumb and a finger);
+    fingers alone carry nothing, and a hold whose thumb has lost the object for longer than the grace
+    period lets go (the grasp slipped), except while the hand is opening."""
+    from dppipe.sim.synth import THUMB_GRACE_S
+
+    demo = _ball_demo()
+    eq = demo.hold_eq
+    touching = {"c": np.array([0, 1, 1, 1, 0], np.uint8)}
+    monkeypatch.setattr(demo, "contacts", lambda: touching["c"].copy())
+    assert not demo.grip(True, 0.01) and not demo.data.eq_active[eq]  # fingers only: no hold
+    touching["c"] = np.array([1, 1, 0, 0, 0], np.uint8)
+    assert demo.grip(True, 0.01) and demo.data.eq_active[eq]  # thumb opposes the index
+    touching["c"] = np.array([0, 1, 1, 0, 0], np.uint8)  # the thumb slides off
+    steps = int(THUMB_GRACE_S / 0.01)
+    assert all(demo.grip(True, 0.01) for _ in range(steps - 1))  # within the grace period it holds
+    for _ in range(3):
+        demo.grip(True, 0.01)
+    assert not demo.data.eq_active[eq] and demo.slipped
+    touching["c"] = np.array([1, 1, 1, 0, 0], np.uint8)
+    assert not demo.grip(True, 0.01)  # a slipped grasp does not re-engage
+    demo2 = _ball_demo()
+    monkeypatch.setattr(demo2, "contacts", lambda: touching["c"].copy())
+    touching["c"] = np.array([1, 1, 0, 0, 0], np.uint8)
+    assert demo2.grip(True, 0.01)
+    touching["c"] = np.array([0, 0, 0, 0, 0], np.uint8)  # letting go: the hand opens, the weld loosens
+    assert all(demo2.grip(True, 0.01, opening=True) for _ in range(3 * steps)) and not demo2.slipped
+    assert not demo2.grip(False) and not demo2.data.eq_active[demo2.hold_eq]
+
+
+def test_a_failed_pick_is_drawn_again(tmp_path, monkeypatch):
+    """synthesize retries a failed pick with a fresh draw of its script (attempt k seeds the script's
+    generator), and writes the last attempt with its outcome when every attempt fails."""
+    import dppipe.sim.synth as S
+
+    seen = []
+    real = S.run_plan
+
+    def flaky(plan, resolution, render=True, seed=0, on_frame=None, attempt=0):
+        demo, rec, ok = real(plan, resolution, render=render, seed=seed, attempt=attempt)
+        seen.append(attempt)
+        return demo, rec, ok and attempt >= 1
+
+    monkeypatch.setattr(S, "run_plan", flaky)
+    ep = S.synthesize(tmp_path / "a", objects=["ball"], episodes=1, seed=1, resolution=(32, 18))[0]
+    g = zarr.open_group(str(ep / "ground_truth.zarr"), mode="r")
+    assert seen == [0, 1] and g.attrs["attempt"] == 1 and g.attrs["success"] is True
+    seen.clear()
+
+    def always_fails(plan, resolution, render=True, seed=0, on_frame=None, attempt=0):
+        demo, rec, _ = real(plan, resolution, render=render, seed=seed, attempt=attempt)
+        seen.append(attempt)
+        return demo, rec, False
+
+    monkeypatch.setattr(S, "run_plan", always_fails)
+    ep = S.synthesize(tmp_path / "b", objects=["ball"], episodes=1, seed=1, resolution=(32, 18), attempts=2)[0]
+    g = zarr.open_group(str(ep / "ground_truth.zarr"), mode="r")
+    assert seen == [0, 1] and g.attrs["attempt"] == 1 and g.attrs["success"] is False
+    with pytest.raises(Exception, match="attempts"):
+        S.synthesize(tmp_path / "c", objects=["ball"], episodes=1, attempts=0)

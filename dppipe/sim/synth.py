@@ -24,10 +24,15 @@ the target and then keeps pressing there; a finger that finds nothing within its
 the edge of a ball, the pinky under a teddy) takes no part in the grasp and stays curled in, centimetres
 clear of the object. So the ground-truth contacts are what a person would mark: the fingertips that
 hold the target, from when each meets it until the hand opens, and none that merely hover near it. The hand is kinematic (a mocap wrist, position-controlled fingers) and its contacts are
-real MuJoCo contacts, but the grasp is *assisted*: while the closed hand touches the target with at
-least two digits, a weld between palm and target holds it (switched off as the hand opens; see
-`Demo.grip`). Friction alone does not hold objects in this rigid-capsule hand reliably; the robot's
-oracle, by contrast, holds by friction alone. `diverse=True` makes a pretraining corpus instead: novel object variants and the tasks
+real MuJoCo contacts, but the grasp is *assisted*: while the closed hand holds the target in an opposed
+grasp (the thumb and at least one finger touching it), a weld between palm and target holds it (see
+`Demo.grip`); it lets go when the hand opens, or when the thumb has lost the target for `THUMB_GRACE_S`
+(the grasp slipped: the object falls and the demonstration fails). Friction alone does not hold objects
+in this rigid-capsule hand reliably; the robot's oracle, by contrast, holds by friction alone. A hold
+without the thumb would carry the object on fingers alone, which no robot hand can copy: demonstrations
+like that are not written. A pick whose grasp fails is tried again from the same scene with a fresh draw
+of the script (up to `attempts` times; the episode's `attempt` attr says which draw it is), as a person
+would try again; one that fails every time is written with `success` false. `diverse=True` makes a pretraining corpus instead: novel object variants and the tasks
 reach, grasp (lift and put back), push and place-at-a-random-spot, each with its caption. The same seed
 gives the same bytes.
 """
@@ -55,6 +60,7 @@ GRASP_POINT = {  # grasp point above the object's centre (m), minimum grasp heig
 }
 SQUEEZE = {"box": "x", "teddy": "y", "towel": "y"}
 HOLD_TIMECONST = 0.02  # the grip weld's stiffness (s); it loosens to 0.5 s while the hand opens
+THUMB_GRACE_S = 0.1  # a hold whose thumb has not touched the target for this long has slipped
 
 
 def _quat(R: np.ndarray) -> np.ndarray:
@@ -426,6 +432,8 @@ class Demo:
         self.finger_geoms = [set(np.nonzero(m.geom_bodyid == m.body(f"hh_{f}3").id)[0].tolist()) for f in FINGERS]
         self.T = scene.camera.T_cam_from_mj()
         self.hold_eq = m.equality("hold").id
+        self._thumb_off_s = 0.0
+        self.slipped = False  # the grasp's weld let go because the thumb lost the target
         self.renderer = _StereoRenderer(m, scene.camera.width, scene.camera.height) if render else None
         self.opt = mujoco.MjvOption()
         self.opt.geomgroup[3] = 0  # hide the collision capsules under the skin
@@ -444,20 +452,30 @@ class Demo:
             if k in self.act:
                 d.ctrl[self.act[k]] = v
 
-    def grip(self, on: bool) -> bool:
+    def grip(self, on: bool, dt: float = 0.0, opening: bool = False) -> bool:
         """Hold the target in the hand. Skin friction and compliance, which rigid capsules lack, are stood
-        in for by a weld between palm and target, switched on only while the closed hand touches the
-        target with at least two digits, and off when the hand opens."""
+        in for by a weld between palm and target, switched on only while the closed hand holds the target
+        in an opposed grasp (the thumb and at least one finger touch it), and off when the hand opens. A
+        weld whose thumb has not touched the target for `THUMB_GRACE_S` (`dt` seconds pass per call)
+        lets go: a grasp that slipped drops the object, as it would from a person's hand. While the hand
+        is `opening` (letting go) the weld loosens instead (see `Demo.run`)."""
         m, d = self.model, self.data
         eq = self.hold_eq
         if not on:
             d.eq_active[eq] = 0
+            self._thumb_off_s = 0.0
             return False
-        if d.eq_active[eq]:
-            return True
         c = self.contacts()
-        if c.sum() < 2:
+        if d.eq_active[eq]:
+            self._thumb_off_s = 0.0 if c[0] or opening else self._thumb_off_s + dt
+            if self._thumb_off_s <= THUMB_GRACE_S:
+                return True
+            d.eq_active[eq] = 0
+            self.slipped = True
             return False
+        if self.slipped or not (c[0] and c[1:].any()):
+            return False
+        self._thumb_off_s = 0.0
         b1, b2 = m.body("hh_palm").id, m.body(self.target).id
         R1 = d.xmat[b1].reshape(3, 3)
         rel = R1.T @ (d.xpos[b2] - d.xpos[b1])
@@ -533,7 +551,7 @@ class Demo:
                 h = closing.targets(segs[i], t - bounds[i], h, now, d.qpos, TIMESTEP)
                 self.set_hand(p, q, h)
                 if k == 0:
-                    self.grip(segs[i].hold)
+                    self.grip(segs[i].hold, STEPS_PER_FRAME * TIMESTEP, opening=segs[i].soften)
                     s_rel = (t - bounds[i]) / max(segs[i].duration, 1e-9) if segs[i].soften else 0.0
                     m.eq_solref[self.hold_eq, 0] = HOLD_TIMECONST + s_rel * (0.5 - HOLD_TIMECONST)
                 mj.mj_step(m, d)
@@ -637,14 +655,15 @@ def _colour_word(rgba) -> str:
 
 
 def run_plan(plan: EpisodePlan, resolution=(640, 360), render: bool = True, seed: int = 0,
-             on_frame: Callable | None = None):
-    """Run one planned episode; returns (demo, recording, success)."""
+             on_frame: Callable | None = None, attempt: int = 0):
+    """Run one planned episode; returns (demo, recording, success). `attempt` > 0 draws the script afresh
+    (the same scene: objects, placements, appearance)."""
     camera = W.Camera(width=resolution[0], height=resolution[1])
     scene = W.Scene(plan.placements, agent="human", appearance=plan.appearance, camera=camera, human=HumanHand())
     demo = Demo(scene, render=render)
     import zlib
 
-    rng = np.random.default_rng([seed, zlib.crc32(plan.name.encode())])
+    rng = np.random.default_rng([seed, zlib.crc32(plan.name.encode())] + ([attempt] if attempt else []))
     m, d = demo.model, demo.data
     import mujoco
 
@@ -679,7 +698,8 @@ def run_plan(plan: EpisodePlan, resolution=(640, 360), render: bool = True, seed
     return demo, rec, bool(ok)
 
 
-def write_episode(out_dir: Path, plan: EpisodePlan, demo: Demo, rec: dict, success: bool, seed: int) -> Path:
+def write_episode(out_dir: Path, plan: EpisodePlan, demo: Demo, rec: dict, success: bool, seed: int,
+                  attempt: int = 0) -> Path:
     import zarr
 
     from dppipe.io.sidecar import Prompt, Sidecar
@@ -701,7 +721,7 @@ def write_episode(out_dir: Path, plan: EpisodePlan, demo: Demo, rec: dict, succe
     sc = Sidecar(layout="stereo_pair", files={"left": "left.mp4", "right": "right.mp4"}, instruction=plan.instruction,
                  objects=[*demo.names, W.CONTAINER_NAME] if plan.kind == "pick-place" else list(demo.names),
                  prompts=prompts, meta={"source": "dppipe.sim.synth", "task": plan.kind, "seed": seed,
-                                        "success": success}, **cam.sidecar_fields())
+                                        "success": success, "attempt": attempt}, **cam.sidecar_fields())
     write_sidecar(ep / "episode.json", sc)
     joints = np.asarray(rec["joints"], np.float32)
     g = zarr.open_group(str(ep / "ground_truth.zarr"), mode="w")
@@ -723,15 +743,17 @@ def write_episode(out_dir: Path, plan: EpisodePlan, demo: Demo, rec: dict, succe
         chunks = (min(T, 30),) + a.shape[1:] if a.ndim > 1 and k in ("masks", "depth_mm") else a.shape
         g.create_array(k, data=a, chunks=chunks, compressors=comp)
     g.attrs.update({"names": demo.names, "target": demo.target, "instruction": plan.instruction, "task": plan.kind,
-                    "cell": plan.cell, "success": success, "fps": FPS, "image_size": [Wd, H],
+                    "cell": plan.cell, "success": success, "attempt": attempt, "fps": FPS, "image_size": [Wd, H],
                     "frame": "left camera (OpenCV), = world", "depth_scale_m": 0.001})
     return ep
 
 
 def synthesize(out_dir, task: str = "pick-place", objects=("bottle", "box", "ball", "towel", "teddy"), episodes: int = 1,
                seed: int = 0, diverse: bool = False, resolution: tuple[int, int] = (640, 360),
-               progress: Callable[[int, int, str], None] | None = None) -> list[Path]:
-    """Write `episodes` demonstrations into `out_dir`; returns their folders. See the module docstring."""
+               progress: Callable[[int, int, str], None] | None = None, attempts: int = 4) -> list[Path]:
+    """Write `episodes` demonstrations into `out_dir`; returns their folders. See the module docstring.
+    A pick (pick-place, grasp, place) that fails is run again with a fresh draw of its script, up to
+    `attempts` runs in all; the last one is written whatever its outcome."""
     from dppipe.errors import ConfigError
 
     objects = list(objects)
@@ -740,6 +762,8 @@ def synthesize(out_dir, task: str = "pick-place", objects=("bottle", "box", "bal
         raise ConfigError(f"unknown objects {bad}; known: {', '.join(W.CATEGORIES)}")
     if not objects:
         raise ConfigError("synthesize needs at least one object")
+    if attempts < 1:
+        raise ConfigError(f"synthesize: attempts must be >= 1, got {attempts}")
     w, h = resolution
     if w % 2 or h % 2 or w < 16 or h < 16:
         raise ConfigError(f"resolution must be even and at least 16x16, got {w}x{h}")
@@ -748,9 +772,14 @@ def synthesize(out_dir, task: str = "pick-place", objects=("bottle", "box", "bal
     done = []
     for i in range(episodes):
         plan = plan_episode(i, task, objects, seed, diverse)
-        demo, rec, ok = run_plan(plan, resolution, render=True, seed=seed)
+        tries = attempts if plan.kind in ("pick-place", "grasp", "place") else 1
+        for attempt in range(tries):
+            demo, rec, ok = run_plan(plan, resolution, render=True, seed=seed, attempt=attempt)
+            if ok or attempt == tries - 1:
+                break
+            demo.close()
         try:
-            done.append(write_episode(out_dir, plan, demo, rec, ok, seed))
+            done.append(write_episode(out_dir, plan, demo, rec, ok, seed, attempt))
         finally:
             demo.close()
         if progress:
