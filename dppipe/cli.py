@@ -7,7 +7,6 @@ exit code 1; anything else is a bug and shows its traceback.
 from __future__ import annotations
 
 import json
-import os
 import sys
 from pathlib import Path
 from typing import Annotated, Optional
@@ -222,7 +221,24 @@ def _stage_command(targets: list[str], sources: Path | None, manifest: Path | No
     pipe = _override(pipe, override_steps or targets, {k: v for k, v in (overrides or {}).items() if v is not None})
     summary = _run_pipeline(_subpipeline(pipe, targets), base, store or None,
                             Path(sources).resolve() if sources else None, workers)
+    _name_results(summary, [pipe.step(t).step_id for t in targets])
     return summary
+
+
+def _name_results(summary, targets: list[str]) -> None:
+    """Leave a ref to every result a stage command made (`<step>/<episode>`, or `<step>` for a set step
+    that names no ref of its own), so `gc` keeps what the user asked for."""
+    if not summary.plan.items:
+        return
+    store = summary.plan.store
+    for it in summary.plan.items:
+        sid = it.step.step_id
+        key = summary.keys.get((sid, it.episode))
+        if sid not in targets or key is None or (it.episode is None and it.step.ref):
+            continue
+        name = f"{sid}/{it.episode}" if it.episode else sid
+        if store.get_ref(name) != (it.stage.name, key):
+            store.set_ref(name, it.stage.name, key)
 
 
 SourcesArg = Annotated[Optional[Path], typer.Argument(help="Folder of episodes (default: the manifest's).")]

@@ -216,6 +216,17 @@ class ArtifactManifest(Frozen):
     packages: dict[str, str] = Field(default_factory=dict)
     code_fingerprint: str | None = Field(default=None, description="sha256 of the stage module's source.")
     derived: dict[str, Any] = Field(default_factory=dict, description="Provenance notes, e.g. manual labels.")
+    checksum: str | None = Field(
+        default=None, description="sha256 of this manifest's canonical JSON without this field: `verify` finds an "
+        "edit to any of it (attrs carry calibration). None in artifacts written before it existed."
+    )
+
+    def content_checksum(self) -> str:
+        return sha256_hex(canonical_json(self.model_dump(mode="json", exclude={"checksum"})))
+
+    def sealed(self) -> "ArtifactManifest":
+        """A copy carrying its own checksum."""
+        return self.model_copy(update={"checksum": self.content_checksum()})
 
 
 # --- pipelines ---------------------------------------------------------------------------------------

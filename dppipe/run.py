@@ -12,7 +12,6 @@ import abc
 import contextlib
 import dataclasses
 import fcntl
-import os
 import shutil
 import tempfile
 import time
@@ -20,7 +19,7 @@ import traceback
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Literal
 
-from dppipe.errors import ConfigError, DppipeError, StoreError
+from dppipe.errors import ConfigError, DppipeError
 from dppipe.manifest import KeySpec, Pipeline, Step
 from dppipe.stage import Context, Outputs, Stage, check_outputs, get_stage
 from dppipe.store import Store
@@ -154,7 +153,7 @@ def plan(
                 slot_steps[slot] = None
                 continue
             if up not in keys:
-                if decl.optional:
+                if decl.optional and slot not in step.inputs:  # an optional default the pipeline lacks
                     slot_steps[slot] = None
                     continue
                 raise ConfigError(

@@ -372,7 +372,7 @@ class Writer:
             host=socket.gethostname(),
             packages=packages(),
             code_fingerprint=self.code_fingerprint,
-        )
+        ).sealed()
 
     def commit(self) -> bool:
         """Put the artifact in place. Returns False if another writer got there first."""

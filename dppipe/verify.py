@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 from dppipe.errors import DppipeError
-from dppipe.store import MANIFEST, Store, checksum
+from dppipe.store import Store, checksum
 
 
 @dataclasses.dataclass(frozen=True)
@@ -33,6 +33,8 @@ def check_artifact(store: Store, stage: str, key: str) -> str | None:
         return f"the manifest's spec hashes to {m.spec.key[:12]}, not to its key {key[:12]}"
     if m.spec.stage != stage:
         return f"the manifest says stage '{m.spec.stage}', stored under '{stage}'"
+    if m.checksum is not None and m.content_checksum() != m.checksum:
+        return "manifest.json was edited after it was written (its checksum no longer matches its contents: attrs, metrics, files)"
     art = store.open(stage, key)
     for name, info in m.arrays.items():
         try:

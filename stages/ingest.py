@@ -24,7 +24,7 @@ from pydantic import Field, ValidationError
 
 from dppipe.errors import StageError
 from dppipe.io.hashcache import HashCache
-from dppipe.io.sidecar import Sidecar
+from dppipe.io.sidecar import Sidecar, check_file_name
 from dppipe.manifest import Frozen, canonical_json, format_validation_error, sha256_hex
 from dppipe.stage import ArraySpec, Context, Outputs, Stage, register
 
@@ -71,10 +71,16 @@ def _episode_from_sidecar(name: str, sidecar: Path, cache: HashCache) -> Episode
     problem = None
     try:
         raw = json.loads(sidecar.read_text())
+        home = sidecar.parent.resolve()
         for role, rel in dict(raw.get("files") or {}).items():
-            files[role] = sidecar.parent / str(rel)
+            check_file_name(str(role), str(rel))
+            path = sidecar.parent / str(rel)
+            if not path.resolve().is_relative_to(home):  # a link that leads out of the episode
+                raise ValueError(f"files: '{role}' ('{rel}') leads outside the sidecar's folder to {path.resolve()}")
+            files[role] = path
     except (OSError, ValueError, AttributeError, TypeError) as exc:
         problem = f"{sidecar}: malformed sidecar: {exc}"
+        files = {"sidecar": sidecar}  # nothing outside the episode is read, not even to hash it
     return _episode(name, sidecar, files, cache, problem)
 
 
@@ -106,6 +112,23 @@ def discover(folder: str | Path, cache: HashCache | None = None) -> list[Episode
             else:
                 files = {"video": entry}
                 out.append(_episode(entry.stem, None, files, cache, f"{sc}: missing sidecar for {entry.name}"))
+    return _flag_duplicates(out)
+
+
+def _flag_duplicates(episodes: list[EpisodeFiles]) -> list[EpisodeFiles]:
+    """An episode whose bytes equal an earlier one's (by name) would share its source key and vanish from the
+    set: it fails instead, naming both, under a key of its own."""
+    first: dict[str, str] = {}
+    out = []
+    for ep in episodes:
+        if ep.problem is None and ep.content in first:
+            ep = dataclasses.replace(
+                ep, content=sha256_hex(canonical_json({"duplicate": ep.content, "name": ep.name})),
+                problem=f"{ep.sidecar or ep.name}: the same bytes as episode '{first[ep.content]}' (a copy; "
+                        "remove one, or change what differs)")
+        else:
+            first.setdefault(ep.content, ep.name)
+        out.append(ep)
     return out
 
 

@@ -34,7 +34,6 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-import numpy as np
 from pydantic import Field
 
 from dppipe.errors import ConfigError, StageError

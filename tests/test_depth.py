@@ -299,17 +299,14 @@ def test_stage_stereo_on_a_mono_episode_fails_clearly(store, tmp_path):
 def test_stage_stereo_without_baseline_fails_clearly(store, tmp_path):
     import json
 
-    from dppipe.run import run_stage
     from dppipe.testing import ingest_folder, make_episode
 
     path = make_episode(tmp_path / "eps", layout="stereo_sbs", n_frames=3, size=(64, 48))
     sc = json.loads(path.read_text())
     sc["stereo"] = {"T_right_from_left": np.eye(4).tolist()}  # a pose, but no translation: no baseline
     path.write_text(json.dumps(sc))
-    src = ingest_folder(store, tmp_path / "eps")["ep0"]
-    seg = run_stage(store, "segment", {}, inputs={"source": src}, episode="ep0")
-    with pytest.raises(DppipeError, match="no baseline"):
-        run_stage(store, "depth_lift", {}, inputs={"source": src, "masks": seg}, episode="ep0")
+    with pytest.raises(DppipeError, match="ep0.json: malformed sidecar.*stereo baseline 0 m is outside the plausible"):
+        ingest_folder(store, tmp_path / "eps")  # refused at the door, before any stage decodes a frame
 
 
 def test_params_are_checked():

@@ -215,6 +215,23 @@ def test_null_input_leaves_an_optional_slot_empty(world):
         plan(pipe, store, videos)
 
 
+def test_a_typo_in_an_optional_input_is_an_error(world):
+    """An optional slot falls back to nothing only when its *default* step is absent; a step id the
+    manifest names itself and the pipeline lacks is a typo, refused with the steps there are."""
+    import yaml
+
+    from dppipe.errors import ConfigError
+
+    tmp_path, store, videos, _ = world
+    base = yaml.safe_load((tmp_path / "pipe.yaml").read_text())
+    doc = dict(base, steps=base["steps"] + [{"stage": "t_opt", "inputs": {"maybe": "t_summ"}}])
+    (tmp_path / "typo.yaml").write_text(yaml.safe_dump(doc))
+    pipe, _ = load_pipeline(tmp_path / "typo.yaml")
+    with pytest.raises(ConfigError, match="reads slot 'maybe' from step 't_summ', which is not earlier") as e:
+        plan(pipe, store, videos)
+    assert "t_sum" in str(e.value) and "\n" not in str(e.value)
+
+
 def test_synthesized_sources_are_made_again_when_the_synthesizer_changes(tmp_path, monkeypatch):
     import dppipe.demo as demo
     import dppipe.sim.synth as synth

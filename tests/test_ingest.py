@@ -143,3 +143,104 @@ def test_readme_sidecar_example_validates():
     text = (ROOT / "README.md").read_text()
     block = text.split("<!-- sidecar-example -->", 1)[1].split("```json", 1)[1].split("```", 1)[0]
     Sidecar.model_validate_json(block)
+
+
+def _sidecar_edit(path: Path, **changes) -> None:
+    doc = json.loads(path.read_text())
+    for dotted, value in changes.items():
+        node = doc
+        *head, last = dotted.split("__")
+        for k in head:
+            node = node[k]
+        node[last] = value
+    path.write_text(json.dumps(doc))
+
+
+def _truncated_mp4(path: Path, n_frames: int = 60, keep: float = 0.7) -> None:
+    """An mp4 whose index (written first, as streaming files are) declares all frames, cut short."""
+    import av
+
+    out = av.open(str(path), "w", options={"movflags": "faststart"})
+    st = out.add_stream("libx264", rate=30)
+    st.width, st.height, st.pix_fmt = 32, 24, "yuv420p"
+    for fr in synthetic_frames(n_frames, 32, 24, 0):
+        for p in st.encode(av.VideoFrame.from_ndarray(fr, format="rgb24")):
+            out.mux(p)
+    for p in st.encode():
+        out.mux(p)
+    out.close()
+    data = path.read_bytes()
+    path.write_bytes(data[: int(len(data) * keep)])
+
+
+IMPLAUSIBLE = {  # episode -> (sidecar change, what the one-line reason must say)
+    "tinyfx": ({"intrinsics__fx": 1e-9}, "intrinsics.fx 1e-09 px is implausible for a 32x24 image"),
+    "hugefps": ({"fps": 1e12}, "fps 1e+12 is outside the plausible"),
+    "bigimage": ({"image_size": [10**6, 24]}, "image_size 1000000x24 is not a camera's"),
+    "farcentre": ({"intrinsics__cx": 5000.0}, "principal point (5000, 12) lies far outside"),
+    "zeropose": ({"T_world_from_cam": [[0.0] * 4] * 4}, "T_world_from_cam is not a rigid transform"),
+    "shear": ({"T_world_from_cam": [[1, 0.5, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}, "not a rigid transform"),
+    "faraway": ({"T_world_from_cam": [[1, 0, 0, 5e4], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}, "moves the camera 5e+04 m"),
+    "depthunit": ({"depth_scale_m": 1000.0}, "depth_scale_m 1000 m per depth unit is implausible"),
+    "upone": ({"files__video": "../up.mp4"}, "files: 'video' is '../up.mp4'"),
+    "absolute": ({"files__video": "/etc/hostname"}, "files: 'video' is '/etc/hostname'"),
+}
+
+
+def test_implausible_calibration_escaping_files_and_truncated_videos_fail_alone(tmp_path):
+    """Values no camera has, files outside the episode (by name or through a link) and a container cut
+    short each fail their episode with one line naming the file and the problem; nothing outside the
+    episode is read; the good episode ingests."""
+    videos = tmp_path / "v"
+    make_episode(videos, "good", n_frames=3, size=(32, 24))
+    (tmp_path / "up.mp4").write_bytes((videos / "good.mp4").read_bytes())
+    for name, (change, _) in IMPLAUSIBLE.items():
+        make_episode(videos, name, n_frames=3, size=(32, 24))
+        _sidecar_edit(videos / f"{name}.json", **change)
+    make_episode(videos, "wide", layout="stereo_pair", n_frames=3, size=(32, 24))
+    _sidecar_edit(videos / "wide" / "episode.json", stereo__baseline_m=120.0)
+    make_episode(videos, "link", layout="stereo_pair", n_frames=3, size=(32, 24))
+    (videos / "link" / "right.mp4").unlink()
+    (videos / "link" / "right.mp4").symlink_to(tmp_path / "up.mp4")
+    make_episode(videos, "cut", n_frames=3, size=(32, 24))
+    _truncated_mp4(videos / "cut.mp4")
+    store, s = _ingest(tmp_path, videos)
+    reasons = {e.episode: e.reason for e in s.failed}
+    assert set(reasons) == set(IMPLAUSIBLE) | {"wide", "link", "cut"}, reasons
+    assert ("ingest", "good") in s.keys
+    for name, (_, says) in IMPLAUSIBLE.items():
+        assert f"{name}.json" in reasons[name] and says in reasons[name], reasons[name]
+    assert "baseline 120 m is outside the plausible" in reasons["wide"] and "episode.json" in reasons["wide"]
+    assert "leads outside the sidecar's folder" in reasons["link"]
+    assert "cut.mp4: the container declares 60 frames but holds" in reasons["cut"] and "truncated" in reasons["cut"]
+    assert all("\n" not in r for r in reasons.values())
+
+
+def test_sidecar_ranges_accept_real_cameras():
+    """The plausibility ranges leave real calibrations alone: a ZED-like stereo pair at 2K, a phone at
+    4K and 60 fps, a rectified wide-angle view, a per-frame trajectory rounded to four decimals."""
+    from dppipe.io.sidecar import Intrinsics, Stereo
+
+    c, s_ = np.cos(0.3), np.sin(0.3)
+    poses = [[[round(c, 4), -round(s_, 4), 0, 0.1 * i], [round(s_, 4), round(c, 4), 0, 0], [0, 0, 1, 1.2], [0, 0, 0, 1]]
+             for i in range(3)]
+    Sidecar(layout="stereo_pair", files={"left": "l.mp4", "right": "sub/r.mp4"}, instruction="x", fps=15,
+            image_size=(2208, 1242), intrinsics=Intrinsics(fx=1067, fy=1067, cx=1104, cy=621),
+            stereo=Stereo(baseline_m=0.12), T_world_from_cam=poses)
+    Sidecar(layout="mono", files={"video": "v.mp4"}, instruction="x", fps=59.94, image_size=(3840, 2160),
+            intrinsics=Intrinsics(fx=2900, fy=2900, cx=1920, cy=1080))
+    Sidecar(layout="mono", files={"video": "v.mp4"}, instruction="x", fps=30, image_size=(640, 480),
+            intrinsics=Intrinsics(fx=180, fy=180, cx=320, cy=240))
+
+
+def test_two_episodes_with_the_same_bytes_are_reported_by_name(tmp_path):
+    """A copy of an episode under another name would share its source key and silently vanish from the
+    set: the later one (by name) fails naming the first, which ingests."""
+    videos = tmp_path / "v"
+    make_episode(videos, "a", layout="stereo_pair", n_frames=3, size=(32, 24))
+    shutil.copytree(videos / "a", videos / "b")
+    make_episode(videos, "c", layout="stereo_pair", n_frames=3, size=(32, 24), seed=1)
+    store, s = _ingest(tmp_path, videos)
+    reasons = {e.episode: e.reason for e in s.failed}
+    assert set(reasons) == {"b"} and "the same bytes as episode 'a'" in reasons["b"] and "episode.json" in reasons["b"]
+    assert {("ingest", "a"), ("ingest", "c")} <= set(s.keys) and s.keys[("ingest", "a")] != s.keys[("ingest", "c")]

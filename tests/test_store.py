@@ -13,7 +13,7 @@ import tests.stagelib  # noqa: F401
 from dppipe.cli import app
 from dppipe.errors import ConfigError, SchemaError, StoreError
 from dppipe.manifest import KeySpec, Pipeline, Step, canonical_json, parse
-from dppipe.stage import ArraySpec, Outputs, Stage, check_outputs, get_stage, register, unregister
+from dppipe.stage import Outputs, check_outputs, get_stage, register, unregister
 from dppipe.store import Store
 from dppipe.verify import gc_store, verify_store
 
@@ -159,6 +159,24 @@ def test_verify_finds_missing_manifest_and_wrong_key(tmp_path):
     assert "spec hashes to" in what[b.key]
 
 
+def test_verify_finds_an_edited_manifest_attribute(tmp_path):
+    """Attributes (an ingest's calibration, a stage's metrics) live in manifest.json, outside the array
+    checksums: the manifest's own checksum catches an edit to them; an untouched store verifies clean."""
+    store = Store(tmp_path / "s")
+    spec = _spec(factor=1.0)
+    with store.writer(spec) as w:
+        w.write_array("x", np.arange(4.0))
+        w.attrs["fx"] = 500.0
+    assert verify_store(store, fix=False) == ([], 1)
+    path = tmp_path / "s" / "t_double" / spec.key[:2] / spec.key / "manifest.json"
+    doc = json.loads(path.read_text())
+    assert doc["checksum"]
+    doc["attrs"]["fx"] = 50.0
+    path.write_text(json.dumps(doc, indent=1))
+    problems, _ = verify_store(store, fix=False)
+    assert [p.key for p in problems] == [spec.key] and "manifest.json was edited" in problems[0].what
+
+
 def test_gc_keeps_what_refs_reach(tmp_path):
     store = Store(tmp_path / "s")
     up, down, loose = _spec(factor=1.0), None, _spec(factor=7.0)
@@ -286,3 +304,26 @@ def test_cli_gc_refuses_to_empty_a_store_without_refs(tmp_path):
     assert res.exit_code == 0 and "would remove" in res.output and store.exists(spec.stage, spec.key)
     res = run(app, ["gc", "--store", str(tmp_path / "s"), "--all"])
     assert res.exit_code == 0 and not store.exists(spec.stage, spec.key)
+
+
+def test_stage_commands_leave_refs_that_gc_keeps(tmp_path):
+    """A stage command (`dppipe ingest`, `extract`, ...) names each result it made `<step>/<episode>`, so a
+    later `gc` keeps them; a rerun leaves the refs as they are."""
+    from typer.testing import CliRunner
+
+    from dppipe.cli import app
+    from dppipe.testing import make_episode
+
+    make_episode(tmp_path / "v", "e0", n_frames=3, size=(32, 24))
+    make_episode(tmp_path / "v", "e1", n_frames=3, size=(32, 24), seed=1)
+    (tmp_path / "p.yaml").write_text("name: i\nsteps:\n  - stage: ingest\n")
+    args = ["ingest", str(tmp_path / "v"), "--manifest", str(tmp_path / "p.yaml"), "--store", str(tmp_path / "s")]
+    run = CliRunner().invoke
+    assert run(app, args).exit_code == 0
+    store = Store(tmp_path / "s")
+    refs = store.refs()
+    assert set(refs) == {"ingest/e0", "ingest/e1"} and all(s == "ingest" for s, _ in refs.values())
+    res = run(app, ["gc", "--store", str(tmp_path / "s"), "--yes"])
+    assert res.exit_code == 0 and "2 kept" in res.output
+    assert all(store.exists(s, k) for s, k in refs.values())
+    assert run(app, args).exit_code == 0 and store.refs() == refs

@@ -19,6 +19,44 @@ from dppipe.manifest import Frozen
 
 SIDECAR_FORMAT = "dppipe.sidecar/1"
 
+# What a real camera can be; values outside these ranges are typing errors or unit mix-ups, refused at the door.
+MAX_IMAGE_SIDE = 16384  # pixels
+FPS_RANGE = (0.1, 1000.0)  # frames per second: a slow time-lapse to a high-speed camera
+FOCAL_RANGE = (0.05, 50.0)  # focal length / image width: a ~170 degree to a ~1 degree field of view
+BASELINE_RANGE_M = (0.001, 2.0)  # stereo baseline
+MAX_TRANSLATION_M = 1000.0  # camera poses
+RIGID_TOLERANCE = 2e-3  # |R^T R - I| and |det R - 1| of a pose's rotation
+
+
+def check_rigid(T: np.ndarray, what: str) -> None:
+    """Raise ValueError unless every 4x4 in T (4x4 or (N, 4, 4)) is a rigid transform in metres."""
+    T = np.asarray(T, dtype=np.float64)
+    T = T[None] if T.ndim == 2 else T
+    if not np.isfinite(T).all():
+        raise ValueError(f"{what} has non-finite entries")
+    bottom = np.abs(T[:, 3] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=1)
+    R = T[:, :3, :3]
+    ortho = np.abs(np.einsum("nji,njk->nik", R, R) - np.eye(3)).max(axis=(1, 2))
+    det = np.linalg.det(R)
+    bad = np.flatnonzero((bottom > 1e-6) | (ortho > RIGID_TOLERANCE) | (np.abs(det - 1.0) > RIGID_TOLERANCE))
+    if len(bad):
+        i = int(bad[0])
+        where = f"{what}[{i}]" if len(T) > 1 else what
+        raise ValueError(f"{where} is not a rigid transform (rotation not orthonormal with det +1, or last row not "
+                         f"0 0 0 1; det {det[i]:.3g}, max |R^T R - I| {ortho[i]:.3g})")
+    far = np.linalg.norm(T[:, :3, 3], axis=1)
+    if far.max() > MAX_TRANSLATION_M:
+        raise ValueError(f"{what} moves the camera {far.max():.3g} m: translations are metres, at most {MAX_TRANSLATION_M:g}")
+
+
+def check_file_name(role: str, rel: str) -> None:
+    """Raise ValueError unless `rel` is a path inside the sidecar's folder (relative, no '..')."""
+    from pathlib import PurePosixPath, PureWindowsPath
+
+    parts = PurePosixPath(rel.replace("\\", "/")).parts
+    if not rel or PurePosixPath(rel).is_absolute() or PureWindowsPath(rel).is_absolute() or ".." in parts:
+        raise ValueError(f"files: '{role}' is '{rel}': file names are relative to the sidecar and stay inside its folder")
+
 Layout = Literal["mono", "stereo_sbs", "stereo_pair", "rgbd"]
 
 
@@ -119,12 +157,40 @@ class Sidecar(Frozen):
         extra = set(self.files) - need
         if missing or extra:
             raise ValueError(f"layout '{self.layout}' needs files {sorted(need)}; got {sorted(self.files)}")
+        for role, rel in self.files.items():
+            check_file_name(role, rel)
         if self.layout.startswith("stereo") and self.stereo is None:
             raise ValueError(f"layout '{self.layout}' needs 'stereo' (baseline_m or T_right_from_left)")
+        w, h = self.image_size
+        if not (2 <= w <= MAX_IMAGE_SIDE and 2 <= h <= MAX_IMAGE_SIDE):
+            raise ValueError(f"image_size {w}x{h} is not a camera's: each side 2-{MAX_IMAGE_SIDE} pixels")
+        if not FPS_RANGE[0] <= self.fps <= FPS_RANGE[1]:
+            raise ValueError(f"fps {self.fps:g} is outside the plausible {FPS_RANGE[0]:g}-{FPS_RANGE[1]:g}")
+        views = [("intrinsics", self.intrinsics)]
+        if self.stereo is not None and self.stereo.right_intrinsics is not None:
+            views.append(("stereo.right_intrinsics", self.stereo.right_intrinsics))
+        lo, hi = FOCAL_RANGE
+        for what, K in views:
+            for name, f in (("fx", K.fx), ("fy", K.fy)):
+                if not lo * w <= f <= hi * w:
+                    raise ValueError(f"{what}.{name} {f:g} px is implausible for a {w}x{h} image: focal lengths "
+                                     f"are {lo * w:g}-{hi * w:g} px ({lo:g}-{hi:g} image widths)")
+            if not (-w <= K.cx <= 2 * w and -h <= K.cy <= 2 * h):
+                raise ValueError(f"{what} principal point ({K.cx:g}, {K.cy:g}) lies far outside the {w}x{h} image")
+        if self.stereo is not None:
+            if self.stereo.T_right_from_left is not None:
+                check_rigid(self.stereo.T_right_from_left, "stereo.T_right_from_left")
+            b = self.stereo.baseline()
+            if not BASELINE_RANGE_M[0] <= b <= BASELINE_RANGE_M[1]:
+                raise ValueError(f"stereo baseline {b:g} m is outside the plausible {BASELINE_RANGE_M[0]:g}-"
+                                 f"{BASELINE_RANGE_M[1]:g} m (metres, not millimetres)")
+        if not self.depth_scale_m <= 1.0:
+            raise ValueError(f"depth_scale_m {self.depth_scale_m:g} m per depth unit is implausible (1e-3: millimetres)")
         if self.T_world_from_cam is not None:
             T = np.asarray(self.T_world_from_cam, dtype=np.float64)
             if T.shape != (4, 4) and (T.ndim != 3 or T.shape[1:] != (4, 4)):
                 raise ValueError(f"T_world_from_cam must be 4x4 or (T, 4, 4); got shape {T.shape}")
+            check_rigid(T, "T_world_from_cam")
         return self
 
     def world_from_cam(self, n_frames: int) -> np.ndarray:

@@ -74,11 +74,15 @@ def probe_video(path: str | Path) -> VideoInfo:
                 raise StageError(f"{path.name}: corrupt video, nothing decodes: {exc}") from exc
         rate = stream.average_rate or stream.guessed_rate
         fps = float(rate) if rate else 0.0
+        declared = int(stream.frames or 0)  # the container's index (0: it does not say)
     finally:
         container.close()
     if not pts_all or not decoded:
         raise StageError(f"{path.name}: zero decodable frames")
     order = sorted(set(pts_all))
+    if declared and len(order) < declared:
+        raise StageError(f"{path.name}: the container declares {declared} frames but holds {len(order)}: "
+                         "the file is truncated")
     bad = tuple(i for i, p in enumerate(order) if p not in decoded)
     if len(bad) == len(order):
         raise StageError(f"{path.name}: zero decodable frames")
