@@ -13,7 +13,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from dppipe.errors import DppipeError
+from dppipe.errors import ConfigError, DppipeError
 
 app = typer.Typer(
     name="dppipe",
@@ -95,7 +95,10 @@ def _subpipeline(pipe, targets: list[str] | None):
             continue
         need.add(sid)
         step = by_id[sid]
-        stage = get_stage(step.stage)
+        try:
+            stage = get_stage(step.stage)
+        except ConfigError as exc:
+            raise ConfigError(f"pipeline '{pipe.name}', step '{step.step_id}': {exc}") from None
         for slot, decl in stage.slots.items():
             up = step.inputs.get(slot, decl.default)
             if up in by_id:

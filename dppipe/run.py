@@ -15,11 +15,13 @@ import fcntl
 import shutil
 import tempfile
 import time
+import errno
+import os
 import traceback
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Literal
 
-from dppipe.errors import ConfigError, DppipeError
+from dppipe.errors import ConfigError, DppipeError, StoreError
 from dppipe.manifest import KeySpec, Pipeline, Step
 from dppipe.stage import Context, Outputs, Stage, check_outputs, get_stage
 from dppipe.store import Store
@@ -133,7 +135,10 @@ def plan(
     sources = sources or {}
     hash_cache = HashCache(Path(store.root) / ".hashcache.json" if store.local else None)
     for step in pipeline.steps:
-        stage = get_stage(step.stage)
+        try:
+            stage = get_stage(step.stage)
+        except ConfigError as exc:
+            raise ConfigError(f"pipeline '{pipeline.name}', step '{step.step_id}': {exc}") from None
         params = stage.parse_params(step.params, f"pipeline '{pipeline.name}', step '{step.step_id}' params")
         pdict = params.model_dump(mode="json")
         backend = stage.backend(params)
@@ -255,6 +260,7 @@ class TaskResult:
     reason: str = ""
     seconds: float = 0.0
     raced: bool = False  # another writer committed the same key first
+    full: bool = False  # the disk ran out of space: every later write would fail the same way
 
 
 @contextlib.contextmanager
@@ -271,6 +277,19 @@ def _key_lock(store: Store, key: str) -> Iterator[None]:
             yield
         finally:
             fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def is_disk_full(exc: BaseException) -> bool:
+    return isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)
+
+
+def disk_full_message(store: Store, exc: OSError) -> str:
+    """One line: which disk is full (the store's, or the one holding a stage's scratch files)."""
+    where = str(exc.filename or "")
+    root = str(store.root)
+    if not where or where.startswith(root) or where.startswith(os.path.realpath(root)):
+        return f"the store at {root} is full (no space left on its disk): nothing half-written was kept; free space and rerun"
+    return f"the disk holding {where} is full (no space left): nothing half-written was kept; free space and rerun"
 
 
 def execute(task: Task, progress: Callable[[float, str], None] | None = None) -> TaskResult:
@@ -317,6 +336,12 @@ def execute(task: Task, progress: Callable[[float, str], None] | None = None) ->
         return TaskResult(True, spec.key, "", time.perf_counter() - t0, raced=raced)
     except DppipeError as exc:
         return TaskResult(False, spec.key, str(exc).splitlines()[0] if str(exc) else type(exc).__name__, time.perf_counter() - t0)
+    except OSError as exc:
+        if is_disk_full(exc):
+            return TaskResult(False, spec.key, disk_full_message(store, exc), time.perf_counter() - t0, full=True)
+        tb = traceback.format_exc(limit=-3).strip().splitlines()
+        where = next((ln.strip() for ln in reversed(tb) if ln.strip().startswith("File ")), "")
+        return TaskResult(False, spec.key, f"{type(exc).__name__}: {exc} [{where}]", time.perf_counter() - t0)
     except Exception as exc:  # a bug in a stage: keep the traceback's last line and the type
         tb = traceback.format_exc(limit=-3).strip().splitlines()
         where = next((ln.strip() for ln in reversed(tb) if ln.strip().startswith("File ")), "")
@@ -443,6 +468,7 @@ class Runner:
 
         bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                        console=Console(stderr=True), disable=not self.progress, transient=False)
+        full = ""
         with bar:
             for step_id, items in pl.by_step().items():
                 tasks: list[Task] = []
@@ -483,10 +509,15 @@ class Runner:
                         self._emit(Event("RUN", step_id, it.stage.name, it.episode, res.key,
                                          "written by another process" if res.raced else "", res.seconds))
                     else:
-                        store.record_failure(it.stage.name, res.key, it.episode, res.reason)
+                        if not res.full:  # a full disk takes no failure record either
+                            store.record_failure(it.stage.name, res.key, it.episode, res.reason)
+                        else:
+                            full = res.reason
                         failed.add(node)
                         self._emit(Event("FAIL", step_id, it.stage.name, it.episode, res.key, res.reason, res.seconds))
                     bar.advance(job)
+                if full:  # nothing later can be written either: stop, one line, what was committed stays
+                    raise StoreError(full)
         return RunSummary(list(self.events), pl, done)
 
     def _after_success(self, it: PlanItem, hit: bool = False) -> None:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import datetime as _dt
+import errno
 import json
 import os
 import shutil
@@ -110,10 +111,17 @@ class Store:
         """Small metadata files: write to a temp name and rename (local), or put (remote)."""
         if self.local:
             p = Path(path)
-            p.parent.mkdir(parents=True, exist_ok=True)
             tmp = p.with_name(f".{p.name}.{uuid.uuid4().hex}")
-            tmp.write_text(text)
-            os.replace(tmp, p)
+            try:
+                p.parent.mkdir(parents=True, exist_ok=True)
+                tmp.write_text(text)
+                os.replace(tmp, p)
+            except OSError as exc:
+                tmp.unlink(missing_ok=True)
+                if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+                    raise StoreError(f"the store at {self.root} is full (no space left on its disk) writing "
+                                     f"{p.relative_to(self.root) if p.is_relative_to(self.root) else p}; free space and rerun") from None
+                raise
         else:
             self.fs.makedirs(path.rsplit("/", 1)[0], exist_ok=True)
             with self.fs.open(path, "w") as f:
@@ -319,7 +327,11 @@ class Writer:
         else:
             self.staging = Path(tempfile.mkdtemp(prefix="dppipe-staging-"))
         self.staging.mkdir(parents=True, exist_ok=True)
-        zarrio.write_group(self.staging)
+        try:
+            zarrio.write_group(self.staging)
+        except BaseException:
+            shutil.rmtree(self.staging, ignore_errors=True)
+            raise
         self.arrays: dict[str, ArrayInfo] = {}
         self.files: dict[str, str] = {}
         self.attrs: dict[str, Any] = {}

@@ -253,3 +253,60 @@ def test_synthesized_sources_are_made_again_when_the_synthesizer_changes(tmp_pat
     monkeypatch.setattr(demo, "synthesizer_fingerprint", lambda: "other code")
     demo.ensure_synth(pipe, tmp_path)
     assert calls == [5, 5] and (tmp_path / "videos" / "episode").read_text() == "5"
+
+
+def test_a_full_disk_stops_the_run_with_one_line_and_keeps_what_was_committed(tmp_path, monkeypatch):
+    """When the store's disk fills mid-stage, the run stops with "the store at X is full", writes no
+    failure record (it would not fit either), leaves no half-written artifact or temp file, and what was
+    committed before stays sound; with space again the same run resumes from there."""
+    import errno
+
+    import dppipe.zarrio as zio
+    from dppipe.errors import StoreError
+    from dppipe.verify import verify_store
+
+    videos = make_videos(tmp_path / "videos")
+    store = Store(tmp_path / "cache")
+    real = zio._write
+    writes = {"n": 0}
+
+    def filling(path, data):
+        if "t_double" in str(path) or ".staging" in str(path):
+            writes["n"] += 1
+            if writes["n"] > 6:  # the first t_double artifact commits, the second runs out of space
+                raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        return real(path, data)
+
+    monkeypatch.setattr(zio, "_write", filling)
+    with pytest.raises(StoreError, match=r"the store at .*cache is full") as e:
+        _run(tmp_path, store, videos)
+    assert "\n" not in str(e.value)
+    assert not list((tmp_path / "cache" / ".staging").iterdir())
+    assert not (tmp_path / "cache" / "failures").exists() or not any((tmp_path / "cache" / "failures").rglob("*.json"))
+    temp = __import__("re").compile(r"^\..+\.[0-9a-f]{32}$")  # Store._write_text's temp names
+    assert not [p for p in (tmp_path / "cache").rglob("*") if temp.match(p.name)]
+    committed = [k for _, k in store.iter_keys("t_double")]
+    assert verify_store(store, fix=False) == ([], len(list(store.iter_keys())))
+    monkeypatch.setattr(zio, "_write", real)
+    again = _run(tmp_path, store, videos)
+    assert again.ok and set(committed) <= {e.key for e in again.events if e.kind == "HIT"}
+
+
+def test_metadata_writes_on_a_full_disk_say_so_and_leave_no_temp_file(tmp_path, monkeypatch):
+    import errno
+    from pathlib import Path
+
+    from dppipe.errors import StoreError
+
+    store = Store(tmp_path / "s")
+    real = Path.write_text
+
+    def full(self, *a, **k):
+        real(self, "")  # the file is created, then nothing fits
+        raise OSError(errno.ENOSPC, "No space left on device", str(self))
+
+    monkeypatch.setattr(Path, "write_text", full)
+    with pytest.raises(StoreError, match="is full"):
+        store.set_ref("a/b", "t_double", "0" * 64)
+    monkeypatch.setattr(Path, "write_text", real)
+    assert [p for p in (tmp_path / "s").rglob("*") if p.is_file()] == []

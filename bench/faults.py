@@ -1,0 +1,271 @@
+"""Faults and bad input: what the engine does with them, and whether a result is the same everywhere.
+
+Figures (one JSON line each):
+- bad_inputs_handled_fraction: the bad-input corpus (`dppipe.testing.bad_input_corpus`: broken videos,
+  sidecars with missing, unknown, non-finite or implausible values, files outside the episode, copies,
+  manifests with typos and alias bombs) through the real CLI beside good episodes; a case is handled when
+  the command exits 1 (or 2 for a manifest), its message is one line naming the file or step and saying
+  what the corpus expects, every good episode completes, and `dppipe verify` finds the store clean.
+- faults_survived_fraction: `dppipe run` processes killed (SIGKILL) at random moments then resumed, two
+  runs at once on one store, a flipped byte in a committed chunk, and a store whose disk fills mid-run
+  (a small tmpfs where this runs as root, else skipped); survived when the final store holds exactly the
+  results of an undisturbed run and `verify` is clean. The pipeline is the engine's test stages over real
+  ingested episodes (`tests/stagelib.py`), so every fault meets the engine's own write path.
+- demo_bytes_identical_across_threads (`--repro`): the demo's pipeline (`manifests/smoke/demo.yaml`) run
+  twice in separate processes, once with one worker and one thread per library, once with two workers
+  and two threads; true when every artifact's arrays and files have the same bytes; otherwise the
+  settings name the first stage (in pipeline order) that differs and how many artifacts do.
+
+    python bench/faults.py [--quick] [--work DIR] [--repro] [--no-faults] [--no-bad-inputs] [--kills N]
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench.common import figure, note, parser  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _env(threads: int | None = None, plugins: bool = False) -> dict:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    if plugins:
+        env["DPPIPE_PLUGINS"] = "tests.stagelib"
+    if threads:
+        for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "DPPIPE_TRAIN_THREADS"):
+            env[k] = str(threads)
+    return env
+
+
+def _dppipe(*args, env=None, timeout=1800) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "dppipe.cli", *map(str, args)], capture_output=True, text=True,
+                          env=env or _env(), timeout=timeout)
+
+
+# --- bad input -------------------------------------------------------------------------------------------
+
+
+def bad_inputs(work: Path) -> tuple[int, int, list[str]]:
+    from dppipe.store import Store
+    from dppipe.testing import bad_input_corpus
+
+    corpus = bad_input_corpus(work / "corpus")
+    handled, misses = 0, []
+    for case in corpus:
+        store = work / "stores" / case.name
+        r = _dppipe(*case.argv(store), timeout=600)
+        text = r.stdout + r.stderr
+        why = "" if case.answered(r.returncode, text) else f"exit {r.returncode}: {text.strip().splitlines()[-1:]}"
+        if not why and case.good:
+            lacking = [g for g in case.good if not store.exists() or Store(store).get_ref(f"ingest/{g}") is None]
+            why = f"good episodes without results: {lacking}" if lacking else ""
+        if not why and store.exists():
+            v = _dppipe("verify", "--store", store)
+            why = "" if v.returncode == 0 else f"verify: {v.stdout.strip().splitlines()[-1:]}"
+        handled += not why
+        if why:
+            misses.append(f"{case.name}: {why}")
+        shutil.rmtree(store, ignore_errors=True)
+    return handled, len(corpus), misses
+
+
+# --- faults ----------------------------------------------------------------------------------------------
+
+
+def _world(work: Path) -> tuple[Path, Path]:
+    sys.path.insert(0, str(ROOT))
+    from tests.engine_fixtures import make_videos, write_pipeline
+
+    videos = make_videos(work / "videos", n=6, n_frames=3)
+    pipe = write_pipeline(work / "pipe.yaml", t_double={"sleep_s": 0.25})
+    return videos, pipe
+
+
+def _arrays_of(store: Path) -> dict:
+    from dppipe.store import Store
+
+    st = Store(store)
+    return {(s, k): {n: a.checksum for n, a in st.manifest(s, k).arrays.items()} for s, k in st.iter_keys()}
+
+
+def faults(work: Path, kills: int) -> list[tuple[str, bool]]:
+    videos, pipe = _world(work)
+    env = _env(plugins=True)
+    ref = work / "reference"
+    r = _dppipe("run", pipe, "--store", ref, "--sources", videos, env=env)
+    if r.returncode != 0:
+        raise SystemExit(f"bench/faults.py: the undisturbed run failed: {r.stderr.strip().splitlines()[-1:]}")
+    want = _arrays_of(ref)
+    results: list[tuple[str, bool]] = []
+
+    def check(name: str, store: Path) -> None:
+        r2 = _dppipe("run", pipe, "--store", store, "--sources", videos, env=env)
+        v = _dppipe("verify", "--store", store)
+        results.append((name, r2.returncode == 0 and v.returncode == 0 and _arrays_of(store) == want))
+        shutil.rmtree(store, ignore_errors=True)
+
+    rng = random.Random(0)
+    for i in range(kills):  # SIGKILL at a random moment while the slow stage writes, then resume
+        store, ev = work / f"kill{i}", work / f"kill{i}.jsonl"
+        p = subprocess.Popen([sys.executable, "-m", "dppipe.cli", "run", str(pipe), "--store", str(store),
+                              "--sources", str(videos), "--events", str(ev)], env=env,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.time() + 120
+        while time.time() < deadline and p.poll() is None and '"t_double"' not in (ev.read_text() if ev.exists() else ""):
+            time.sleep(0.02)
+        time.sleep(rng.uniform(0.0, 1.2))
+        killed = p.poll() is None
+        p.send_signal(signal.SIGKILL)
+        p.wait()
+        check(f"kill{i}" + ("" if killed else " (had finished)"), store)
+    store = work / "concurrent"  # two runs at once on one store
+    ps = [subprocess.Popen([sys.executable, "-m", "dppipe.cli", "run", str(pipe), "--store", str(store),
+                            "--sources", str(videos)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+          for _ in range(2)]
+    codes = [p.wait() for p in ps]
+    ok_both = codes == [0, 0]
+    check("concurrent", store)
+    results[-1] = ("concurrent", results[-1][1] and ok_both)
+    store = work / "flip"  # a flipped byte in a committed chunk: verify quarantines, the rerun recomputes
+    shutil.copytree(ref, store)
+    chunks = sorted(p for p in (store / "t_double").rglob("*")
+                    if p.is_file() and p.name not in ("zarr.json", "manifest.json"))
+    chunk = rng.choice(chunks)
+    data = bytearray(chunk.read_bytes())
+    data[rng.randrange(len(data))] ^= 0xFF
+    chunk.write_bytes(bytes(data))
+    v = _dppipe("verify", "--store", store)
+    flagged = v.returncode != 0 or "quarantined" in v.stdout + v.stderr
+    check("flip", store)
+    results[-1] = ("flip", results[-1][1] and flagged)
+    full = _full_disk(work, pipe, videos, env, ref)
+    if full is not None:
+        results.append(("full-disk", full))
+    return results
+
+
+def _full_disk(work: Path, pipe: Path, videos: Path, env: dict, ref: Path) -> bool | None:
+    """A run into a tmpfs half the size of the undisturbed run's store: a one-line 'is full' error and
+    nothing half-written; then the same store moved to a roomy disk resumes to the reference result."""
+    need = sum(p.stat().st_size for p in ref.rglob("*") if p.is_file())
+    size_k = max(64, need // 2 // 1024)
+    if os.geteuid() != 0 or not shutil.which("mount"):
+        note("bench/faults.py: full disk skipped (needs root to mount a small tmpfs)")
+        return None
+    mnt = work / "tiny"
+    mnt.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size_k}k", "tmpfs", str(mnt)], capture_output=True).returncode:
+        note("bench/faults.py: full disk skipped (mount -t tmpfs failed here)")
+        return None
+    try:
+        r = _dppipe("run", pipe, "--store", mnt / "s", "--sources", videos, env=env)
+        msg = (r.stdout + r.stderr).strip()
+        said = r.returncode == 1 and "is full" in msg
+        staging = mnt / "s" / ".staging"
+        leftovers = [p for p in staging.rglob("*")] if staging.exists() else []
+        moved = work / "after-full"
+        if (mnt / "s").exists():
+            shutil.copytree(mnt / "s", moved)
+    finally:
+        subprocess.run(["umount", str(mnt)], capture_output=True)
+    if not moved.exists():
+        return said and not leftovers
+    r2 = _dppipe("run", pipe, "--store", moved, "--sources", videos, env=env)
+    v = _dppipe("verify", "--store", moved)
+    ok = said and not leftovers and r2.returncode == 0 and v.returncode == 0 and _arrays_of(moved) == _arrays_of(ref)
+    shutil.rmtree(moved, ignore_errors=True)
+    return ok
+
+
+# --- reproducibility -------------------------------------------------------------------------------------
+
+
+def repro(work: Path) -> None:
+    import yaml
+
+    from dppipe.store import Store
+
+    src = ROOT / "manifests" / "smoke" / "demo.yaml"
+    doc = yaml.safe_load(src.read_text())
+    doc["sources"] = {k: str(work / f"videos_{k}") for k in doc["sources"]}
+    man = work / "demo.yaml"
+    man.write_text(yaml.safe_dump(doc, sort_keys=False))
+    runs = {"1 worker, 1 thread": (1, 1), "2 workers, 2 threads": (2, 2)}
+    stores = {}
+    t0 = time.perf_counter()
+    for label, (workers, threads) in runs.items():
+        store = work / f"store_w{workers}_t{threads}"
+        note(f"bench/faults.py: the demo's pipeline with {label}")
+        r = _dppipe("run", man, "--store", store, "--workers", workers, env=_env(threads), timeout=7200)
+        if r.returncode != 0:
+            raise SystemExit(f"bench/faults.py: the demo's pipeline failed with {label}: "
+                             f"{(r.stdout + r.stderr).strip().splitlines()[-3:]}")
+        stores[label] = Store(store)
+    a, b = stores.values()
+    order = [s["stage"] for s in doc["steps"]]
+    keys_a, keys_b = set(a.iter_keys()), set(b.iter_keys())
+    differ: dict[str, list[str]] = {}
+    for stage, key in sorted(keys_a & keys_b):
+        ma, mb = a.manifest(stage, key), b.manifest(stage, key)
+        same = {n: i.checksum for n, i in ma.arrays.items()} == {n: i.checksum for n, i in mb.arrays.items()} \
+            and ma.files == mb.files
+        if not same:
+            differ.setdefault(stage, []).append(ma.episode or "(set)")
+    only = sorted({s for s, _ in keys_a ^ keys_b})
+    first = min(differ, key=lambda s: order.index(s) if s in order else len(order)) if differ else None
+    figure("demo_bytes_identical_across_threads", not differ and not only, "bool", "true",
+           artifacts=len(keys_a & keys_b), differing={s: len(v) for s, v in differ.items()},
+           first_differing_stage=first, first_differing_episodes=differ.get(first, [])[:5] if first else [],
+           keys_in_one_run_only=only, runs=list(runs), wall_s=round(time.perf_counter() - t0))
+
+
+def main() -> None:
+    ap = parser(__doc__.split("\n\n")[0])
+    ap.add_argument("--work", help="scratch folder (default: a temp folder, removed after)")
+    ap.add_argument("--repro", action="store_true", help="also run the demo's pipeline twice (tens of minutes)")
+    ap.add_argument("--no-faults", action="store_true", help="skip the faults")
+    ap.add_argument("--no-bad-inputs", action="store_true", help="skip the bad-input corpus")
+    ap.add_argument("--kills", type=int, help="SIGKILL-and-resume trials (default 5, quick 2)")
+    args = ap.parse_args()
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    tmp = None
+    if args.work:
+        work = Path(args.work)
+        work.mkdir(parents=True, exist_ok=True)
+    else:
+        tmp = tempfile.mkdtemp(prefix="dppipe-faults-")
+        work = Path(tmp)
+    try:
+        if not args.no_bad_inputs:
+            t0 = time.perf_counter()
+            ok, n, misses = bad_inputs(work / "bad")
+            figure("bad_inputs_handled_fraction", round(ok / n, 4), "fraction", "1.0 over >= 50 cases", cases=n,
+                   handled=ok, not_handled=misses, wall_s=round(time.perf_counter() - t0))
+        if not args.no_faults:
+            t0 = time.perf_counter()
+            res = faults(work / "faults", args.kills or (2 if args.quick else 5))
+            ok = sum(good for _, good in res)
+            figure("faults_survived_fraction", round(ok / len(res), 4), "fraction", "1.0", cases=len(res), survived=ok,
+                   trials=[n for n, _ in res], not_survived=[n for n, good in res if not good],
+                   wall_s=round(time.perf_counter() - t0))
+        if args.repro:
+            repro(work / "repro")
+    finally:
+        if tmp:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
