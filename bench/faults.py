@@ -197,6 +197,7 @@ def repro(work: Path) -> None:
 
     from dppipe.store import Store
 
+    work.mkdir(parents=True, exist_ok=True)
     src = ROOT / "manifests" / "smoke" / "demo.yaml"
     doc = yaml.safe_load(src.read_text())
     doc["sources"] = {k: str(work / f"videos_{k}") for k in doc["sources"]}
@@ -213,22 +214,18 @@ def repro(work: Path) -> None:
             raise SystemExit(f"bench/faults.py: the demo's pipeline failed with {label}: "
                              f"{(r.stdout + r.stderr).strip().splitlines()[-3:]}")
         stores[label] = Store(store)
+    from dppipe.verify import compare_stores
+
     a, b = stores.values()
-    order = [s["stage"] for s in doc["steps"]]
-    keys_a, keys_b = set(a.iter_keys()), set(b.iter_keys())
-    differ: dict[str, list[str]] = {}
-    for stage, key in sorted(keys_a & keys_b):
-        ma, mb = a.manifest(stage, key), b.manifest(stage, key)
-        same = {n: i.checksum for n, i in ma.arrays.items()} == {n: i.checksum for n, i in mb.arrays.items()} \
-            and ma.files == mb.files
-        if not same:
-            differ.setdefault(stage, []).append(ma.episode or "(set)")
-    only = sorted({s for s, _ in keys_a ^ keys_b})
-    first = min(differ, key=lambda s: order.index(s) if s in order else len(order)) if differ else None
-    figure("demo_bytes_identical_across_threads", not differ and not only, "bool", "true",
-           artifacts=len(keys_a & keys_b), differing={s: len(v) for s, v in differ.items()},
-           first_differing_stage=first, first_differing_episodes=differ.get(first, [])[:5] if first else [],
-           keys_in_one_run_only=only, runs=list(runs), wall_s=round(time.perf_counter() - t0))
+    n, diffs, only = compare_stores(a, b, [s["stage"] for s in doc["steps"]])
+    differing: dict[str, int] = {}
+    for d in diffs:
+        differing[d.stage] = differing.get(d.stage, 0) + 1
+    first = diffs[0] if diffs else None
+    figure("demo_bytes_identical_across_threads", not diffs and not only, "bool", "true", artifacts=n,
+           differing=differing, first_differing_stage=first.stage if first else None,
+           first_differing=f"{first.episode or '(set)'}: {first.what}" if first else None,
+           keys_in_one_run_only=len(only), runs=list(runs), wall_s=round(time.perf_counter() - t0))
 
 
 def main() -> None:

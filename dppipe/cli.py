@@ -517,6 +517,25 @@ def verify_cmd(
     raise typer.Exit(1 if problems else 0)
 
 
+@app.command("compare")
+def compare_cmd(
+    store_a: Annotated[str, typer.Argument(help="A store (one run).")],
+    store_b: Annotated[str, typer.Argument(help="Another store (the same pipeline run elsewhere).")],
+    manifest: ManifestOpt = None,
+):
+    """Compare the bytes of the artifacts two stores hold under the same keys (runs with other threads,
+    workers or machines); exit 1 and name the first differing stage (in the manifest's order) if any differ."""
+    from dppipe.verify import compare_stores
+
+    order = [s.stage for s in _load(manifest)[0].steps] if manifest else None
+    n, diffs, only = compare_stores(_store(store_a), _store(store_b), order)
+    for d in diffs:
+        typer.echo(f"{d.stage}/{d.key[:12]}\t{d.episode or '(set)'}\t{d.what}")
+    first = f"; the first differing stage is {diffs[0].stage}" if diffs else ""
+    typer.echo(f"{n} artifacts under the same key: {len(diffs)} differ{first}; {len(only)} keys in one store only")
+    raise typer.Exit(1 if diffs else 0)
+
+
 @app.command("gc")
 def gc_cmd(
     store: StoreOpt = "cache",

@@ -213,6 +213,8 @@ class ArtifactManifest(Frozen):
     started: str | None = None
     ended: str | None = None
     host: str | None = None
+    cpu: str | None = Field(default=None, description="The processor it was computed on (model; vector extension; "
+                            "cpus): float results of the same key can differ in their last bits between processors.")
     packages: dict[str, str] = Field(default_factory=dict)
     code_fingerprint: str | None = Field(default=None, description="sha256 of the stage module's source.")
     derived: dict[str, Any] = Field(default_factory=dict, description="Provenance notes, e.g. manual labels.")

@@ -70,6 +70,32 @@ def packages() -> dict[str, str]:
     return _PACKAGES
 
 
+_CPU: str | None = None
+
+
+def cpu_signature() -> str:
+    """The processor floating-point results can depend on: its model and the widest vector extension the
+    math libraries may pick (a float reduction summed in another order gives other low bits)."""
+    global _CPU
+    if _CPU is None:
+        import platform
+
+        model, flags = platform.processor() or platform.machine(), set()
+        try:
+            for line in Path("/proc/cpuinfo").read_text().splitlines():
+                if line.startswith("model name") and ":" in line:
+                    model = line.split(":", 1)[1].strip()
+                elif line.startswith("flags") and ":" in line:
+                    flags = set(line.split(":", 1)[1].split())
+                if flags and model:
+                    break
+        except OSError:
+            pass
+        isa = next((f for f in ("avx512f", "avx2", "avx", "sse4_2", "neon", "asimd") if f in flags), "")
+        _CPU = f"{model}; {isa}; {os.cpu_count()} cpus" if isa else f"{model}; {os.cpu_count()} cpus"
+    return _CPU
+
+
 class Store:
     """A store root. `Store("cache")`, `Store("/abs/path")`, `Store("file:///x")`, `Store("memory://x")`."""
 
@@ -382,6 +408,7 @@ class Writer:
             started=self.started,
             ended=now_iso(),
             host=socket.gethostname(),
+            cpu=cpu_signature(),
             packages=packages(),
             code_fingerprint=self.code_fingerprint,
         ).sealed()

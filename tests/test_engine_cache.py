@@ -310,3 +310,33 @@ def test_metadata_writes_on_a_full_disk_say_so_and_leave_no_temp_file(tmp_path, 
         store.set_ref("a/b", "t_double", "0" * 64)
     monkeypatch.setattr(Path, "write_text", real)
     assert [p for p in (tmp_path / "s").rglob("*") if p.is_file()] == []
+
+
+def test_compare_names_the_first_stage_whose_bytes_differ(tmp_path, monkeypatch):
+    """Two runs of one pipeline: the same keys; where a stage's result depends on something outside its
+    key (here a perturbed computation), `dppipe compare` names that stage first, with what differs."""
+    from typer.testing import CliRunner
+
+    import tests.stagelib as lib
+    from dppipe.cli import app
+    from dppipe.verify import compare_stores
+
+    videos = make_videos(tmp_path / "videos")
+    a, b = Store(tmp_path / "a"), Store(tmp_path / "b")
+    assert _run(tmp_path, a, videos).ok
+    assert _run(tmp_path, Store(tmp_path / "same"), videos).ok
+    n, diffs, only = compare_stores(a, Store(tmp_path / "same"), ["ingest", "t_double", "t_sum"])
+    assert n == 7 and diffs == [] and only == []
+    real = lib.TDouble.run
+
+    def perturbed(self, ctx):
+        out = real(self, ctx)
+        out.arrays["big"] = out.arrays["big"] + 1e-6 if ctx.episode == "ep1" else out.arrays["big"]
+        return out
+
+    monkeypatch.setattr(lib.TDouble, "run", perturbed)
+    assert _run(tmp_path, b, videos).ok
+    n, diffs, only = compare_stores(a, b, ["ingest", "t_double", "t_sum"])
+    assert [(d.stage, d.episode, d.what) for d in diffs] == [("t_double", "ep1", "big")] and not only
+    res = CliRunner().invoke(app, ["compare", str(tmp_path / "a"), str(tmp_path / "b"), "--manifest", str(tmp_path / "pipe.yaml")])
+    assert res.exit_code == 1 and "the first differing stage is t_double" in res.output and "ep1" in res.output

@@ -146,6 +146,26 @@ def test_resume_after_a_kill_gives_identical_results(data, tmp_path):
         assert torch.equal(v, b.state_dict()[k]), k
 
 
+def test_resume_with_early_stopping_gives_identical_results(data, tmp_path):
+    """Killed between evaluations of an early-stopped run, the resumed run has the same best step, held-out
+    history, stopping step and weights (the best-so-far state travels in the resumable state)."""
+    kw = dict(stage="finetune", arch="dpp", sizes=TINY, steps=40, checkpoint_every=3, eval_every=2, patience=2,
+              lr=3e-2, **FAST)
+    whole = train(data, tmp_path / "whole", **kw)
+    assert whole.metrics["stopped_early"] and whole.metrics["best_step"] < whole.metrics["steps"]
+    # killed after the best evaluation and before the stop: the last resumable state carries the best weights
+    part = train(data, tmp_path / "killed", stop_after=whole.metrics["steps"] - 2, **kw)
+    assert part.metrics == {"stopped_at": whole.metrics["steps"] - 2}
+    resumed = train(data, tmp_path / "killed", **kw)
+    for k in ("best_step", "best_val_l1_tf", "stopped_early", "steps"):
+        assert resumed.metrics.get(k) == whole.metrics.get(k), k
+    assert whole.history["val_step"] == resumed.history["val_step"]
+    assert whole.history["val_l1_tf"] == resumed.history["val_l1_tf"]
+    a, b = load_policy(tmp_path / "whole"), load_policy(tmp_path / "killed")
+    for k, v in a.state_dict().items():
+        assert torch.equal(v, b.state_dict()[k]), k
+
+
 def test_resume_refuses_a_state_from_other_settings(data, tmp_path):
     train(data, tmp_path, stage="pretrain", arch="dpp", sizes=TINY, steps=4, checkpoint_every=2, **FAST)
     with pytest.raises(StageError, match="written by a run with other settings"):
