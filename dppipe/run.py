@@ -117,6 +117,17 @@ def _preferred(store: Store, step: Step, stage: str, episode: str, spec: KeySpec
     return spec
 
 
+def _sidecar_layout(ep) -> str | None:
+    """An episode's layout from its sidecar, read without validating it (ingest does that)."""
+    import json
+
+    try:
+        layout = json.loads(Path(ep.sidecar).read_text()).get("layout") if ep.sidecar else None
+    except (OSError, ValueError, AttributeError):
+        return None
+    return layout if isinstance(layout, str) else None
+
+
 def plan(
     pipeline: Pipeline,
     store: Store,
@@ -130,6 +141,7 @@ def plan(
     items: list[PlanItem] = []
     keys: dict[str, dict[str | None, PlanItem]] = {}  # step id -> episode -> item
     stage_of: dict[str, str] = {}
+    layout_of: dict[str, str | None] = {}  # episode -> its sidecar's layout, for Stage.refuses
     if sources is not None and not isinstance(sources, dict):
         sources = {"default": Path(sources)}
     sources = sources or {}
@@ -175,11 +187,18 @@ def plan(
                     f"sources given: {', '.join(sources) or 'none'} (pass a folder of episodes)"
                 )
             for ep in stage.discover(sources[name], hash_cache):  # type: ignore[attr-defined]
+                layout_of[ep.name] = _sidecar_layout(ep)
                 spec = KeySpec(stage=stage.name, version=stage.version, params=pdict, inputs={"content": ep.content}, backend=backend)
                 made[ep.name] = PlanItem(step, stage, ep.name, spec, params, [], {}, source=ep)
         elif stage.mode == "episode":
             per_ep = [set(keys[up]) for up in slot_steps.values() if up is not None and None not in keys[up]]
             episodes = sorted(set.intersection(*per_ep)) if per_ep else []
+            refused = [(ep, layout_of[ep], why) for ep in episodes if layout_of.get(ep)
+                       for why in [stage.refuses(params, layout_of[ep])] if why]
+            if refused:
+                ep, layout, why = refused[0]
+                more = f" (and {len(refused) - 1} more episodes)" if len(refused) > 1 else ""
+                raise ConfigError(f"step '{step.step_id}' cannot run on episode '{ep}' (layout {layout}){more}: {why}")
             for ep in episodes:
                 inputs, deps, in_stages, slot_deps = {}, [], {}, {}
                 ok = True

@@ -135,6 +135,16 @@ class DepthLift(Stage):
             metrics=stats,
         )
 
+    def refuses(self, params, layout: str) -> str | None:
+        stereo = layout in ("stereo_sbs", "stereo_pair")
+        mono = "'depth-anything' (monocular metric depth, weights from a local path)"
+        if params.backend == "stereo" and not stereo:
+            use = "'sensor' (its own depth frames) or " + mono if layout == "rgbd" else mono
+            return f"backend 'stereo' needs a stereo episode; use backend {use}"
+        if params.backend == "sensor" and layout != "rgbd":
+            return f"backend 'sensor' needs an rgbd episode; use backend {'stereo' if stereo else mono}"
+        return None
+
     def _depth_frames(self, p: Params, src, valid: np.ndarray, episode) -> Iterator:
         from dppipe.vision import depth as D
 

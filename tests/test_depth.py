@@ -359,3 +359,26 @@ def test_a_corrupt_frame_mid_episode_is_invalid_in_masks_and_points(store, tmp_p
     d = store.open("depth_lift", key)
     assert d.array("valid")[:, 0].tolist() == [True, True, False, True, True]
     assert np.isnan(d.array("points")[2]).all()
+
+
+def test_a_backend_that_cannot_serve_an_episode_fails_the_plan_before_anything_runs(tmp_path):
+    """`dppipe extract` on a folder with a mono episode and the stereo default: refused when the plan is
+    made, naming the episode, its layout and the backend to use; nothing is run or stored."""
+    from typer.testing import CliRunner
+
+    from dppipe.cli import app
+    from dppipe.errors import ConfigError
+    from dppipe.testing import make_episode
+
+    make_episode(tmp_path / "v", "phone_clip", n_frames=3, size=(32, 24))
+    make_episode(tmp_path / "v", "zed_clip", layout="stereo_pair", n_frames=3, size=(32, 24), seed=1)
+    r = CliRunner().invoke(app, ["extract", str(tmp_path / "v"), "--store", str(tmp_path / "s")])
+    assert r.exit_code == 1 and isinstance(r.exception, ConfigError)
+    msg = str(r.exception)
+    assert "episode 'phone_clip' (layout mono)" in msg and "backend 'stereo'" in msg and "depth-anything" in msg
+    assert not (tmp_path / "s").exists()
+    from dppipe.stage import get_stage
+
+    st = get_stage("depth_lift")
+    assert st.refuses(st.parse_params({}), "stereo_pair") is None
+    assert "rgbd" in st.refuses(st.parse_params({"backend": "sensor"}), "mono")
