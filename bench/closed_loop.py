@@ -13,7 +13,7 @@ replay of the same demonstrations. Modes (one figure each, `closed_loop_in_scene
 - oracle-contacts: the demonstration's contacts as the grip bits, on its clock.
 
     python bench/closed_loop.py --ckpt POLICY --demos DIR [--modes replay,fk,...] [--episodes 0,1,2]
-                                [--resolution 160 90] [--policy-fps 15] [--timeout 30]
+                                [--resolution 160 90] [--policy-fps 15] [--timeout 30] [--hand-history fk]
 
 `--ckpt` is a policy trained on the demonstrations in `--demos` (for example by `bench/deploy.py --data
 ground-truth --work W`: W/ckpt<tag>/ground-truth/<arch>, demonstrations in W/demos). Without both the
@@ -69,6 +69,8 @@ def main() -> None:
     ap.add_argument("--resolution", type=int, nargs=2, default=(160, 90))
     ap.add_argument("--policy-fps", type=float, default=15.0)
     ap.add_argument("--timeout", type=float, default=30.0)
+    ap.add_argument("--hand-history", choices=("fk", "commanded", "fk+residual"), default="fk",
+                    help="the hand token of the teacher-obs and oracle-contacts modes between the demonstration's (default fk)")
     args = ap.parse_args()
     if not args.ckpt or not args.demos or not Path(args.ckpt).exists() or not Path(args.demos).is_dir():
         note("bench/closed_loop.py: needs --ckpt (a policy) and --demos (the demonstrations it was trained on); skipped")
@@ -99,7 +101,7 @@ def main() -> None:
             if mode == "replay":
                 r = replay_demo(d, DeployConfig(resolution=(64, 36)), speed=args.policy_fps / demo.fps)
             else:
-                hh = mode if mode in ("commanded", "fk+residual") else "fk"
+                hh = mode if mode in ("commanded", "fk+residual") else "fk" if mode == "fk" else args.hand_history
                 cfg = DeployConfig(timeout_s=args.timeout, policy_fps=args.policy_fps, perception="depth",
                                    observe="target", resolution=res, hand_history=hh)
                 env = env_for_demo(demo, res)
@@ -115,7 +117,7 @@ def main() -> None:
         figure(f"closed_loop_in_scene_success_{mode}", round(ok / n, 4), "fraction",
                "reaches the replay's (the loop keeps what the policy learnt)", successes=ok, trials=n,
                per_object={o: [sum(v), len(v)] for o, v in per.items()}, ckpt=str(args.ckpt),
-               resolution=list(res), policy_fps=args.policy_fps, timeout_s=args.timeout,
+               resolution=list(res), policy_fps=args.policy_fps, timeout_s=args.timeout, hand_history=args.hand_history,
                s_per_trial=round((time.perf_counter() - t0) / n, 1), load_avg_start=round(load, 2),
                reasons=reasons)
 

@@ -44,7 +44,9 @@ def _env(threads: int | None = None, plugins: bool = False) -> dict:
     if plugins:
         env["DPPIPE_PLUGINS"] = "tests.stagelib"
     if threads:
-        for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "DPPIPE_TRAIN_THREADS"):
+        # the libraries' thread pools; not DPPIPE_TRAIN_THREADS, the train stage's explicit choice of
+        # threads, which its results depend on (a float sum split over more threads adds in another order)
+        for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
             env[k] = str(threads)
     return env
 

@@ -99,7 +99,7 @@ def _by_episode(arts, slot: str) -> dict:
 @register
 class Tokenize(Stage):
     name = "tokenize"
-    version = "2"  # 2: the rigid-grasp carry (carry, carry_supervise), output hand_carried
+    version = "3"  # 2: the rigid-grasp carry (carry, carry_supervise), output hand_carried; 3: texts embedded one at a time (the same bits in every run)
     Params = Params
     mode = "set"
     doc = "episodes -> one tokenized training set (concatenated, episode_ends, text table, stats, split)"

@@ -115,6 +115,27 @@ def test_minilm_embeds_offline_and_caches_by_text(monkeypatch):
     np.testing.assert_array_equal(language.embed(["grasp the bottle"])[0], e[1])
 
 
+def test_a_text_embeds_to_the_same_bits_whatever_its_company_and_the_thread_count(monkeypatch):
+    """Which other texts are embedded alongside, in which order, and with how many torch threads must
+    not change a text's bits (two runs of one pipeline gave other bytes when they did)."""
+    import torch
+
+    from dppipe.policy import language
+
+    texts = ["pick the ball and place it in the bowl", "ball", "bowl", "a much longer instruction about a teddy bear"]
+    monkeypatch.setattr(language, "_CACHE", {})
+    a = language.embed(texts)
+    monkeypatch.setattr(language, "_CACHE", {})
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        b = language.embed(texts[::-1] + ["another text entirely"])
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.get_num_threads() == threads
+    np.testing.assert_array_equal(a, b[:4][::-1])
+
+
 @pytest.mark.skipif(not VITRA_NPY.exists(), reason="../shared/data/vitra_example is absent")
 def test_vitra_objects_come_from_the_matching_video_frames():
     from dppipe.policy.tokenize import vitra_frames, with_objects

@@ -57,12 +57,24 @@ _CACHE: dict[str, np.ndarray] = {}
 
 
 def embed(texts: Sequence[str]) -> np.ndarray:
-    """(len(texts), 384) float32, L2-normalised MiniLM embeddings; each distinct text is encoded once."""
+    """(len(texts), 384) float32, L2-normalised MiniLM embeddings; each distinct text is encoded once.
+
+    Each text is encoded alone on one thread, so its bits do not depend on which other texts share its
+    batch (padding changes the matrix shapes, and with them the order of the float sums) or on the
+    process's thread count: the same text embeds the same in every process and run."""
     todo = sorted({t for t in texts if t not in _CACHE})
     if todo:
-        vecs = _model().encode(todo, batch_size=64, convert_to_numpy=True, normalize_embeddings=True)
-        for t, v in zip(todo, np.asarray(vecs, dtype=np.float32)):
-            _CACHE[t] = v
+        import torch
+
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            model = _model()
+            for t in todo:
+                v = model.encode([t], batch_size=1, convert_to_numpy=True, normalize_embeddings=True)
+                _CACHE[t] = np.asarray(v, dtype=np.float32)[0]
+        finally:
+            torch.set_num_threads(threads)
     if not texts:
         return np.zeros((0, TEXT_DIM), np.float32)
     return np.stack([_CACHE[t] for t in texts]).astype(np.float32)

@@ -351,6 +351,34 @@ def train(
     scratch or from a joint-space checkpoint; `joint_names` (their order) is stored with the weights.
     """
     import torch
+
+    # the same seed gives the same weights: ops with a deterministic variant use it (a warning names any
+    # that has none); the process's own setting is restored afterwards
+    before = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    try:
+        return _train(arrays, out_dir, stage=stage, arch=arch, init=init, sizes=sizes, progress=progress,
+                      stop_after=stop_after, language=language, joint_names=joint_names, **train_kw)
+    finally:
+        torch.use_deterministic_algorithms(before)
+
+
+def _train(
+    arrays: Mapping[str, np.ndarray],
+    out_dir: str | Path,
+    *,
+    stage: str = "pretrain",
+    arch: str = "dpp",
+    init: str | Path | None = None,
+    sizes: Mapping[str, Any] | None = None,
+    progress: Callable[[float, str], None] | None = None,
+    stop_after: int | None = None,
+    language: str = "minilm",
+    joint_names: list[str] | None = None,
+    **train_kw,
+) -> TrainResult:
+    """`train` without the determinism switch (see there)."""
+    import torch
     import torch.distributed as dist
 
     from dppipe.policy.dataset import PolicyDataset
