@@ -9,7 +9,7 @@ replay of the same demonstrations. Modes (one figure each, `closed_loop_in_scene
 - fk: the closed loop as deployed (the hand token is the robot's forward kinematics, the paper's);
 - commanded, fk+residual: the other hand tokens of `DeployConfig.hand_history`;
 - teacher-obs: the demonstration's hand and contacts as the observation, on its clock (a chunk frame is
-  one demonstration frame at the policy rate);
+  one demonstration frame at the policy rate); teacher-hand and teacher-contacts: only the one of them;
 - oracle-contacts: the demonstration's contacts as the grip bits, on its clock.
 
     python bench/closed_loop.py --ckpt POLICY --demos DIR [--modes replay,fk,...] [--episodes 0,1,2]
@@ -33,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.common import figure, note, parser  # noqa: E402
 
-MODES = ("replay", "fk", "commanded", "fk+residual", "teacher-obs", "oracle-contacts")
+MODES = ("replay", "fk", "commanded", "fk+residual", "teacher-obs", "teacher-hand", "teacher-contacts", "oracle-contacts")
 
 
 class DemoClock:
@@ -50,8 +50,9 @@ class DemoClock:
         self.t0 = t if self.t0 is None else self.t0
         T = len(self.demo.keypoints)
         f = int(np.clip(round((t - self.t0) * self.fps), 0, T - 1))
-        if self.mode == "teacher-obs":
+        if self.mode in ("teacher-obs", "teacher-hand"):
             obs["hand"] = self.demo.keypoints[f][None].astype(np.float32)
+        if self.mode in ("teacher-obs", "teacher-contacts") and obs.get("contacts") is not None:
             obs["contacts"] = (self.demo.contacts[f][None] > 0).astype(np.float32)
         chunk = self.inner.predict(**obs)
         if self.mode == "oracle-contacts" and chunk.contact_prob is not None:

@@ -25,7 +25,7 @@ Figures (one JSON line each):
 
     python bench/scaling.py [--quick] [--work DIR] [--demos 4,20,100] [--archs dpp,no-pretrain]
                             [--pretrain-sizes 0,100,1000] [--trials 1] [--hand-token human|robot]
-                            [--hand-history fk|commanded|fk+residual] [--plot PNG]
+                            [--hand-history fk|commanded|fk+residual] [--hand-noise 0.05] [--plot PNG]
 """
 
 from __future__ import annotations
@@ -159,6 +159,8 @@ def main() -> None:
     ap.add_argument("--keep", choices=("best", "last"), default="last",
                     help="an early-stopped run's weights: its best held-out loss's, or its last (docs/closed_loop.md)")
     ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--hand-noise", type=float, default=0.05,
+                    help="fine-tuning: std of the noise on the hand input tokens, normalisation units (default 0.05)")
     ap.add_argument("--lr", type=float, default=5e-4)
     ap.add_argument("--hand-token", choices=("human", "robot"), default="human",
                     help="training's observed hand token (see dppipe.policy.dataset)")
@@ -204,6 +206,7 @@ def main() -> None:
     diverse = synth(work / "diverse", need_pre, True, 100, res) if need_pre else []
     opt = dict(batch_size=args.batch_size, lr=args.lr, warmup_steps=50, checkpoint_every=10**6, val_samples=256,
                hand_noise=0.05, idle_m=0.001, seed=0)
+    ft_noise = {"hand_noise": args.hand_noise}
     embed = embedder("minilm")
     start = {}
 
@@ -218,7 +221,8 @@ def main() -> None:
 
     def finetune(n: int, m: int):
         """dpp fine-tuned on n demonstrations per object from a pretraining on m episodes (0: none)."""
-        name = f"ft-n{n}-pre{m}-{args.hand_token}" + ("-last" if args.keep == "last" else "")
+        name = (f"ft-n{n}-pre{m}-{args.hand_token}" + ("-last" if args.keep == "last" else "")
+                + (f"-noise{args.hand_noise:g}" if args.hand_noise != 0.05 else ""))
         out = work / "ckpt" / name
         if not (out / "policy.safetensors").is_file():
             arrays = datasets(demos[: 5 * n], True, 0.1 if n > 1 else 0.0, work / "lifted", True)
@@ -227,7 +231,7 @@ def main() -> None:
                   if np.asarray(arrays["is_val"]).any() else {})
             t0 = time.perf_counter()
             r = train(arrays, out, stage="finetune", arch="dpp", init=init, sizes=None if init else sizes,
-                      steps=max_steps, hand_token=args.hand_token, **es, **opt)
+                      steps=max_steps, hand_token=args.hand_token, **es, **{**opt, **ft_noise})
             note(f"{name}: {time.perf_counter() - t0:.0f}s, {r.metrics['steps']} steps, best val "
                  f"{r.metrics.get('best_val_l1_tf')}, final L1 {r.metrics.get('final_l1')}")
         return out
@@ -253,6 +257,7 @@ def main() -> None:
                     s_per_trial=round((time.perf_counter() - t0) / n, 1))
 
     common = dict(route="ground-truth", hand_token=args.hand_token, hand_history=args.hand_history, keep=args.keep,
+                  hand_noise_finetune=args.hand_noise,
                   model=sizes, batch_size=opt["batch_size"],
                   lr=opt["lr"], max_steps=max_steps, eval_every=eval_every, patience=args.patience,
                   pretrain_steps=pre_steps, trials_per_cell=args.trials, cells=list(cells), objects=list(objects),

@@ -131,10 +131,16 @@ class Difference:
     what: str  # the arrays and files whose bytes differ
 
 
+def _is_event_log(name: str) -> bool:
+    """TensorBoard event logs record wall-clock times by design: two runs never have the same bytes."""
+    return ".tfevents" in name or name.startswith("events.out.")
+
+
 def compare_stores(a: Store, b: Store, order: list[str] | None = None) -> tuple[int, list[Difference], list[tuple[str, str]]]:
     """Artifacts under the same key in two stores (two runs of one pipeline: other threads, workers,
     machines) compared by the checksums of their arrays and the digests of their files. Returns (how
     many keys both have, the differences in `order` of stages (then by episode), the keys only one has).
+    TensorBoard event logs are left out (they hold wall-clock times).
     The same key means the same inputs, so a difference is the computation's own: the first stage in
     pipeline order that differs is where a result stopped being reproducible."""
     ka, kb = set(a.iter_keys()), set(b.iter_keys())
@@ -144,7 +150,8 @@ def compare_stores(a: Store, b: Store, order: list[str] | None = None) -> tuple[
         ma, mb = a.manifest(stage, key), b.manifest(stage, key)
         what = sorted(n for n in set(ma.arrays) | set(mb.arrays)
                       if (ma.arrays.get(n) and ma.arrays[n].checksum) != (mb.arrays.get(n) and mb.arrays[n].checksum))
-        what += sorted(f"files/{n}" for n in set(ma.files) | set(mb.files) if ma.files.get(n) != mb.files.get(n))
+        what += sorted(f"files/{n}" for n in set(ma.files) | set(mb.files)
+                       if ma.files.get(n) != mb.files.get(n) and not _is_event_log(n))
         if what:
             diffs.append(Difference(stage, key, ma.episode, ", ".join(what)))
     diffs.sort(key=lambda d: (rank.get(d.stage, len(rank)), d.stage, d.episode or ""))

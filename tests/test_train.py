@@ -166,6 +166,21 @@ def test_resume_with_early_stopping_gives_identical_results(data, tmp_path):
         assert torch.equal(v, b.state_dict()[k]), k
 
 
+def test_the_same_training_gives_the_same_bytes(data, tmp_path):
+    """Two runs of one training in two processes write byte-identical weights and policy.json (no
+    timing, no absolute paths, no hash-map order in the file)."""
+    import subprocess
+    import sys
+
+    code = ("import sys, numpy as np; from dppipe.policy.synthetic import make_arrays; from dppipe.policy.train import train;"
+            "data = make_arrays(n=4, T=24, val_fraction=0.25)[0];"
+            f"train(data, sys.argv[1], stage='pretrain', arch='dpp', sizes={TINY!r}, steps=6, **{FAST!r})")
+    for d in ("a", "b"):
+        subprocess.run([sys.executable, "-c", code, str(tmp_path / d)], check=True, capture_output=True, timeout=300)
+    for f in ("policy.safetensors", "policy.json"):
+        assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes(), f
+
+
 def test_resume_refuses_a_state_from_other_settings(data, tmp_path):
     train(data, tmp_path, stage="pretrain", arch="dpp", sizes=TINY, steps=4, checkpoint_every=2, **FAST)
     with pytest.raises(StageError, match="written by a run with other settings"):

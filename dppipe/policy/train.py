@@ -130,16 +130,52 @@ class TrainResult:
 # --- checkpoints -------------------------------------------------------------------------------------
 
 
+_ST_DTYPES = {"float32": "F32", "float64": "F64", "float16": "F16", "bfloat16": "BF16", "int64": "I64",
+              "int32": "I32", "int16": "I16", "int8": "I8", "uint8": "U8", "bool": "BOOL"}
+
+
 def save_policy(model, path: Path, extra: Mapping[str, Any]) -> None:
-    """Weights as safetensors, with the model config in the metadata (self-describing)."""
-    from safetensors.torch import save_file
+    """Weights as safetensors, with the model config in the metadata (self-describing).
+
+    The file is written here, not by the safetensors library, whose header lists the metadata in a hash
+    map's order, which changes from process to process: the same weights must give the same bytes. The
+    layout is the standard one (any safetensors reader loads it): an 8-byte little-endian header length,
+    the JSON header with sorted keys padded with spaces to a multiple of 8, then each tensor's bytes in
+    the order of their names."""
+    import torch
 
     state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    meta = {"format": "dppipe.policy/1", "model": json.dumps(model.cfg.to_dict()),
-            "extra": json.dumps(dict(extra), default=str)}
+    meta = {"format": "dppipe.policy/1", "model": json.dumps(model.cfg.to_dict(), sort_keys=True),
+            "extra": json.dumps(dict(extra), default=str, sort_keys=True)}
+    header: dict[str, Any] = {"__metadata__": meta}
+    blobs, offset = [], 0
+    for name in sorted(state):
+        t = state[name]
+        dtype = str(t.dtype).removeprefix("torch.")
+        if dtype not in _ST_DTYPES:
+            raise ConfigError(f"save_policy: tensor '{name}' has dtype {dtype}, which safetensors cannot hold")
+        raw = (t.view(torch.int16) if t.dtype == torch.bfloat16 else t).numpy().tobytes()
+        header[name] = {"dtype": _ST_DTYPES[dtype], "shape": list(t.shape), "data_offsets": [offset, offset + len(raw)]}
+        blobs.append(raw)
+        offset += len(raw)
+    text = json.dumps(header, sort_keys=True, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 8)
     tmp = path.with_suffix(path.suffix + ".tmp")
-    save_file(state, str(tmp), metadata=meta)
+    with open(tmp, "wb") as f:
+        f.write(len(text).to_bytes(8, "little"))
+        f.write(text)
+        for raw in blobs:
+            f.write(raw)
     os.replace(tmp, path)
+
+
+def _weights_identity(init) -> dict:
+    """What a fine-tuning started from, the same in every store: its weights file's name and sha256."""
+    from dppipe.manifest import sha256_file
+
+    p = Path(init)
+    p = p / WEIGHTS if p.is_dir() else p
+    return {"file": p.name, "sha256": sha256_file(p) if p.is_file() else None}
 
 
 def load_policy(path: str | Path, device: str = "cpu"):
@@ -561,9 +597,10 @@ def _train(
         writer.close()
         _plot(history, out / "loss.png")
         doc = {"model": cfg.to_dict(), "train": _jsonable(dataclasses.asdict(tc)),
-               "init": None if init is None else str(init),
+               "init": None if init is None else _weights_identity(init),
                "normalisation": _norm_doc(model, mean, scale),
-               "metrics": metrics}
+               # timing stays out of the file (same weights, same bytes); it is in the returned metrics
+               "metrics": {k: v for k, v in metrics.items() if k != "train_samples_per_s"}}
         doc["language"] = language
         doc["start_hand"] = first_hand(arrays, joints=cfg.joint_space)
         if cfg.joint_space:
