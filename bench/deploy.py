@@ -256,7 +256,7 @@ def main() -> None:
     from dppipe.policy import language as L
     from dppipe.policy.inference import PolicyRunner
     from dppipe.policy.tokenize import tokenize
-    from dppipe.policy.train import load_policy, train
+    from dppipe.policy.train import train
     from dppipe.robot.kinematics import RobotKinematics
     from dppipe.sim import world as W
     from dppipe.sim.deploy import DeployConfig, Protocol, evaluate, load_demo, replay_demo, results_table

@@ -116,7 +116,7 @@ def main() -> None:
     from dppipe.policy.dataset import PolicyDataset
     from dppipe.policy.model import PointPolicy, PolicyConfig
     from dppipe.policy.synthetic import make_arrays
-    from dppipe.policy.train import evaluate, load_policy, train
+    from dppipe.policy.train import train
 
     load = os.getloadavg()[0]
     common = {"threads": args.threads, "load_avg_1min": round(load, 2), "quick": args.quick}

@@ -208,7 +208,6 @@ def main() -> None:
                hand_noise=0.05, idle_m=0.001, seed=0)
     ft_noise = {"hand_noise": args.hand_noise}
     embed = embedder("minilm")
-    start = {}
 
     def pretrain(m: int):
         out = work / "ckpt" / f"pretrain-{m}"

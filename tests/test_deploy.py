@@ -1,7 +1,6 @@
 """Deploy on the simulated robot: the closed loop with a tiny random policy, determinism, perception,
 open-loop replay, the Wilson interval and the results table, and the deploy stage in a store."""
 
-import math
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
