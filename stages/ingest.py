@@ -137,6 +137,16 @@ def _check_size(what: str, got: tuple[int, int], want: tuple[int, int]) -> None:
         raise StageError(f"{what}: frames are {got[0]}x{got[1]}, the sidecar says {want[0]}x{want[1]}")
 
 
+FPS_TOLERANCE = 0.02  # sidecar against container: 29.97 for 30 passes, 25 for 30 does not
+
+
+def _check_fps(what: str, container_fps: float, sidecar_fps: float) -> None:
+    """The sidecar's fps is what timestamps come from; a container that plays at another rate means one
+    of them is wrong (0: the container does not say)."""
+    if container_fps > 0 and abs(container_fps - sidecar_fps) > FPS_TOLERANCE * sidecar_fps:
+        raise StageError(f"{what}: the container plays at {container_fps:.6g} fps, the sidecar says {sidecar_fps:g}")
+
+
 @register
 class Ingest(Stage):
     name = "ingest"
@@ -175,6 +185,7 @@ class Ingest(Stage):
         if sidecar.layout in ("mono", "stereo_sbs"):
             info = probe_video(ep.files["video"])
             _check_size(ep.files["video"].name, (info.width, info.height), (2 * w if sidecar.layout == "stereo_sbs" else w, h))
+            _check_fps(ep.files["video"].name, info.fps, sidecar.fps)
             n, bad = info.n_frames, info.bad_frames
         elif sidecar.layout == "stereo_pair":
             left, right = probe_video(ep.files["left"]), probe_video(ep.files["right"])
@@ -188,6 +199,7 @@ class Ingest(Stage):
                     f"{ep.files['left'].name} has {left.n_frames} frames but {ep.files['right'].name} has {right.n_frames}"
                 )
             _check_size(ep.files["left"].name, (left.width, left.height), (w, h))
+            _check_fps(ep.files["left"].name, left.fps, sidecar.fps)
             n, bad = left.n_frames, tuple(sorted(set(left.bad_frames) | set(right.bad_frames)))
         else:
             import cv2
