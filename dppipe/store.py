@@ -463,6 +463,19 @@ def _digest_path(path: Path) -> str:
     return sha256_file(path)
 
 
+_DOWNLOADS: list[Path] = []
+
+
+def _remove_at_exit(folder: Path) -> None:
+    """Remote artifacts' files are downloaded to temp folders: removed when the process exits (not when
+    the Artifact goes, since a caller may hold a returned path longer than the Artifact)."""
+    if not _DOWNLOADS:
+        import atexit
+
+        atexit.register(lambda: [shutil.rmtree(d, ignore_errors=True) for d in _DOWNLOADS])
+    _DOWNLOADS.append(folder)
+
+
 class Artifact:
     """A committed artifact, read-only."""
 
@@ -552,6 +565,7 @@ class Artifact:
             return Path(self.path) / "files" / name
         if self._local_files is None:
             self._local_files = Path(tempfile.mkdtemp(prefix="dppipe-files-"))
+            _remove_at_exit(self._local_files)
         dst = self._local_files / name
         if not dst.exists():
             src = f"{self.path}/files/{name}"
