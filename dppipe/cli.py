@@ -231,8 +231,6 @@ def _stage_command(targets: list[str], sources: Path | None, manifest: Path | No
 def _name_results(summary, targets: list[str]) -> None:
     """Leave a ref to every result a stage command made (`<step>/<episode>`, or `<step>` for a set step
     that names no ref of its own), so `gc` keeps what the user asked for."""
-    if not summary.plan.items:
-        return
     store = summary.plan.store
     for it in summary.plan.items:
         sid = it.step.step_id

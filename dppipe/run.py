@@ -15,8 +15,6 @@ import fcntl
 import shutil
 import tempfile
 import time
-import errno
-import os
 import traceback
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Literal
@@ -24,7 +22,7 @@ from typing import Any, Callable, Iterable, Iterator, Literal
 from dppipe.errors import ConfigError, DppipeError, StoreError
 from dppipe.manifest import KeySpec, Pipeline, Step
 from dppipe.stage import Context, Outputs, Stage, check_outputs, get_stage
-from dppipe.store import Store
+from dppipe.store import Store, is_disk_full
 
 EventKind = Literal["HIT", "MISS", "RUN", "FAIL", "SKIP"]
 
@@ -117,17 +115,6 @@ def _preferred(store: Store, step: Step, stage: str, episode: str, spec: KeySpec
     return spec
 
 
-def _sidecar_layout(ep) -> str | None:
-    """An episode's layout from its sidecar, read without validating it (ingest does that)."""
-    import json
-
-    try:
-        layout = json.loads(Path(ep.sidecar).read_text()).get("layout") if ep.sidecar else None
-    except (OSError, ValueError, AttributeError):
-        return None
-    return layout if isinstance(layout, str) else None
-
-
 def plan(
     pipeline: Pipeline,
     store: Store,
@@ -187,7 +174,7 @@ def plan(
                     f"sources given: {', '.join(sources) or 'none'} (pass a folder of episodes)"
                 )
             for ep in stage.discover(sources[name], hash_cache):  # type: ignore[attr-defined]
-                layout_of[ep.name] = _sidecar_layout(ep)
+                layout_of[ep.name] = getattr(ep, "layout", None)
                 spec = KeySpec(stage=stage.name, version=stage.version, params=pdict, inputs={"content": ep.content}, backend=backend)
                 made[ep.name] = PlanItem(step, stage, ep.name, spec, params, [], {}, source=ep)
         elif stage.mode == "episode":
@@ -298,19 +285,6 @@ def _key_lock(store: Store, key: str) -> Iterator[None]:
             fcntl.flock(fh, fcntl.LOCK_UN)
 
 
-def is_disk_full(exc: BaseException) -> bool:
-    return isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)
-
-
-def disk_full_message(store: Store, exc: OSError) -> str:
-    """One line: which disk is full (the store's, or the one holding a stage's scratch files)."""
-    where = str(exc.filename or "")
-    root = str(store.root)
-    if not where or where.startswith(root) or where.startswith(os.path.realpath(root)):
-        return f"the store at {root} is full (no space left on its disk): nothing half-written was kept; free space and rerun"
-    return f"the disk holding {where} is full (no space left): nothing half-written was kept; free space and rerun"
-
-
 def execute(task: Task, progress: Callable[[float, str], None] | None = None) -> TaskResult:
     """Run one stage on one episode (or set) and commit its artifact. Never raises for stage errors."""
     t0 = time.perf_counter()
@@ -355,13 +329,9 @@ def execute(task: Task, progress: Callable[[float, str], None] | None = None) ->
         return TaskResult(True, spec.key, "", time.perf_counter() - t0, raced=raced)
     except DppipeError as exc:
         return TaskResult(False, spec.key, str(exc).splitlines()[0] if str(exc) else type(exc).__name__, time.perf_counter() - t0)
-    except OSError as exc:
-        if is_disk_full(exc):
-            return TaskResult(False, spec.key, disk_full_message(store, exc), time.perf_counter() - t0, full=True)
-        tb = traceback.format_exc(limit=-3).strip().splitlines()
-        where = next((ln.strip() for ln in reversed(tb) if ln.strip().startswith("File ")), "")
-        return TaskResult(False, spec.key, f"{type(exc).__name__}: {exc} [{where}]", time.perf_counter() - t0)
     except Exception as exc:  # a bug in a stage: keep the traceback's last line and the type
+        if is_disk_full(exc):
+            return TaskResult(False, spec.key, store.full_message(exc.filename), time.perf_counter() - t0, full=True)
         tb = traceback.format_exc(limit=-3).strip().splitlines()
         where = next((ln.strip() for ln in reversed(tb) if ln.strip().startswith("File ")), "")
         return TaskResult(False, spec.key, f"{type(exc).__name__}: {exc} [{where}]", time.perf_counter() - t0)

@@ -96,6 +96,11 @@ def cpu_signature() -> str:
     return _CPU
 
 
+def is_disk_full(exc: BaseException) -> bool:
+    """A write that found no space (or no quota) left."""
+    return isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)
+
+
 class Store:
     """A store root. `Store("cache")`, `Store("/abs/path")`, `Store("file:///x")`, `Store("memory://x")`."""
 
@@ -144,14 +149,22 @@ class Store:
                 os.replace(tmp, p)
             except OSError as exc:
                 tmp.unlink(missing_ok=True)
-                if exc.errno in (errno.ENOSPC, errno.EDQUOT):
-                    raise StoreError(f"the store at {self.root} is full (no space left on its disk) writing "
-                                     f"{p.relative_to(self.root) if p.is_relative_to(self.root) else p}; free space and rerun") from None
+                if is_disk_full(exc):
+                    raise StoreError(self.full_message(str(p))) from None
                 raise
         else:
             self.fs.makedirs(path.rsplit("/", 1)[0], exist_ok=True)
             with self.fs.open(path, "w") as f:
                 f.write(text)
+
+    def full_message(self, where: str | None = None) -> str:
+        """One line for a write that found no space: the store's disk, or the one holding `where` (a
+        stage's scratch files elsewhere)."""
+        where = str(where or "")
+        roots = (self.root, os.path.realpath(self.root)) if self.local else (self.root,)
+        if not where or where.startswith(roots):
+            return f"the store at {self.root} is full (no space left on its disk): nothing half-written was kept; free space and rerun"
+        return f"the disk holding {where} is full (no space left): nothing half-written was kept; free space and rerun"
 
     def _rm(self, path: str) -> None:
         if self.local:

@@ -146,29 +146,29 @@ INGEST_ONLY = "name: bad-input\nsteps:\n  - stage: ingest\n"
 _RIGID = [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
 
 
-def _edit_json(path: Path, edit) -> None:
+DELETE = object()
+"""A value for `edit_json` that removes the key."""
+
+
+def edit_json(path: str | Path, changes: dict) -> None:
+    """Rewrite a JSON file (a sidecar) with `changes`: dotted key ("intrinsics.fx") -> value, or DELETE."""
     import json
 
+    path = Path(path)
     doc = json.loads(path.read_text())
-    edit(doc)
+    for dotted, value in changes.items():
+        *head, last = dotted.split(".")
+        node = doc
+        for k in head:
+            node = node.setdefault(k, {})
+        if value is DELETE:
+            node.pop(last, None)
+        else:
+            node[last] = value
     path.write_text(json.dumps(doc))
 
 
-def _put(doc: dict, dotted: str, value) -> None:
-    *head, last = dotted.split(".")
-    node = doc
-    for k in head:
-        node = node.setdefault(k, {})
-    if value is _DELETE:
-        node.pop(last, None)
-    else:
-        node[last] = value
-
-
-_DELETE = object()
-
-
-def _truncated_mp4(path: Path, n_frames: int = 60, keep: float = 0.7, size: tuple[int, int] = (32, 24)) -> None:
+def truncated_mp4(path: Path, n_frames: int = 60, keep: float = 0.7, size: tuple[int, int] = (32, 24)) -> None:
     """An mp4 whose index (written first, as streaming files are) declares every frame, cut short."""
     import av
 
@@ -185,7 +185,7 @@ def _truncated_mp4(path: Path, n_frames: int = 60, keep: float = 0.7, size: tupl
     path.write_bytes(data[: int(len(data) * keep)])
 
 
-def _zero_frame_mp4(path: Path, size: tuple[int, int] = (32, 24)) -> None:
+def zero_frame_mp4(path: Path, size: tuple[int, int] = (32, 24)) -> None:
     import av
 
     with av.open(str(path), mode="w") as c:
@@ -213,8 +213,8 @@ _SIDECAR_EDITS = [
     ("size-zero", "image_size", [0, 24], "not a camera's"),
     ("size-huge", "image_size", [10**6, 24], "not a camera's"),
     ("size-one-number", "image_size", [32], "image_size"),
-    ("no-intrinsics", "intrinsics", _DELETE, "missing key 'intrinsics'"),
-    ("no-fps", "fps", _DELETE, "missing key 'fps'"),
+    ("no-intrinsics", "intrinsics", DELETE, "missing key 'intrinsics'"),
+    ("no-fps", "fps", DELETE, "missing key 'fps'"),
     ("typo-key", "fsp", 30, "unknown key 'fsp'"),
     ("layout-unknown", "layout", "fisheye", "layout"),
     ("format-future", "format", "dppipe.sidecar/9", "format"),
@@ -241,7 +241,7 @@ _STEREO_EDITS = [
     ("baseline-huge", "stereo.baseline_m", 120.0, "baseline 120 m is outside the plausible"),
     ("baseline-tiny", "stereo.baseline_m", 1e-5, "is outside the plausible"),
     ("baseline-negative", "stereo.baseline_m", -0.12, "greater than 0"),
-    ("no-stereo", "stereo", _DELETE, "needs 'stereo'"),
+    ("no-stereo", "stereo", DELETE, "needs 'stereo'"),
     ("right-pose-shear", "stereo", {"T_right_from_left": [[1, 0.5, 0, -0.1], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]},
      "stereo.T_right_from_left is not a rigid transform"),
     ("right-pose-3x3", "stereo", {"T_right_from_left": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]}, "must be 4x4"),
@@ -274,14 +274,14 @@ def bad_input_corpus(folder: str | Path) -> list[BadCase]:
     for name, key, value, expect in _SIDECAR_EDITS:
         videos, man = case_dir(name)
         make_episode(videos, "bad", n_frames=3, size=size, seed=1)
-        _edit_json(videos / "bad.json", lambda d, k=key, v=value: _put(d, k, v))
+        edit_json(videos / "bad.json", {key: value})
         if name == "files-up":
             shutil.copy(videos / "bad.mp4", folder / name / "outside.mp4")
         add(name, videos, man, expect, ["bad.json"])
     for name, key, value, expect in _STEREO_EDITS:
         videos, man = case_dir(name)
         make_episode(videos, "bad", layout="stereo_pair", n_frames=3, size=size, seed=1)
-        _edit_json(videos / "bad" / "episode.json", lambda d, k=key, v=value: _put(d, k, v))
+        edit_json(videos / "bad" / "episode.json", {key: value})
         add(name, videos, man, expect, ["episode.json"])
 
     # broken files
@@ -291,7 +291,7 @@ def bad_input_corpus(folder: str | Path) -> list[BadCase]:
     add("video-corrupt", videos, man, "bad.mp4", ["bad.mp4"])
     videos, man = case_dir("video-zero-frames")
     make_episode(videos, "bad", n_frames=3, size=size, seed=1)
-    _zero_frame_mp4(videos / "bad.mp4", size)
+    zero_frame_mp4(videos / "bad.mp4", size)
     add("video-zero-frames", videos, man, "holds no video stream", ["bad.mp4"])
     videos, man = case_dir("video-zero-bytes")
     make_episode(videos, "bad", n_frames=3, size=size, seed=1)
@@ -299,15 +299,15 @@ def bad_input_corpus(folder: str | Path) -> list[BadCase]:
     add("video-zero-bytes", videos, man, "bad.mp4", ["bad.mp4"])
     videos, man = case_dir("video-truncated")
     make_episode(videos, "bad", n_frames=3, size=size, seed=1)
-    _truncated_mp4(videos / "bad.mp4", size=size)
+    truncated_mp4(videos / "bad.mp4", size=size)
     add("video-truncated", videos, man, "the file is truncated", ["bad.mp4", "declares 60 frames"])
     videos, man = case_dir("video-wrong-size")
     make_episode(videos, "bad", n_frames=3, size=(48, 24), seed=1)
-    _edit_json(videos / "bad.json", lambda d: _put(d, "image_size", [32, 24]))
+    edit_json(videos / "bad.json", {"image_size": [32, 24]})
     add("video-wrong-size", videos, man, "the sidecar says 32x24", ["bad.mp4"])
     videos, man = case_dir("fps-not-the-containers")
     make_episode(videos, "bad", n_frames=3, size=size, seed=1)
-    _edit_json(videos / "bad.json", lambda d: _put(d, "fps", 25.0))
+    edit_json(videos / "bad.json", {"fps": 25.0})
     add("fps-not-the-containers", videos, man, "the container plays at 30 fps, the sidecar says 25", ["bad.mp4"])
     videos, man = case_dir("sidecar-missing")
     make_episode(videos, "bad", n_frames=3, size=size, seed=1)

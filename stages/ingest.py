@@ -42,6 +42,7 @@ class EpisodeFiles:
     content: str  # sha256 over the roles' bytes: the source key's only input
     problem: str | None = None  # found already at discovery; the run fails with it
     digests: dict[str, str] = dataclasses.field(default_factory=dict)  # role -> sha256 of its bytes
+    layout: str | None = None  # the sidecar's layout as written (validated by the run), for Stage.refuses
 
 
 class Params(Frozen):
@@ -61,16 +62,17 @@ def _digest_files(files: dict[str, Path], cache: HashCache) -> tuple[str, dict[s
     return sha256_hex(canonical_json(parts)), parts
 
 
-def _episode(name, sidecar, files, cache, problem=None) -> EpisodeFiles:
+def _episode(name, sidecar, files, cache, problem=None, layout=None) -> EpisodeFiles:
     content, parts = _digest_files(files, cache)
-    return EpisodeFiles(name, sidecar, files, content, problem, parts)
+    return EpisodeFiles(name, sidecar, files, content, problem, parts, layout)
 
 
 def _episode_from_sidecar(name: str, sidecar: Path, cache: HashCache) -> EpisodeFiles:
     files: dict[str, Path] = {"sidecar": sidecar}
-    problem = None
+    problem = layout = None
     try:
         raw = json.loads(sidecar.read_text())
+        layout = raw.get("layout") if isinstance(raw.get("layout"), str) else None
         home = sidecar.parent.resolve()
         for role, rel in dict(raw.get("files") or {}).items():
             check_file_name(str(role), str(rel))
@@ -81,7 +83,7 @@ def _episode_from_sidecar(name: str, sidecar: Path, cache: HashCache) -> Episode
     except (OSError, ValueError, AttributeError, TypeError) as exc:
         problem = f"{sidecar}: malformed sidecar: {exc}"
         files = {"sidecar": sidecar}  # nothing outside the episode is read, not even to hash it
-    return _episode(name, sidecar, files, cache, problem)
+    return _episode(name, sidecar, files, cache, problem, layout)
 
 
 def discover(folder: str | Path, cache: HashCache | None = None) -> list[EpisodeFiles]:

@@ -16,7 +16,7 @@ from dppipe.io.video import open_source
 from dppipe.manifest import load_pipeline
 from dppipe.run import Runner, plan
 from dppipe.store import Store
-from dppipe.testing import make_episode, synthetic_frames
+from dppipe.testing import edit_json, make_episode, synthetic_frames, truncated_mp4, zero_frame_mp4
 from dppipe.io.write import write_mp4
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -58,24 +58,13 @@ def test_source_key_is_content_not_name_or_path(tmp_path):
     assert s1.keys[("ingest", "x")] == s2.keys[("ingest", "x")]
 
 
-def _zero_frame_mp4(path: Path) -> None:
-    import av
-
-    with av.open(str(path), mode="w") as c:
-        st = c.add_stream("libx264", rate=30)
-        st.width, st.height, st.pix_fmt = 32, 24, "yuv420p"
-        c.start_encoding()
-        for packet in st.encode():
-            c.mux(packet)
-
-
 def _break(videos: Path):
     """One episode of each kind of breakage, beside a good one."""
     make_episode(videos, "good", n_frames=3, size=(32, 24))
     make_episode(videos, "corrupt", n_frames=3, size=(32, 24))
     (videos / "corrupt.mp4").write_bytes(b"\x00\x00\x00\x18ftypmp42" + bytes(range(256)) * 8)
     make_episode(videos, "empty", n_frames=3, size=(32, 24))
-    _zero_frame_mp4(videos / "empty.mp4")
+    zero_frame_mp4(videos / "empty.mp4")
     make_episode(videos, "nosidecar", n_frames=3, size=(32, 24))
     (videos / "nosidecar.json").unlink()
     make_episode(videos, "malformed", n_frames=3, size=(32, 24))
@@ -145,45 +134,17 @@ def test_readme_sidecar_example_validates():
     Sidecar.model_validate_json(block)
 
 
-def _sidecar_edit(path: Path, **changes) -> None:
-    doc = json.loads(path.read_text())
-    for dotted, value in changes.items():
-        node = doc
-        *head, last = dotted.split("__")
-        for k in head:
-            node = node[k]
-        node[last] = value
-    path.write_text(json.dumps(doc))
-
-
-def _truncated_mp4(path: Path, n_frames: int = 60, keep: float = 0.7) -> None:
-    """An mp4 whose index (written first, as streaming files are) declares all frames, cut short."""
-    import av
-
-    out = av.open(str(path), "w", options={"movflags": "faststart"})
-    st = out.add_stream("libx264", rate=30)
-    st.width, st.height, st.pix_fmt = 32, 24, "yuv420p"
-    for fr in synthetic_frames(n_frames, 32, 24, 0):
-        for p in st.encode(av.VideoFrame.from_ndarray(fr, format="rgb24")):
-            out.mux(p)
-    for p in st.encode():
-        out.mux(p)
-    out.close()
-    data = path.read_bytes()
-    path.write_bytes(data[: int(len(data) * keep)])
-
-
 IMPLAUSIBLE = {  # episode -> (sidecar change, what the one-line reason must say)
-    "tinyfx": ({"intrinsics__fx": 1e-9}, "intrinsics.fx 1e-09 px is implausible for a 32x24 image"),
+    "tinyfx": ({"intrinsics.fx": 1e-9}, "intrinsics.fx 1e-09 px is implausible for a 32x24 image"),
     "hugefps": ({"fps": 1e12}, "fps 1e+12 is outside the plausible"),
     "bigimage": ({"image_size": [10**6, 24]}, "image_size 1000000x24 is not a camera's"),
-    "farcentre": ({"intrinsics__cx": 5000.0}, "principal point (5000, 12) lies far outside"),
+    "farcentre": ({"intrinsics.cx": 5000.0}, "principal point (5000, 12) lies far outside"),
     "zeropose": ({"T_world_from_cam": [[0.0] * 4] * 4}, "T_world_from_cam is not a rigid transform"),
     "shear": ({"T_world_from_cam": [[1, 0.5, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}, "not a rigid transform"),
     "faraway": ({"T_world_from_cam": [[1, 0, 0, 5e4], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}, "moves the camera 5e+04 m"),
     "depthunit": ({"depth_scale_m": 1000.0}, "depth_scale_m 1000 m per depth unit is implausible"),
-    "upone": ({"files__video": "../up.mp4"}, "files: 'video' is '../up.mp4'"),
-    "absolute": ({"files__video": "/etc/hostname"}, "files: 'video' is '/etc/hostname'"),
+    "upone": ({"files.video": "../up.mp4"}, "files: 'video' is '../up.mp4'"),
+    "absolute": ({"files.video": "/etc/hostname"}, "files: 'video' is '/etc/hostname'"),
 }
 
 
@@ -196,14 +157,14 @@ def test_implausible_calibration_escaping_files_and_truncated_videos_fail_alone(
     (tmp_path / "up.mp4").write_bytes((videos / "good.mp4").read_bytes())
     for name, (change, _) in IMPLAUSIBLE.items():
         make_episode(videos, name, n_frames=3, size=(32, 24))
-        _sidecar_edit(videos / f"{name}.json", **change)
+        edit_json(videos / f"{name}.json", change)
     make_episode(videos, "wide", layout="stereo_pair", n_frames=3, size=(32, 24))
-    _sidecar_edit(videos / "wide" / "episode.json", stereo__baseline_m=120.0)
+    edit_json(videos / "wide" / "episode.json", {"stereo.baseline_m": 120.0})
     make_episode(videos, "link", layout="stereo_pair", n_frames=3, size=(32, 24))
     (videos / "link" / "right.mp4").unlink()
     (videos / "link" / "right.mp4").symlink_to(tmp_path / "up.mp4")
     make_episode(videos, "cut", n_frames=3, size=(32, 24))
-    _truncated_mp4(videos / "cut.mp4")
+    truncated_mp4(videos / "cut.mp4")
     store, s = _ingest(tmp_path, videos)
     reasons = {e.episode: e.reason for e in s.failed}
     assert set(reasons) == set(IMPLAUSIBLE) | {"wide", "link", "cut"}, reasons

@@ -20,6 +20,7 @@ uninterrupted run ends.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -361,6 +362,25 @@ def build_model(tc: TrainConfig, sizes: Mapping[str, Any], init: str | Path | No
     return model, ds_stats
 
 
+def _deterministic(fn):
+    """Run `fn` with torch's deterministic algorithms (ops with a deterministic variant use it; a warning
+    names any that has none), so the same seed gives the same weights; the process's setting is restored."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        import torch
+
+        before = torch.are_deterministic_algorithms_enabled()
+        torch.use_deterministic_algorithms(True, warn_only=True)
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            torch.use_deterministic_algorithms(before)
+
+    return wrapper
+
+
+@_deterministic
 def train(
     arrays: Mapping[str, np.ndarray],
     out_dir: str | Path,
@@ -386,34 +406,6 @@ def train(
     arch "joint-space" trains on the dataset's `joints` (IK-retargeted, see dppipe.policy.tokenize), from
     scratch or from a joint-space checkpoint; `joint_names` (their order) is stored with the weights.
     """
-    import torch
-
-    # the same seed gives the same weights: ops with a deterministic variant use it (a warning names any
-    # that has none); the process's own setting is restored afterwards
-    before = torch.are_deterministic_algorithms_enabled()
-    torch.use_deterministic_algorithms(True, warn_only=True)
-    try:
-        return _train(arrays, out_dir, stage=stage, arch=arch, init=init, sizes=sizes, progress=progress,
-                      stop_after=stop_after, language=language, joint_names=joint_names, **train_kw)
-    finally:
-        torch.use_deterministic_algorithms(before)
-
-
-def _train(
-    arrays: Mapping[str, np.ndarray],
-    out_dir: str | Path,
-    *,
-    stage: str = "pretrain",
-    arch: str = "dpp",
-    init: str | Path | None = None,
-    sizes: Mapping[str, Any] | None = None,
-    progress: Callable[[float, str], None] | None = None,
-    stop_after: int | None = None,
-    language: str = "minilm",
-    joint_names: list[str] | None = None,
-    **train_kw,
-) -> TrainResult:
-    """`train` without the determinism switch (see there)."""
     import torch
     import torch.distributed as dist
 
