@@ -25,7 +25,7 @@ Figures (one JSON line each):
 
     python bench/scaling.py [--quick] [--work DIR] [--demos 4,20,100] [--archs dpp,no-pretrain]
                             [--pretrain-sizes 0,100,1000] [--trials 1] [--hand-token human|robot]
-                            [--hand-history fk|commanded|fk+residual] [--hand-noise 0.05] [--plot PNG]
+                            [--hand-history fk|commanded|fk+residual] [--hand-noise 0.05] [--seed 0] [--plot PNG]
 """
 
 from __future__ import annotations
@@ -168,6 +168,8 @@ def main() -> None:
                     help="deploy's observed hand token (see dppipe.sim.deploy.DeployConfig)")
     ap.add_argument("--size", choices=("demo", "tiny"), help="model size (default demo; quick tiny)")
     ap.add_argument("--resolution", type=int, nargs=2, help="synthesized and rendered size (default 160 90; quick 64 36)")
+    ap.add_argument("--seed", type=int, default=0, help="training seed (initialisation, batches, noise): its spread "
+                                                      "is part of a setting's uncertainty")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--plot", help="the picture (default <work>/scaling.png)")
     args = ap.parse_args()
@@ -205,12 +207,12 @@ def main() -> None:
     need_pre = max([n_pre if "dpp" in archs else 0, *pre_sizes])
     diverse = synth(work / "diverse", need_pre, True, 100, res) if need_pre else []
     opt = dict(batch_size=args.batch_size, lr=args.lr, warmup_steps=50, checkpoint_every=10**6, val_samples=256,
-               hand_noise=0.05, idle_m=0.001, seed=0)
+               hand_noise=0.05, idle_m=0.001, seed=args.seed)
     ft_noise = {"hand_noise": args.hand_noise}
     embed = embedder("minilm")
 
     def pretrain(m: int):
-        out = work / "ckpt" / f"pretrain-{m}"
+        out = work / "ckpt" / (f"pretrain-{m}" + (f"-seed{args.seed}" if args.seed else ""))
         if not (out / "policy.safetensors").is_file():
             arrays = datasets(diverse[:m], False, 0.0, work / "lifted", False)
             t0 = time.perf_counter()
@@ -221,7 +223,8 @@ def main() -> None:
     def finetune(n: int, m: int):
         """dpp fine-tuned on n demonstrations per object from a pretraining on m episodes (0: none)."""
         name = (f"ft-n{n}-pre{m}-{args.hand_token}" + ("-last" if args.keep == "last" else "")
-                + (f"-noise{args.hand_noise:g}" if args.hand_noise != 0.05 else ""))
+                + (f"-noise{args.hand_noise:g}" if args.hand_noise != 0.05 else "")
+                + (f"-seed{args.seed}" if args.seed else ""))
         out = work / "ckpt" / name
         if not (out / "policy.safetensors").is_file():
             arrays = datasets(demos[: 5 * n], True, 0.1 if n > 1 else 0.0, work / "lifted", True)
@@ -255,7 +258,7 @@ def main() -> None:
                     lifted_20mm_fraction=round(prog["lifted_20mm_fraction"], 3),
                     s_per_trial=round((time.perf_counter() - t0) / n, 1))
 
-    common = dict(route="ground-truth", hand_token=args.hand_token, hand_history=args.hand_history, keep=args.keep,
+    common = dict(route="ground-truth", seed=args.seed, hand_token=args.hand_token, hand_history=args.hand_history, keep=args.keep,
                   hand_noise_finetune=args.hand_noise,
                   model=sizes, batch_size=opt["batch_size"],
                   lr=opt["lr"], max_steps=max_steps, eval_every=eval_every, patience=args.patience,
