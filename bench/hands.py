@@ -1,7 +1,7 @@
 """Hand-track figures: accuracy on synthesized demonstrations, shape consistency and depth jitter on real
 clips, agreement with VITRA's labels, speed, and whole-episode extraction time.
 
-    python bench/hands.py [--quick] [--episodes N] [--demos DIR] [--models DIR]
+    python bench/hands.py [--quick] [--episodes N] [--demos DIR] [--models DIR] [--accuracy-only]
 
 Figures (one JSON line each):
 - `kp6_error_median_mm`, `kp6_error_p90_mm`: six-keypoint error (camera frame, mm) of the mediapipe
@@ -10,6 +10,10 @@ Figures (one JSON line each):
   settings: share that came out valid; `mirrored_rate`: share rejected as the other hand's geometry;
   `tip_error_by_finger_visibility`: the index-to-pinky tip error over valid frames where the stage's
   `finger_visibility` is >= 0.9 and < 0.5).
+- `kp6_grasp_error_median_mm` and `kp6_grasp_error_<finger>_mm` (wrist, thumb, index, middle, ring,
+  pinky): the same error over the valid frames of each grasp window only (`handmodel.grasp_window`: from
+  10 frames before to 15 after the first ground-truth contact of each grasp), where the robot's grasp is
+  decided; the all-frames median in the settings beside it.
 - `bone_cv_raw_<clip>`, `bone_cv_fit_<clip>` for clips `hand_video` and `vitra`: coefficient of
   variation of each of the 20 bone lengths within the sequence, mean over bones, of MediaPipe's own 3D
   world landmarks (raw) and of our fitted joints (fit: one shape per sequence, so 0 by construction).
@@ -155,8 +159,11 @@ def demo_figures(demos: list[Path], task: Path, store_dir: Path):
     from dppipe.store import Store
     from stages.ingest import discover
 
+    from dppipe.vision import handmodel as hm
+
     store = Store(store_dir)
     errs, det, val, n, mirrored = [], 0, 0, 0, 0.0
+    grasp: list[np.ndarray] = []  # (N, 6) mm in each episode's grasp windows
     depths, confs, vis = [], [], []
     for ep in discover(demos[0].parent):
         if demos[0].parent / ep.name not in demos:
@@ -169,8 +176,8 @@ def demo_figures(demos: list[Path], task: Path, store_dir: Path):
         kp = art.array("joints_cam")[:, [0, 4, 8, 12, 16, 20]].astype(np.float64)
         valid = art.array("valid")
         T = min(len(gt_kp), len(kp))
-        e = np.linalg.norm(kp[:T] - gt_kp[:T], axis=-1)[valid[:T]]  # (N, 6)
-        errs.append(e)
+        errs.append(hm.kp6_errors_mm(kp[:T], gt_kp[:T], valid[:T]) / 1000.0)  # (N, 6) metres
+        grasp.append(hm.kp6_errors_mm(kp[:T], gt_kp[:T], valid[:T], hm.grasp_window(gt["contacts"][:T])))
         confs.append(art.array("confidence")[:T][valid[:T]])
         if art.has("finger_visibility"):
             vis.append(art.array("finger_visibility")[:T][valid[:T]])
@@ -204,6 +211,14 @@ def demo_figures(demos: list[Path], task: Path, store_dir: Path):
     figure("kp6_error_median_mm", float(np.median(e)) if e.size else float("nan"), "mm", "<= 10 at 0.3-0.8 m", **s)
     figure("kp6_error_p90_mm", float(np.percentile(e, 90)) if e.size else float("nan"), "mm", "reference", **s)
     figure("hand_detection_rate", det / n, "fraction", "reference", **s)
+    g = np.concatenate(grasp) if grasp else np.zeros((0, 6))
+    gs = {"episodes": len(demos), "frames": int(len(g)), "window": list(hm.GRASP_WINDOW),
+          "all_frames_median_mm": round(float(np.median(e)), 2) if e.size else None, "resolution": s["resolution"]}
+    figure("kp6_grasp_error_median_mm", float(np.median(g)) if g.size else float("nan"), "mm",
+           "<= 12 (grasp window: onset -10 to +15 frames)", **gs)
+    for i, name in enumerate(hm.KP6_NAMES):
+        figure(f"kp6_grasp_error_{name}_mm", float(np.median(g[:, i])) if len(g) else float("nan"), "mm",
+               "<= 15" if name == "thumb" else "<= 12", **gs)
 
 
 def speed_figures(task: Path, quick: bool):
@@ -281,21 +296,24 @@ def main():
     p.add_argument("--episodes", type=int, default=None, help="synthesized demonstrations (default 4, quick 1)")
     p.add_argument("--demos", type=Path, default=None, help="a folder of synthesized demos to reuse (all of them, unless --episodes)")
     p.add_argument("--models", type=Path, default=Path(os.environ.get("DPPIPE_MODELS") or ROOT / "models"))
+    p.add_argument("--accuracy-only", action="store_true",
+                   help="only the synthesized demos' accuracy figures (kp6_*, hand_detection_rate)")
     args = p.parse_args()
     task = args.models / "hand_landmarker.task"
     if not task.is_file():
         note(f"hands bench: {task} absent; run `dppipe models fetch` first. No figures.")
         return 1
     quick = args.quick
-    if HAND_MP4.exists():
-        frames, fps = read_frames(HAND_MP4, 150 if quick else None)
-        h, w = frames[0].shape[:2]
-        K = np.array([[0.9 * w, 0, w / 2], [0, 0.9 * w, h / 2], [0, 0, 1.0]])
-        clip_figures("hand_video", frames, fps, K, task, {"clip": HAND_MP4.name, "K": "fx = 0.9 width (assumed)"})
-    else:
-        note(f"hands bench: {HAND_MP4} absent; hand_video figures skipped")
-    vitra_figures(task, quick)
-    speed_figures(task, quick)
+    if not args.accuracy_only:
+        if HAND_MP4.exists():
+            frames, fps = read_frames(HAND_MP4, 150 if quick else None)
+            h, w = frames[0].shape[:2]
+            K = np.array([[0.9 * w, 0, w / 2], [0, 0.9 * w, h / 2], [0, 0, 1.0]])
+            clip_figures("hand_video", frames, fps, K, task, {"clip": HAND_MP4.name, "K": "fx = 0.9 width (assumed)"})
+        else:
+            note(f"hands bench: {HAND_MP4} absent; hand_video figures skipped")
+        vitra_figures(task, quick)
+        speed_figures(task, quick)
     with tempfile.TemporaryDirectory(prefix="dppipe-hands-bench-") as tmp:
         folder = args.demos or Path(tmp) / "demos"
         # a folder given: every demonstration in it (its first four, alphabetically, were balls and bottles only)
@@ -303,7 +321,8 @@ def main():
         demos = make_demos(folder, args.episodes or default)
         if demos:
             demo_figures(demos, task, Path(tmp) / "store")
-            realtime_figure(demos, args.models, Path(tmp) / "store-extract")
+            if not args.accuracy_only:
+                realtime_figure(demos, args.models, Path(tmp) / "store-extract")
     return 0
 
 

@@ -105,6 +105,30 @@ THUMB_REST_SIGMA = math.radians(15)
 """How far (radians) a relaxed thumb's angles spread about `THUMB_REST_POSE` (one sigma of the prior)."""
 
 
+KP6_NAMES = ("wrist", "thumb", "index", "middle", "ring", "pinky")
+
+GRASP_WINDOW = (-10, 15)
+"""Frames around a grasp's onset (its first contact frame) where the hand decides what the robot does."""
+
+
+def grasp_window(contacts: np.ndarray, window: tuple[int, int] = GRASP_WINDOW) -> np.ndarray:
+    """(T,) bool: the frames from `window[0]` before to `window[1]` after each grasp onset, an onset being a
+    frame with a contact (any finger of `contacts` (T, 5)) after one without."""
+    c = np.asarray(contacts).reshape(len(contacts), -1).any(axis=1)
+    out = np.zeros(len(c), bool)
+    for t in np.nonzero(c & ~np.r_[False, c[:-1]])[0]:
+        out[max(0, t + window[0]) : t + window[1] + 1] = True
+    return out
+
+
+def kp6_errors_mm(pred: np.ndarray, truth: np.ndarray, valid: np.ndarray, frames: np.ndarray | None = None) -> np.ndarray:
+    """(N, 6) errors (mm) of six keypoints (T, 6, 3, metres; `KP6_NAMES` order) over the N frames that are
+    `valid` and in `frames` (T,) bool (all frames if None). The bench and the tests pool these across
+    episodes and take medians."""
+    m = np.asarray(valid, bool) & (np.ones(len(valid), bool) if frames is None else np.asarray(frames, bool))
+    return 1000.0 * np.linalg.norm(np.asarray(pred, np.float64)[m] - np.asarray(truth, np.float64)[m], axis=-1)
+
+
 def bone_lengths(joints: np.ndarray) -> np.ndarray:
     """(..., 21, 3) -> (..., 20) bone lengths; NaN where a joint is NaN."""
     p = np.array([a for a, _ in BONES])
