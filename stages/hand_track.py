@@ -253,7 +253,7 @@ def _vitra_files(p: Params) -> list[Path]:
 @register
 class HandTrack(Stage):
     name = "hand_track"
-    version = "6"  # 2: mirrored detections invalid, fist-safe initial angles; 3: stereo fit models refined tips as outline ends (tip_radius_m), sigma_px_stereo 1.5, no stereo bone-direction term, thumb metacarpal lower bound, w_thumb_stereo, output finger_visibility; 4: output palm (one-view palm solves where the fit is invalid); 5: output palm_dir; 6: stereo thumb rest-pose prior where the palm hides the thumb (w_thumb_rest_stereo)
+    version = "7"  # 2: mirrored detections invalid, fist-safe initial angles; 3: stereo fit models refined tips as outline ends (tip_radius_m), sigma_px_stereo 1.5, no stereo bone-direction term, thumb metacarpal lower bound, w_thumb_stereo, output finger_visibility; 4: output palm (one-view palm solves where the fit is invalid); 5: output palm_dir; 6: stereo thumb rest-pose prior where the palm hides the thumb (w_thumb_rest_stereo); 7: no handedness when no hand is seen
     Params = Params
     mode = "episode"
     doc = "Six hand keypoints (T, 6, 3) and 21 joints in the world frame from a fixed-shape hand model."
@@ -420,7 +420,7 @@ class HandTrack(Stage):
         }
         attrs = {
             "hand_model": p.hand_model,
-            "handedness": fit.handedness,
+            "handedness": fit.handedness if res.handedness_source != "none" else None,  # none: no hand was seen
             "handedness_source": res.handedness_source,
             "handedness_info": res.handedness_info,
             "scale_source": res.shape.scale_source,

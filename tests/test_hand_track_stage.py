@@ -107,6 +107,8 @@ def test_no_hand_anywhere_is_invalid_not_made_up(store, tmp_path):
     assert np.isnan(art.array("keypoints")).all() and np.isnan(art.array("joints_cam")).all()
     assert (art.array("confidence") == 0).all() and np.isnan(art.array("shape")).all()
     assert art.manifest.metrics["detection_rate"] == 0.0
+    # no hand seen: no handedness is reported (not a default "right")
+    assert art.attrs["handedness"] is None and art.attrs["handedness_source"] == "none"
 
 
 @needs_model

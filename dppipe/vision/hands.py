@@ -440,7 +440,7 @@ def lift_depth(uv: np.ndarray, depth: np.ndarray, K: np.ndarray, win: int = 2) -
 class TrackResult:
     fit: hm.HandFit
     shape: hm.SkeletonShape
-    handedness_source: str  # geometry | mediapipe-label | given
+    handedness_source: str  # geometry | mediapipe-label | given | none (no detection)
     handedness_info: dict
     raw_world: np.ndarray  # (T, 21, 3) detector 3D landmarks, left view (NaN where none)
     raw_placed: np.ndarray  # (T, 21, 3) those landmarks placed in the camera frame (per-frame scale)
@@ -536,7 +536,7 @@ def track_from_candidates(
         if handedness is None:
             votes = [lab for lab in labels if lab]
             handedness = "left" if votes and votes.count("Left") > votes.count("Right") else "right"
-            source = "mediapipe-label"
+            source = "mediapipe-label" if votes else "none"  # no detection: nothing says which hand
 
     # a detection whose own geometry is that of the other hand is a mirrored one (MediaPipe took the back
     # of a curled hand for the palm of the other hand: thumb and pinky change sides): it is not fitted and
