@@ -1,6 +1,6 @@
 """Object extraction figures on synthesized demonstrations (their ground truth masks and depth).
 
-    python bench/extract.py [--quick] [--episodes N] [--demos DIR]
+    python bench/extract.py [--quick] [--episodes N] [--demos DIR] [--mono N] [--mono-demos DIR] [--mono-only]
 
 The demonstrations are pick-and-place episodes of all five objects in turn (bottle, box, ball, towel,
 teddy; 10 episodes, two of each, or 5 with --quick), 640x360 stereo.
@@ -18,6 +18,9 @@ Figures (one JSON line each):
 - `object_points_error_mm`: stereo depth-lift, median over valid (frame, object) (same visibility rule) of the symmetric
   Chamfer distance between our 128 points and the ground-truth visible surface (the ground-truth depth
   lifted inside the ground-truth mask).
+- `mono_object_points_error_mm`: the same on mono demonstrations (`synthesize(layout="mono")`, the left view
+  alone) with depth-lift's default for mono, `geometry`: no learned depth, the table plane from the sidecar
+  and the hand track for carried objects.
 - `object_valid_fraction`: share of visible (frame, object) pairs that came out valid.
 - `fps_prompted_<res>`, `fps_stereo_<res>` for 640x360 and 1280x720: frames per second of the
   segmentation tracker and of ROI stereo + lifting (decoding excluded), from the process's CPU time
@@ -59,7 +62,7 @@ def load() -> float:
     return round(os.getloadavg()[0], 2)
 
 
-def make_demos(folder: Path, episodes: int) -> list[Path]:
+def make_demos(folder: Path, episodes: int, layout: str = "stereo_pair") -> list[Path]:
     try:
         from dppipe.sim.synth import synthesize
     except ImportError as exc:
@@ -70,7 +73,7 @@ def make_demos(folder: Path, episodes: int) -> list[Path]:
         return existing[:episodes]
     t0 = time.perf_counter()
     try:
-        eps = synthesize(folder, episodes=episodes, objects=OBJECTS, seed=0, resolution=(640, 360),
+        eps = synthesize(folder, episodes=episodes, objects=OBJECTS, seed=0, resolution=(640, 360), layout=layout,
                          progress=lambda i, n, name: note(f"synthesized {i}/{n} {name}"))
     except Exception as exc:  # MuJoCo without a GL context, etc.
         note(f"extract bench: synthesize failed ({type(exc).__name__}: {exc}); object figures skipped")
@@ -128,7 +131,8 @@ def accuracy(demos: list[Path], store_dir: Path, use_hand: bool = True) -> dict:
         seg = run_stage(store, "segment", {}, inputs=inputs, episode=ep.name)
         wall["segment"] += time.perf_counter() - t0
         t0 = time.perf_counter()
-        dl = run_stage(store, "depth_lift", {"z_min_m": 0.25, "z_max_m": 1.2}, inputs={"source": src, "masks": seg},
+        dl = run_stage(store, "depth_lift", {"z_min_m": 0.25, "z_max_m": 1.2},
+                       inputs={"source": src, "masks": seg, **({"hand": inputs["hand"]} if "hand" in inputs else {})},
                        episode=ep.name)
         wall["depth_lift"] += time.perf_counter() - t0
         s, d = store.open("segment", seg), store.open("depth_lift", dl)
@@ -310,9 +314,25 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=None, help="demos to synthesize (default 4; 2 with --quick)")
     ap.add_argument("--demos", type=Path, default=None, help="reuse synthesized demos in this folder")
     ap.add_argument("--no-hand", action="store_true", help="segment without the hand tracker's input")
+    ap.add_argument("--mono", type=int, default=None, help="mono demos for mono_object_points_error_mm (default as "
+                                                             "--episodes; 0: none)")
+    ap.add_argument("--mono-demos", type=Path, default=None, help="reuse synthesized mono demos in this folder")
+    ap.add_argument("--mono-only", action="store_true", help="only the mono figure")
     args = ap.parse_args()
     n = args.episodes or (5 if args.quick else 10)
     work = Path(tempfile.mkdtemp(prefix="dppipe-bench-extract-"))
+    n_mono = n if args.mono is None else args.mono
+    if n_mono:
+        mono = make_demos(args.mono_demos or (work / "mono"), n_mono, layout="mono")
+        if mono:
+            m = accuracy(mono, work / "mono_store", use_hand=not args.no_hand)
+            figure("mono_object_points_error_mm", round(m["err"], 2), "mm", "<= 15 (Chamfer to the visible surface)",
+                   p90=round(m["err_p90"], 2), valid_fraction=round(m["valid"], 4), episodes=len(mono),
+                   frames=m["frames"], pairs=m["pairs"], resolution="640x360", layout="mono",
+                   depth="geometry (table plane; a carry, timed by the tracked wrist, moves between rests)",
+                   hand=m["hand"], load=load())
+    if args.mono_only:
+        return
     folder = args.demos or (work / "demos")
     demos = make_demos(folder, n)
     if not demos:

@@ -129,6 +129,7 @@ def plan(
     keys: dict[str, dict[str | None, PlanItem]] = {}  # step id -> episode -> item
     stage_of: dict[str, str] = {}
     layout_of: dict[str, str | None] = {}  # episode -> its sidecar's layout, for Stage.refuses
+    fields_of: dict[str, frozenset[str]] = {}  # episode -> its sidecar's fields that are set, for Stage.refuses
     if sources is not None and not isinstance(sources, dict):
         sources = {"default": Path(sources)}
     sources = sources or {}
@@ -175,13 +176,14 @@ def plan(
                 )
             for ep in stage.discover(sources[name], hash_cache):  # type: ignore[attr-defined]
                 layout_of[ep.name] = getattr(ep, "layout", None)
+                fields_of[ep.name] = getattr(ep, "fields", frozenset())
                 spec = KeySpec(stage=stage.name, version=stage.version, params=pdict, inputs={"content": ep.content}, backend=backend)
                 made[ep.name] = PlanItem(step, stage, ep.name, spec, params, [], {}, source=ep)
         elif stage.mode == "episode":
             per_ep = [set(keys[up]) for up in slot_steps.values() if up is not None and None not in keys[up]]
             episodes = sorted(set.intersection(*per_ep)) if per_ep else []
             refused = [(ep, layout_of[ep], why) for ep in episodes if layout_of.get(ep)
-                       for why in [stage.refuses(params, layout_of[ep])] if why]
+                       for why in [stage.refuses(params, layout_of[ep], fields_of.get(ep, frozenset()))] if why]
             if refused:
                 ep, layout, why = refused[0]
                 more = f" (and {len(refused) - 1} more episodes)" if len(refused) > 1 else ""

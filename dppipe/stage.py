@@ -89,9 +89,10 @@ class Stage(abc.ABC):
         """The learned component this run uses (its weights' digest enters the key)."""
         return None
 
-    def refuses(self, params: Frozen, layout: str) -> str | None:
-        """Why these params cannot serve an episode of this sidecar layout (None: they can). The planner
-        asks before anything runs, so a wrong backend fails the plan, not a run halfway through."""
+    def refuses(self, params: Frozen, layout: str, fields: frozenset[str] = frozenset()) -> str | None:
+        """Why these params cannot serve an episode of this sidecar layout, whose sidecar sets `fields`
+        (None: they can). The planner asks before anything runs, so a wrong backend fails the plan, not a
+        run halfway through."""
         return None
 
     def parse_params(self, raw: dict[str, Any] | Frozen | None, where: str = "") -> Frozen:

@@ -9,7 +9,12 @@ frame with the camera extrinsics. Depth here is one of:
   consistency check (`lr_check_px`): object pixels the right camera cannot see (typically beside the
   hand, which is nearer) have no true match and would otherwise take the hand's disparity;
 - `depth-anything`: transformers' Depth Anything with a metric checkpoint (`weights`);
-- `sensor`: the episode's own depth frames (layout rgbd).
+- `sensor`: the episode's own depth frames (layout rgbd);
+- `geometry`: mono video, no learned weights: an object on the table is lifted by where its mask meets the
+  table plane (the sidecar's `table_plane`, or the `table_plane` param), an object the hand carries (a
+  touch during which the tracked wrist rises) moves between where it rested before and after
+  (`dppipe.vision.depth.geometry_depth`, docs/mono_depth.md);
+- `auto` (default): stereo for stereo episodes, sensor for rgbd, geometry for mono.
 
 Pixels with no depth or outside the working distance are dropped, outliers removed (open3d statistical
 outlier removal), then 128 points sampled (uniformly, or farthest-point sampling). An object with fewer
@@ -27,13 +32,20 @@ from pydantic import Field, model_validator
 from dppipe.errors import StageError
 from dppipe.manifest import Backend, Frozen
 from dppipe.stage import ArraySpec, Context, Outputs, Slot, Stage, register
+from dppipe.vision.depth import GeometryConfig
 
 
 class Params(Frozen):
-    backend: Literal["stereo", "depth-anything", "sensor"] = Field(
-        "stereo", description="stereo: SGBM on the pair; depth-anything: monocular metric depth; sensor: RGB-D."
+    backend: Literal["auto", "stereo", "depth-anything", "sensor", "geometry"] = Field(
+        "auto", description="stereo: SGBM on the pair; depth-anything: monocular metric depth; sensor: RGB-D; "
+        "geometry: mono, from the table plane and the hand; auto: stereo, sensor or geometry by the episode's layout."
     )
     weights: str | None = Field(None, description="depth-anything: a folder name under $DPPIPE_MODELS (or a path).")
+    table_plane: tuple[float, float, float, float] | None = Field(
+        None, description="geometry: the table top (nx, ny, nz, d), n.x + d = 0 in the world frame, n up; "
+        "none: the sidecar's table_plane."
+    )
+    geometry: GeometryConfig = Field(GeometryConfig(), description="geometry: when an object counts as carried.")
 
     # --- working distance (sets the stereo disparity range; depths outside it are rejected) ---
     z_min_m: float = Field(0.2, gt=0, description="Nearest expected object depth (m).")
@@ -75,13 +87,15 @@ class Params(Frozen):
 @register
 class DepthLift(Stage):
     name = "depth_lift"
-    version = "2"  # 2: left-right consistency check (lr_check_px)
+    version = "3"  # 2: left-right consistency check (lr_check_px); 3: auto and geometry backends, hand slot
     Params = Params
     mode = "episode"
     doc = "Object points (T, K, 128, 3) in the world frame from masks and depth, with validity."
     slots = {
         "source": Slot(default="ingest", doc="the episode's frames and calibration"),
         "masks": Slot(default="segment", doc="object masks (T, K, H, W), validity and names"),
+        "hand": Slot(default="hand_track", optional=True,
+                     doc="geometry: the tracked hand (joints_cam, valid), which tells when an object is carried"),
     }
 
     def outputs(self, p: Params) -> dict[str, ArraySpec]:
@@ -121,37 +135,86 @@ class DepthLift(Stage):
             sampling=p.sampling, min_points=p.min_points, erode_px=p.erode_px,
             outlier_neighbors=p.outlier_neighbors, outlier_std=p.outlier_std,
         )
-        frames = self._depth_frames(p, src, valid, ctx.episode)
+        backend = self.resolve(p.backend, src.layout)
+        if backend == "geometry":
+            frames, carried = self._geometry_frames(p, src, masks, valid, ctx)
+        else:
+            frames, carried = self._depth_frames(p, backend, src, valid, ctx.episode), None
         points, ok, stats = D.lift_episode(
             masks, valid, frames, src.T_world_from_cam, cfg, seed=p.seed, progress=ctx.progress
         )
+        if carried is not None:
+            stats["carried_object_frames"] = int((carried & ok).sum())
         stats["valid_fraction_per_object"] = {n: float(ok[:, k].mean()) for k, n in enumerate(names)}
         interp = seg.array("interpolated") if seg.has("interpolated") else np.zeros_like(valid)
         interp = interp & ok
         stats["interpolated_object_frames"] = int(interp.sum())
         return Outputs(
             arrays={"points": points, "valid": ok, "interpolated": interp},
-            attrs={"names": names, "backend": p.backend, "interpolated": bool(interp.any())},
+            attrs={"names": names, "backend": backend, "interpolated": bool(interp.any())},
             metrics=stats,
         )
 
-    def refuses(self, params, layout: str) -> str | None:
+    @staticmethod
+    def resolve(backend: str, layout: str | None) -> str:
+        """The backend `auto` stands for on an episode of this layout."""
+        if backend != "auto":
+            return backend
+        return "stereo" if layout in ("stereo_sbs", "stereo_pair") else "sensor" if layout == "rgbd" else "geometry"
+
+    def refuses(self, params, layout: str, fields: frozenset[str] = frozenset()) -> str | None:
         stereo = layout in ("stereo_sbs", "stereo_pair")
-        mono = "'depth-anything' (monocular metric depth, weights from a local path)"
-        if params.backend == "stereo" and not stereo:
+        backend = self.resolve(params.backend, layout)
+        mono = ("'geometry' (the table plane and the hand) or 'depth-anything' (monocular metric depth, weights "
+                "from a local path)")
+        if backend == "stereo" and not stereo:
             use = "'sensor' (its own depth frames) or " + mono if layout == "rgbd" else mono
             return f"backend 'stereo' needs a stereo episode; use backend {use}"
-        if params.backend == "sensor" and layout != "rgbd":
+        if backend == "sensor" and layout != "rgbd":
             return f"backend 'sensor' needs an rgbd episode; use backend {'stereo' if stereo else mono}"
+        if backend == "geometry" and params.table_plane is None and "table_plane" not in fields:
+            return ("backend 'geometry' needs the table plane: add 'table_plane' (nx, ny, nz, d in the world frame) "
+                    "to the sidecar or to depth_lift's params, or use backend 'depth-anything' (weights from a local path)"
+                    + (" or 'stereo'" if stereo else " or 'sensor'" if layout == "rgbd" else ""))
         return None
 
-    def _depth_frames(self, p: Params, src, valid: np.ndarray, episode) -> Iterator:
+    def _geometry_frames(self, p: Params, src, masks: np.ndarray, valid: np.ndarray, ctx: Context):
+        from dppipe.vision import depth as D
+
+        plane = p.table_plane if p.table_plane is not None else src.sidecar.table_plane
+        if plane is None:
+            raise StageError(f"episode {ctx.episode}: backend 'geometry' needs the table plane; the sidecar has no "
+                             "'table_plane' and depth_lift's params give none")
+        T = src.n_frames
+        Tw = src.T_world_from_cam
+        planes = [D.plane_in_camera(plane, Tw[t]) for t in range(T)]
+        hand = ctx.inputs.get("hand")
+        joints = hv = None
+        if hand is not None and hand.has("joints_cam"):
+            joints = hand.array("joints_cam").astype(np.float64)
+            hv = hand.array("valid").astype(bool)
+            if joints.shape[0] != T:
+                raise StageError(f"episode {ctx.episode}: the hand has {joints.shape[0]} frames, the source {T}")
+        depth_of, carried = D.geometry_depth(masks, valid, src.K, planes, joints, hv, p.geometry)
+        zr = (p.z_min_m, p.z_max_m)
+        K = src.K
+
+        def gen():
+            for t in range(T):
+                if t in src.bad_frames or not valid[t].any():
+                    continue
+                ks = [k for k in range(valid.shape[1]) if valid[t, k]]
+                yield t, (lambda pix, t=t, ks=ks: [D.points_from_depth(depth_of(t, k), q, K, zr) for k, q in zip(ks, pix)])
+
+        return gen(), carried
+
+    def _depth_frames(self, p: Params, backend: str, src, valid: np.ndarray, episode) -> Iterator:
         from dppipe.vision import depth as D
 
         K = src.K
         zr = (p.z_min_m, p.z_max_m)
         want = valid.any(axis=1)
-        if p.backend == "stereo":
+        if backend == "stereo":
             st = src.stereo
             if st is None or src.layout not in ("stereo_sbs", "stereo_pair"):
                 raise StageError(
@@ -178,7 +241,7 @@ class DepthLift(Stage):
                     yield t, (lambda pix, L=left, R=rgt: geo.points_for_pixels(L, R, pix))
 
             return gen()
-        if p.backend == "sensor":
+        if backend == "sensor":
             if src.layout != "rgbd":
                 raise StageError(f"episode {episode}: backend 'sensor' needs an rgbd episode; layout is '{src.layout}'")
 

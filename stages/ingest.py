@@ -43,6 +43,7 @@ class EpisodeFiles:
     problem: str | None = None  # found already at discovery; the run fails with it
     digests: dict[str, str] = dataclasses.field(default_factory=dict)  # role -> sha256 of its bytes
     layout: str | None = None  # the sidecar's layout as written (validated by the run), for Stage.refuses
+    fields: frozenset[str] = frozenset()  # the sidecar's top-level fields that are set, for Stage.refuses
 
 
 class Params(Frozen):
@@ -62,17 +63,19 @@ def _digest_files(files: dict[str, Path], cache: HashCache) -> tuple[str, dict[s
     return sha256_hex(canonical_json(parts)), parts
 
 
-def _episode(name, sidecar, files, cache, problem=None, layout=None) -> EpisodeFiles:
+def _episode(name, sidecar, files, cache, problem=None, layout=None, fields=frozenset()) -> EpisodeFiles:
     content, parts = _digest_files(files, cache)
-    return EpisodeFiles(name, sidecar, files, content, problem, parts, layout)
+    return EpisodeFiles(name, sidecar, files, content, problem, parts, layout, fields)
 
 
 def _episode_from_sidecar(name: str, sidecar: Path, cache: HashCache) -> EpisodeFiles:
     files: dict[str, Path] = {"sidecar": sidecar}
     problem = layout = None
+    fields: frozenset[str] = frozenset()
     try:
         raw = json.loads(sidecar.read_text())
         layout = raw.get("layout") if isinstance(raw.get("layout"), str) else None
+        fields = frozenset(k for k, v in raw.items() if v is not None)
         home = sidecar.parent.resolve()
         for role, rel in dict(raw.get("files") or {}).items():
             check_file_name(str(role), str(rel))
@@ -83,7 +86,7 @@ def _episode_from_sidecar(name: str, sidecar: Path, cache: HashCache) -> Episode
     except (OSError, ValueError, AttributeError, TypeError) as exc:
         problem = f"{sidecar}: malformed sidecar: {exc}"
         files = {"sidecar": sidecar}  # nothing outside the episode is read, not even to hash it
-    return _episode(name, sidecar, files, cache, problem, layout)
+    return _episode(name, sidecar, files, cache, problem, layout, fields)
 
 
 def discover(folder: str | Path, cache: HashCache | None = None) -> list[EpisodeFiles]:

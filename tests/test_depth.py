@@ -293,7 +293,7 @@ def test_stage_stereo_on_a_mono_episode_fails_clearly(store, tmp_path):
 
     src, seg = _segmented(store, tmp_path, layout="mono", n_frames=3, size=(64, 48))
     with pytest.raises(DppipeError, match="backend 'stereo' needs a stereo episode with a calibrated baseline"):
-        run_stage(store, "depth_lift", {}, inputs={"source": src, "masks": seg}, episode="ep0")
+        run_stage(store, "depth_lift", {"backend": "stereo"}, inputs={"source": src, "masks": seg}, episode="ep0")
 
 
 def test_stage_stereo_without_baseline_fails_clearly(store, tmp_path):
@@ -362,8 +362,9 @@ def test_a_corrupt_frame_mid_episode_is_invalid_in_masks_and_points(store, tmp_p
 
 
 def test_a_backend_that_cannot_serve_an_episode_fails_the_plan_before_anything_runs(tmp_path):
-    """`dppipe extract` on a folder with a mono episode and the stereo default: refused when the plan is
-    made, naming the episode, its layout and the backend to use; nothing is run or stored."""
+    """`dppipe extract` on a folder with a mono episode whose sidecar gives no table plane: the default
+    (auto: geometry for mono) is refused when the plan is made, naming the episode, its layout, what is
+    missing and the backend to use instead; nothing is run or stored."""
     from typer.testing import CliRunner
 
     from dppipe.cli import app
@@ -375,10 +376,14 @@ def test_a_backend_that_cannot_serve_an_episode_fails_the_plan_before_anything_r
     r = CliRunner().invoke(app, ["extract", str(tmp_path / "v"), "--store", str(tmp_path / "s")])
     assert r.exit_code == 1 and isinstance(r.exception, ConfigError)
     msg = str(r.exception)
-    assert "episode 'phone_clip' (layout mono)" in msg and "backend 'stereo'" in msg and "depth-anything" in msg
+    assert "episode 'phone_clip' (layout mono)" in msg and "backend 'geometry' needs the table plane" in msg
+    assert "depth-anything" in msg
     assert not (tmp_path / "s").exists()
     from dppipe.stage import get_stage
 
     st = get_stage("depth_lift")
     assert st.refuses(st.parse_params({}), "stereo_pair") is None
+    assert st.refuses(st.parse_params({}), "mono", frozenset({"table_plane"})) is None
+    assert st.refuses(st.parse_params({"table_plane": [0, -1, 0, 0.3]}), "mono") is None
+    assert "needs a stereo episode" in st.refuses(st.parse_params({"backend": "stereo"}), "mono")
     assert "rgbd" in st.refuses(st.parse_params({"backend": "sensor"}), "mono")

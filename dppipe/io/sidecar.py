@@ -141,6 +141,10 @@ class Sidecar(Frozen):
     T_world_from_cam: list[list[float]] | list[list[list[float]]] | None = Field(
         default=None, description="A 4x4 (static camera) or one 4x4 per frame; none = identity."
     )
+    table_plane: tuple[float, float, float, float] | None = Field(
+        default=None, description="The table top as (nx, ny, nz, d), n.x + d = 0 in the world frame, n pointing up "
+        "out of it (optional; mono depth-lift by geometry needs it)."
+    )
     objects: list[str] | None = Field(default=None, description="Object names, target first (optional).")
     prompts: list[Prompt] = Field(default_factory=list, description="First-frame prompts per object.")
     meta: dict[str, str | float | int | bool] = Field(default_factory=dict, description="Free-form notes.")
@@ -191,6 +195,10 @@ class Sidecar(Frozen):
             if T.shape != (4, 4) and (T.ndim != 3 or T.shape[1:] != (4, 4)):
                 raise ValueError(f"T_world_from_cam must be 4x4 or (T, 4, 4); got shape {T.shape}")
             check_rigid(T, "T_world_from_cam")
+        if self.table_plane is not None:
+            v = np.asarray(self.table_plane, dtype=np.float64)
+            if not np.isfinite(v).all() or not 0.5 < np.linalg.norm(v[:3]) < 2.0:
+                raise ValueError(f"table_plane {list(self.table_plane)} needs a finite unit normal (nx, ny, nz) and offset d")
         return self
 
     def world_from_cam(self, n_frames: int) -> np.ndarray:

@@ -7,8 +7,9 @@ Each episode is a folder `NAME/` that `dppipe extract` ingests:
 
 - `episode.json`: the sidecar (layout `stereo_pair`, calibration of the static ZED-2i-like camera, world
   = left camera frame, the instruction, the objects target first, a first-frame box prompt per object
-  drawn from its visible mask with a user's sloppy margin);
-- `left.mp4`, `right.mp4`: H.264, 30 fps;
+  drawn from its visible mask with a user's sloppy margin, the table plane);
+- `left.mp4`, `right.mp4`: H.264, 30 fps (`layout="mono"`: the left view alone as `video.mp4`, a mono
+  sidecar without stereo, as a phone or head camera films);
 - `ground_truth.zarr`: `joints` (T,21,3) and `keypoints` (T,6,3) float32 camera frame, `contacts` (T,5)
   uint8 (a MuJoCo contact between each distal phalanx and the target in any of the frame's physics
   steps, so one frame's last step does not decide it alone), `object_poses` (T,K,4,4) float32
@@ -699,7 +700,7 @@ def run_plan(plan: EpisodePlan, resolution=(640, 360), render: bool = True, seed
 
 
 def write_episode(out_dir: Path, plan: EpisodePlan, demo: Demo, rec: dict, success: bool, seed: int,
-                  attempt: int = 0) -> Path:
+                  attempt: int = 0, layout: str = "stereo_pair") -> Path:
     import zarr
 
     from dppipe.io.sidecar import Prompt, Sidecar
@@ -709,8 +710,11 @@ def write_episode(out_dir: Path, plan: EpisodePlan, demo: Demo, rec: dict, succe
     if ep.exists():
         shutil.rmtree(ep)
     ep.mkdir(parents=True)
-    write_mp4(ep / "left.mp4", rec["left"], FPS)
-    write_mp4(ep / "right.mp4", rec["right"], FPS)
+    if layout == "mono":
+        write_mp4(ep / "video.mp4", rec["left"], FPS)
+    else:
+        write_mp4(ep / "left.mp4", rec["left"], FPS)
+        write_mp4(ep / "right.mp4", rec["right"], FPS)
     rng = np.random.default_rng([seed, 104729])
     prompts = []
     for k, n in enumerate(demo.names):
@@ -718,10 +722,14 @@ def write_episode(out_dir: Path, plan: EpisodePlan, demo: Demo, rec: dict, succe
         if box is not None and box[2] > box[0] and box[3] > box[1]:
             prompts.append(Prompt(name=n, box=box, frame=0))
     cam = demo.scene.camera
-    sc = Sidecar(layout="stereo_pair", files={"left": "left.mp4", "right": "right.mp4"}, instruction=plan.instruction,
+    fields = cam.sidecar_fields()
+    if layout == "mono":
+        fields.pop("stereo")
+    files = {"video": "video.mp4"} if layout == "mono" else {"left": "left.mp4", "right": "right.mp4"}
+    sc = Sidecar(layout=layout, files=files, instruction=plan.instruction,
                  objects=[*demo.names, W.CONTAINER_NAME] if plan.kind == "pick-place" else list(demo.names),
                  prompts=prompts, meta={"source": "dppipe.sim.synth", "task": plan.kind, "seed": seed,
-                                        "success": success, "attempt": attempt}, **cam.sidecar_fields())
+                                        "success": success, "attempt": attempt}, **fields)
     write_sidecar(ep / "episode.json", sc)
     joints = np.asarray(rec["joints"], np.float32)
     g = zarr.open_group(str(ep / "ground_truth.zarr"), mode="w")
@@ -750,7 +758,8 @@ def write_episode(out_dir: Path, plan: EpisodePlan, demo: Demo, rec: dict, succe
 
 def synthesize(out_dir, task: str = "pick-place", objects=("bottle", "box", "ball", "towel", "teddy"), episodes: int = 1,
                seed: int = 0, diverse: bool = False, resolution: tuple[int, int] = (640, 360),
-               progress: Callable[[int, int, str], None] | None = None, attempts: int = 4) -> list[Path]:
+               progress: Callable[[int, int, str], None] | None = None, attempts: int = 4,
+               layout: str = "stereo_pair") -> list[Path]:
     """Write `episodes` demonstrations into `out_dir`; returns their folders. See the module docstring.
     A pick (pick-place, grasp, place) that fails is run again with a fresh draw of its script, up to
     `attempts` runs in all; the last one is written whatever its outcome."""
@@ -764,6 +773,8 @@ def synthesize(out_dir, task: str = "pick-place", objects=("bottle", "box", "bal
         raise ConfigError("synthesize needs at least one object")
     if attempts < 1:
         raise ConfigError(f"synthesize: attempts must be >= 1, got {attempts}")
+    if layout not in ("stereo_pair", "mono"):
+        raise ConfigError(f"synthesize: layout must be 'stereo_pair' or 'mono', got '{layout}'")
     w, h = resolution
     if w % 2 or h % 2 or w < 16 or h < 16:
         raise ConfigError(f"resolution must be even and at least 16x16, got {w}x{h}")
@@ -779,7 +790,7 @@ def synthesize(out_dir, task: str = "pick-place", objects=("bottle", "box", "bal
                 break
             demo.close()
         try:
-            done.append(write_episode(out_dir, plan, demo, rec, ok, seed, attempt))
+            done.append(write_episode(out_dir, plan, demo, rec, ok, seed, attempt, layout))
         finally:
             demo.close()
         if progress:

@@ -107,7 +107,14 @@ class Camera:
             "image_size": (self.width, self.height),
             "intrinsics": Intrinsics(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2]),
             "stereo": Stereo(baseline_m=self.baseline),
+            "table_plane": self.table_plane(),
         }
+
+    def table_plane(self) -> tuple[float, float, float, float]:
+        """The table top (MuJoCo z = 0) in the left camera frame: (n, d) with n.x + d = 0, n up."""
+        T = self.T_cam_from_mj()
+        n = T[:3, 2]
+        return (*(float(x) for x in n), float(-n @ T[:3, 3]))
 
     def xml(self) -> str:
         R = self.R_mj_from_mjcam()

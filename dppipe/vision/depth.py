@@ -32,7 +32,10 @@ from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
+from pydantic import Field
+
 from dppipe.errors import ConfigError, StageError
+from dppipe.manifest import Frozen
 
 N_POINTS = 128
 """Points per object per frame (paper: 128 points sampled uniformly from each mask)."""
@@ -504,3 +507,281 @@ def chamfer_mm(pred: np.ndarray, gt: np.ndarray) -> float:
     da, _ = cKDTree(b).query(a)
     db, _ = cKDTree(a).query(b)
     return 1000.0 * 0.5 * (float(da.mean()) + float(db.mean()))
+
+
+# --- mono: metric geometry from the table plane and the hand ---------------------------------------------
+
+
+def plane_in_camera(plane_world: Sequence[float], T_world_from_cam: np.ndarray) -> tuple[np.ndarray, float]:
+    """The plane n.x + d = 0 (world frame, n the unit normal out of the table top) in the camera frame,
+    with n turned to face the camera (d > 0: the camera is above the table)."""
+    nw = np.asarray(plane_world[:3], np.float64)
+    dw = float(plane_world[3])
+    s = np.linalg.norm(nw)
+    if not np.isfinite(s) or s < 1e-9 or not np.isfinite(dw):
+        raise ConfigError(f"table plane {list(plane_world)} has no usable normal")
+    nw, dw = nw / s, dw / s
+    T = np.asarray(T_world_from_cam, np.float64)
+    n = T[:3, :3].T @ nw
+    d = dw + float(nw @ T[:3, 3])
+    return (n, d) if d > 0 else (-n, -d)
+
+
+def _rays(uv: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(N, 3) rays with z = 1 through pixel centres `uv` (N, 2)."""
+    return np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(uv))], axis=1)
+
+
+def _project(X: np.ndarray, K: np.ndarray) -> np.ndarray:
+    return np.stack([K[0, 0] * X[..., 0] / X[..., 2] + K[0, 2], K[1, 1] * X[..., 1] / X[..., 2] + K[1, 2]], axis=-1)
+
+
+def table_depth(mask: np.ndarray, K: np.ndarray, n: np.ndarray, d: float) -> np.ndarray:
+    """Depth (H, W) metres, NaN outside `mask`, of an object resting on the table plane n.x + d = 0 (camera
+    frame): the image is cut into lines along the table's downward direction (the image of gravity at the
+    mask), the lowest mask pixel of each line touches the table (ray-plane intersection), and the line's
+    pixels lie on the vertical plane through that contact point that faces the camera. An object whose
+    lowest pixels reach the image border has no depth (its contact is out of view)."""
+    h, w = mask.shape
+    out = np.full((h, w), np.nan, np.float32)
+    ys, xs = np.nonzero(mask)
+    if not len(xs):
+        return out
+    uv = np.stack([xs, ys], axis=1).astype(np.float64)
+    rays = _rays(uv, K)
+    c = _rays(uv.mean(axis=0, keepdims=True), K)[0]
+    den = float(n @ c)
+    if den >= -1e-9:  # the mask's centre looks at or above the horizon: no contact with the table
+        return out
+    Xc = c * (-d / den)
+    g = _project(Xc, K) - _project(Xc + 0.05 * n, K)
+    g /= max(np.linalg.norm(g), 1e-9)
+    across = np.round(uv @ np.array([-g[1], g[0]])).astype(np.int64)
+    down = uv @ g
+    lines, inv = np.unique(across, return_inverse=True)
+    order = np.lexsort((down, inv))  # by line, then downward: the last of each line is its lowest pixel
+    last = np.r_[np.nonzero(np.diff(inv[order]))[0], len(order) - 1]
+    bottom = order[last]  # one pixel index per line
+    rb = rays[bottom]
+    den_b = rb @ n
+    # an object cut by the image border below does not show where it meets the table (and the lines beside
+    # the cut end on its sides, not its base): no depth for it in this frame
+    bx, by = uv[bottom, 0], uv[bottom, 1]
+    if ((bx <= 2) | (bx >= w - 3) | (by <= 2) | (by >= h - 3)).any():  # a margin: lines are not exact columns
+        return out
+    lam = np.where(den_b < -1e-9, -d / np.where(den_b < -1e-9, den_b, -1.0), np.nan)
+    C = rb * lam[:, None]  # contact points
+    hdir = C - (C @ n)[:, None] * n  # horizontal part of the view direction
+    hdir /= np.maximum(np.linalg.norm(hdir, axis=1, keepdims=True), 1e-9)
+    num = np.einsum("ij,ij->i", hdir, C)[inv]
+    den_p = np.einsum("ij,ij->i", hdir[inv], rays)
+    z = np.where(den_p > 1e-9, num / np.where(den_p > 1e-9, den_p, 1.0), np.nan)
+    out[ys, xs] = z
+    return out
+
+
+def billboard_depth(mask: np.ndarray, K: np.ndarray, n: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """Depth (H, W), NaN outside `mask`, of the mask's pixels on the vertical plane (normal to the table's n)
+    through `centre` (camera frame) that faces the camera: a held object away from the table."""
+    h, w = mask.shape
+    out = np.full((h, w), np.nan, np.float32)
+    ys, xs = np.nonzero(mask)
+    if not len(xs):
+        return out
+    rays = _rays(np.stack([xs, ys], axis=1).astype(np.float64), K)
+    hdir = centre - (centre @ n) * n
+    hdir /= max(np.linalg.norm(hdir), 1e-9)
+    den = rays @ hdir
+    out[ys, xs] = np.where(den > 1e-9, float(hdir @ centre) / np.where(den > 1e-9, den, 1.0), np.nan)
+    return out
+
+
+class GeometryConfig(Frozen):
+    """When the geometry backend calls an object carried (depth_lift's `geometry` param)."""
+
+    touch_px: float = Field(12.0, gt=0, description="A projected hand joint this many pixels from an object's mask "
+                            "box touches it.")
+    lift_m: float = Field(0.02, gt=0, description="A touch carries the object once the smoothed wrist rises this far "
+                          "above its lowest in the touch (m).")
+    smooth_frames: int = Field(9, ge=1, description="Window (frames) of the running mean over the tracked wrist.")
+    gap_frames: int = Field(5, ge=0, description="Touches this many frames apart or closer are one.")
+    low_band_m: float = Field(0.005, ge=0, description="The carry starts at the last frame before the rise whose wrist "
+                              "is within this of its lowest, and ends at the first such frame after the descent (m).")
+    move_frac: float = Field(0.5, ge=0, description="A carry moves the object's mask centroid at least this fraction "
+                             "of the square root of its resting area (pixels) from where it rested.")
+    hand_gap_frames: int = Field(60, ge=0, description="Frames without a tracked hand between two with one, filled by "
+                                 "linear interpolation (a hand holding an object is often lost then).")
+    settle_frames: int = Field(10, ge=1, description="The object's last frames seen before a carry, and first after, "
+                               "whose table-plane estimates give its rests.")
+
+
+def _runs(flags: np.ndarray, gap: int) -> list[tuple[int, int]]:
+    """Inclusive (start, end) of the runs of True, runs at most `gap` frames apart merged."""
+    idx = np.nonzero(flags)[0]
+    if not len(idx):
+        return []
+    out = [[int(idx[0]), int(idx[0])]]
+    for t in idx[1:]:
+        if t - out[-1][1] <= gap + 1:
+            out[-1][1] = int(t)
+        else:
+            out.append([int(t), int(t)])
+    return [(a, b) for a, b in out]
+
+
+def _fill_gaps(x: np.ndarray, ok: np.ndarray, max_gap: int) -> tuple[np.ndarray, np.ndarray]:
+    """x (T, ...) with the runs of invalid rows of at most `max_gap` between two valid ones filled by linear
+    interpolation; (filled x, its validity)."""
+    x = np.array(x, np.float64)
+    ok = ok.copy()
+    idx = np.nonzero(ok)[0]
+    for a, b in zip(idx[:-1], idx[1:]):
+        if 1 < b - a <= max_gap + 1:
+            f = (np.arange(a + 1, b) - a) / (b - a)
+            x[a + 1 : b] = x[a] + f.reshape((-1,) + (1,) * (x.ndim - 1)) * (x[b] - x[a])
+            ok[a + 1 : b] = True
+    return x, ok
+
+
+def _smooth(x: np.ndarray, ok: np.ndarray, win: int) -> np.ndarray:
+    """Running mean over the valid rows of x (T, 3), window `win`; rows with no valid neighbour are NaN."""
+    from scipy.ndimage import uniform_filter1d
+
+    v = np.where(ok[:, None], x, 0.0)
+    w = ok.astype(np.float64)
+    num = uniform_filter1d(v, win, axis=0, mode="nearest")
+    den = uniform_filter1d(w, win, axis=0, mode="nearest")[:, None]
+    return np.where(den > 0, num / np.where(den > 0, den, 1.0), np.nan)
+
+
+def geometry_depth(
+    masks: np.ndarray,
+    valid: np.ndarray,
+    K: np.ndarray,
+    planes: Sequence[tuple[np.ndarray, float]],
+    hand_cam: np.ndarray | None = None,
+    hand_valid: np.ndarray | None = None,
+    cfg: GeometryConfig = GeometryConfig(),
+) -> tuple[Callable[[int, int], np.ndarray], np.ndarray]:
+    """Metric depth of every object from a mono video: (depth_of(t, k) -> (H, W) metres, NaN outside the
+    mask; carried (T, K) bool).
+
+    An object on the table is lifted by `table_depth` (its mask's lowest pixels touch the table plane, one
+    plane per frame in `planes`, camera frame). A carried object is not on the table, so its mask says
+    nothing about its distance. A *carry* is a touch (a projected joint of `hand_cam` (T, 21, 3), camera
+    frame, near the object's mask box) during which the smoothed wrist rises `lift_m` above its lowest and
+    the object's image leaves where it rested (a hand retreating upward after the release carries nothing);
+    it runs from the wrist's last low point before the rise to its first after the descent. Over a carry
+    the object's reference point (the mean of its table-plane points) moves linearly from where it rested
+    before to where it rests after, and its pixels lie on the vertical plane through that point facing the
+    camera (`billboard_depth`): only the point's horizontal distance from the camera matters, and the
+    monocular wrist's depth drifts by centimetres while it holds an object (the tracker often loses the
+    hand exactly then), so the wrist times the carry but does not place it, unless the object is never put
+    down in view (then it follows the wrist's displacement, in which a constant depth bias cancels). Frames
+    where the tracker lost the hand are interpolated across (`hand_gap_frames`). Without a hand every frame
+    is lifted from the table."""
+    T, n_obj = valid.shape
+    h, w = masks.shape[2:]
+    cache: dict[tuple[int, int], np.ndarray] = {}
+
+    def on_table(t: int, k: int) -> np.ndarray:
+        if (t, k) not in cache:
+            n, d = planes[t]
+            cache[(t, k)] = table_depth(masks[t, k] > 0, K, n, d)
+        return cache[(t, k)]
+
+    def ref_point(t: int, k: int) -> np.ndarray | None:
+        if not valid[t, k]:
+            return None
+        dm = on_table(t, k)
+        ys, xs = np.nonzero(np.isfinite(dm))
+        if len(xs) < 4:
+            return None
+        P = points_from_depth(dm, np.stack([xs, ys], axis=1).astype(np.float64), K, (1e-3, 1e3))
+        return np.nanmean(P, axis=0)
+
+    def rest(k: int, frames: Iterable[int]) -> np.ndarray | None:
+        pts = [p for t in frames for p in [ref_point(t, k)] if p is not None]
+        return np.median(np.stack(pts), axis=0) if pts else None
+
+    def centroid(k: int, frames: Sequence[int]) -> np.ndarray | None:
+        c = [np.argwhere(masks[t, k]).mean(axis=0) for t in frames if masks[t, k].any()]
+        return np.median(np.stack(c), axis=0) if c else None
+
+    def area(k: int, frames: Sequence[int]) -> float:
+        return float(np.median([np.count_nonzero(masks[t, k]) for t in frames])) if frames else 0.0
+
+    carried = np.zeros((T, n_obj), bool)
+    centres: dict[tuple[int, int], np.ndarray] = {}
+    if hand_cam is not None and hand_valid is not None and hand_valid.any():
+        hv = hand_valid & np.isfinite(hand_cam).all(axis=(1, 2))
+        seen = hv
+        hand_cam, hv = _fill_gaps(np.where(hv[:, None, None], hand_cam, 0.0), hv, cfg.hand_gap_frames)
+        wrist = _smooth(np.nan_to_num(hand_cam[:, 0].astype(np.float64)), hv, cfg.smooth_frames)
+        height = np.array([float(planes[t][0] @ wrist[t] + planes[t][1]) for t in range(T)])
+        uv = _project(np.where(hv[:, None, None], hand_cam, np.nan).astype(np.float64), K)  # (T, 21, 2)
+        seen_idx = np.nonzero(seen)[0]
+        for k in range(n_obj):
+            touch = np.zeros(T, bool)
+            box = None  # the object's last seen box: a grasped object may vanish inside the hand
+            for t in range(T):
+                ys, xs = np.nonzero(masks[t, k])
+                if len(xs):
+                    m = cfg.touch_px
+                    box = (xs.min() - m, ys.min() - m, xs.max() + m, ys.max() + m)
+                if box is None or not seen[t]:
+                    continue
+                u, v = uv[t, :, 0], uv[t, :, 1]
+                touch[t] = bool(((u >= box[0]) & (u <= box[2]) & (v >= box[1]) & (v <= box[3])).any())
+            # a frame whose hand is interpolated touches where the tracked frames on both sides do
+            for t in np.nonzero(hv & ~seen)[0]:
+                i = np.searchsorted(seen_idx, t)
+                touch[t] = bool(touch[seen_idx[i - 1]] and touch[seen_idx[i]])
+            for a, b in _runs(touch, cfg.gap_frames):
+                hs = height[a : b + 1]
+                low = np.where(np.isfinite(hs), hs, np.inf)
+                if not np.isfinite(low).any():
+                    continue
+                up = np.nonzero(hs - np.fmin.accumulate(low) > cfg.lift_m)[0]
+                if not len(up):
+                    continue  # the wrist never rose: a touch or a push, the object stays on the table
+                fall = hs - np.fmin.accumulate(low[::-1])[::-1]
+                down = np.nonzero(fall[up[0]:] > cfg.lift_m)[0] + up[0]
+                # the lift: the wrist's last low point before it rises; the placing: its first after it sinks
+                pre = low[: up[0] + 1]
+                t0 = a + int(np.nonzero(pre <= pre.min() + cfg.low_band_m)[0][-1])
+                placed = len(down) > 0
+                if placed:
+                    post = low[down[-1]:]
+                    t1 = a + down[-1] + int(np.nonzero(post <= post.min() + cfg.low_band_m)[0][0])
+                else:
+                    t1 = b + 1
+                if t1 <= t0 + 1:
+                    continue
+                before = [t for t in range(t0, -1, -1) if valid[t, k]][: cfg.settle_frames]
+                after = [t for t in range(t1, T) if valid[t, k]][: cfg.settle_frames] if placed else []
+                # a hand that rises beside an object it does not move (a retreat after the release) carries
+                # nothing: the object's image must leave where it rested
+                c0 = centroid(k, before)
+                moved = [np.linalg.norm(centroid(k, [t]) - c0) for t in range(t0 + 1, t1) if masks[t, k].any()] if c0 is not None else []
+                if not moved or max(moved) < cfg.move_frac * np.sqrt(area(k, before)):
+                    continue
+                start, end = rest(k, before), rest(k, after)
+                if start is None:
+                    continue
+                for t in range(t0 + 1, t1):
+                    if end is not None:  # between the two rests: a monocular wrist's depth drifts by centimetres
+                        c = start + (t - t0) / (t1 - t0) * (end - start)
+                    elif np.isfinite(wrist[t]).all() and np.isfinite(wrist[t0]).all():
+                        c = start + (wrist[t] - wrist[t0])  # not put down in view: follow the wrist
+                    else:
+                        continue
+                    carried[t, k] = True
+                    centres[(t, k)] = c
+
+    def depth_of(t: int, k: int) -> np.ndarray:
+        if carried[t, k]:
+            return billboard_depth(masks[t, k] > 0, K, planes[t][0], centres[(t, k)])
+        return on_table(t, k)
+
+    return depth_of, carried
