@@ -44,6 +44,6 @@ steps:
     stage: deploy
     # the demonstrations at half speed and the hand token of the demo (docs/closed_loop.md); the paper's
     # 1-minute timeout (the default)
-    params: {policy_fps: 15, hand_history: fk+residual}
+    params: {policy_fps: 15, hand_history: commanded}
     inputs: {policy: finetune}
     ref: pick_place/deploy

@@ -50,8 +50,9 @@ steps:
     # the demonstrations at half speed (policy_fps 15 for 30 fps videos: the arm tracks them better), so 30 s
     # per trial; the robot first moves to the demonstrations' mean first hand (start: demonstrations)
     # the robot's cameras at the demonstrations' resolution, so deploy perceives objects as extraction did;
-    # hand_history fk+residual: the robot's FK plus its IK residual, a human-shaped hand token (docs/closed_loop.md)
+    # hand_history commanded: the policy's own last plan as its hand token, human-shaped (the robot's FK is
+    # not); twice the success of fk+residual over two training seeds (docs/closed_loop.md)
     params: {cells: [0, 1], trials_per_cell: 2, timeout_s: 30, policy_fps: 15, resolution: [640, 360], videos: 2,
-             hand_history: fk+residual}
+             hand_history: commanded}
     inputs: {policy: finetune}
     ref: demo/deploy
