@@ -123,7 +123,7 @@ def _errors(depth_of, masks, depth, frames):
     return np.array([np.nanmedian(np.abs(depth_of(f, 0) - depth[f])[masks[f, 0]]) for f in frames])
 
 
-def test_a_carried_object_follows_the_wrist_and_a_depth_bias_cancels():
+def test_a_carried_object_moves_between_its_rests_whatever_the_wrists_depth_bias():
     masks, depth, joints, (n, d), off = _carry_sequence(bias_m=0.03)
     T = len(masks)
     valid = masks.reshape(T, 1, -1).any(-1)
@@ -134,6 +134,11 @@ def test_a_carried_object_follows_the_wrist_and_a_depth_bias_cancels():
     assert carried[lifted[2:-2], 0].all() and not carried[48:, 0].any() and not carried[:12, 0].any()
     assert np.median(_errors(depth_of, masks, depth, lifted)) < 0.012
     assert np.median(_errors(depth_of, masks, depth, range(0, 10))) < 0.004  # resting: the table plane
+    # never put down in view (the clip ends in the air): the card follows the wrist, whose bias cancels
+    cut = 30
+    depth_of, carried = D.geometry_depth(masks[:cut], valid[:cut], K, planes[:cut], joints[:cut], np.ones(cut, bool))
+    held = [f for f in lifted if f < cut - 1]
+    assert carried[held[2:], 0].all() and np.median(_errors(depth_of, masks, depth, held)) < 0.012
     # without the hand, the lifted card's mask is read as touching the table: far too deep
     alone, none = D.geometry_depth(masks, valid, K, planes)
     assert not none.any() and np.median(_errors(alone, masks, depth, lifted[5:-5])) > 0.05

@@ -681,24 +681,22 @@ def geometry_depth(
     where the tracker lost the hand are interpolated across (`hand_gap_frames`). Without a hand every frame
     is lifted from the table."""
     T, n_obj = valid.shape
-    h, w = masks.shape[2:]
-    cache: dict[tuple[int, int], np.ndarray] = {}
+    refs: dict[tuple[int, int], np.ndarray | None] = {}  # reference points only: depth maps are not kept
 
     def on_table(t: int, k: int) -> np.ndarray:
-        if (t, k) not in cache:
-            n, d = planes[t]
-            cache[(t, k)] = table_depth(masks[t, k] > 0, K, n, d)
-        return cache[(t, k)]
+        n, d = planes[t]
+        return table_depth(masks[t, k] > 0, K, n, d)
 
     def ref_point(t: int, k: int) -> np.ndarray | None:
-        if not valid[t, k]:
-            return None
-        dm = on_table(t, k)
-        ys, xs = np.nonzero(np.isfinite(dm))
-        if len(xs) < 4:
-            return None
-        P = points_from_depth(dm, np.stack([xs, ys], axis=1).astype(np.float64), K, (1e-3, 1e3))
-        return np.nanmean(P, axis=0)
+        if (t, k) not in refs:
+            refs[(t, k)] = None
+            if valid[t, k]:
+                dm = on_table(t, k)
+                ys, xs = np.nonzero(np.isfinite(dm))
+                if len(xs) >= 4:
+                    P = points_from_depth(dm, np.stack([xs, ys], axis=1).astype(np.float64), K, (1e-3, 1e3))
+                    refs[(t, k)] = np.nanmean(P, axis=0)
+        return refs[(t, k)]
 
     def rest(k: int, frames: Iterable[int]) -> np.ndarray | None:
         pts = [p for t in frames for p in [ref_point(t, k)] if p is not None]
@@ -763,7 +761,8 @@ def geometry_depth(
                 # a hand that rises beside an object it does not move (a retreat after the release) carries
                 # nothing: the object's image must leave where it rested
                 c0 = centroid(k, before)
-                moved = [np.linalg.norm(centroid(k, [t]) - c0) for t in range(t0 + 1, t1) if masks[t, k].any()] if c0 is not None else []
+                moved = ([np.linalg.norm(centroid(k, [t]) - c0) for t in range(t0 + 1, t1) if masks[t, k].any()]
+                         if c0 is not None else [])
                 if not moved or max(moved) < cfg.move_frac * np.sqrt(area(k, before)):
                     continue
                 start, end = rest(k, before), rest(k, after)
