@@ -51,7 +51,7 @@ steps:
     # per trial; the robot first moves to the demonstrations' mean first hand (start: demonstrations)
     # the robot's cameras at the demonstrations' resolution, so deploy perceives objects as extraction did;
     # hand_history commanded: the policy's own last plan as its hand token, human-shaped (the robot's FK is
-    # not); twice the success of fk+residual over two training seeds (docs/closed_loop.md)
+    # not); 0.44 against fk+residual's 0.25 over three training seeds and both methods (docs/closed_loop.md)
     params: {cells: [0, 1], trials_per_cell: 2, timeout_s: 30, policy_fps: 15, resolution: [640, 360], videos: 2,
              hand_history: commanded}
     inputs: {policy: finetune}
