@@ -36,6 +36,7 @@ from pydantic import Field
 
 from dppipe.errors import ConfigError, StageError
 from dppipe.manifest import Frozen
+from dppipe.vision.vitra import project
 
 N_POINTS = 128
 """Points per object per frame (paper: 128 points sampled uniformly from each mask)."""
@@ -532,8 +533,14 @@ def _rays(uv: np.ndarray, K: np.ndarray) -> np.ndarray:
     return np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(uv))], axis=1)
 
 
-def _project(X: np.ndarray, K: np.ndarray) -> np.ndarray:
-    return np.stack([K[0, 0] * X[..., 0] / X[..., 2] + K[0, 2], K[1, 1] * X[..., 1] / X[..., 2] + K[1, 2]], axis=-1)
+def _on_facing_planes(rays: np.ndarray, through: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """Depth (z) of each ray (N, 3; z = 1) on the vertical plane (normal to the table's `n`) through its
+    point of `through` (N, 3, or one (3,) for all) that faces the camera; NaN where a ray runs parallel."""
+    P = np.broadcast_to(through, rays.shape)
+    h = P - (P @ n)[:, None] * n  # the horizontal part of the view direction: the plane's normal
+    h = h / np.maximum(np.linalg.norm(h, axis=1, keepdims=True), 1e-9)
+    den = np.einsum("ij,ij->i", h, rays)
+    return np.where(den > 1e-9, np.einsum("ij,ij->i", h, P) / np.where(den > 1e-9, den, 1.0), np.nan)
 
 
 def table_depth(mask: np.ndarray, K: np.ndarray, n: np.ndarray, d: float) -> np.ndarray:
@@ -554,7 +561,7 @@ def table_depth(mask: np.ndarray, K: np.ndarray, n: np.ndarray, d: float) -> np.
     if den >= -1e-9:  # the mask's centre looks at or above the horizon: no contact with the table
         return out
     Xc = c * (-d / den)
-    g = _project(Xc, K) - _project(Xc + 0.05 * n, K)
+    g = project(Xc, K) - project(Xc + 0.05 * n, K)
     g /= max(np.linalg.norm(g), 1e-9)
     across = np.round(uv @ np.array([-g[1], g[0]])).astype(np.int64)
     down = uv @ g
@@ -570,13 +577,8 @@ def table_depth(mask: np.ndarray, K: np.ndarray, n: np.ndarray, d: float) -> np.
     if ((bx <= 2) | (bx >= w - 3) | (by <= 2) | (by >= h - 3)).any():  # a margin: lines are not exact columns
         return out
     lam = np.where(den_b < -1e-9, -d / np.where(den_b < -1e-9, den_b, -1.0), np.nan)
-    C = rb * lam[:, None]  # contact points
-    hdir = C - (C @ n)[:, None] * n  # horizontal part of the view direction
-    hdir /= np.maximum(np.linalg.norm(hdir, axis=1, keepdims=True), 1e-9)
-    num = np.einsum("ij,ij->i", hdir, C)[inv]
-    den_p = np.einsum("ij,ij->i", hdir[inv], rays)
-    z = np.where(den_p > 1e-9, num / np.where(den_p > 1e-9, den_p, 1.0), np.nan)
-    out[ys, xs] = z
+    C = rb * lam[:, None]  # contact points, one per line
+    out[ys, xs] = _on_facing_planes(rays, C[inv], n)
     return out
 
 
@@ -588,11 +590,7 @@ def billboard_depth(mask: np.ndarray, K: np.ndarray, n: np.ndarray, centre: np.n
     ys, xs = np.nonzero(mask)
     if not len(xs):
         return out
-    rays = _rays(np.stack([xs, ys], axis=1).astype(np.float64), K)
-    hdir = centre - (centre @ n) * n
-    hdir /= max(np.linalg.norm(hdir), 1e-9)
-    den = rays @ hdir
-    out[ys, xs] = np.where(den > 1e-9, float(hdir @ centre) / np.where(den > 1e-9, den, 1.0), np.nan)
+    out[ys, xs] = _on_facing_planes(_rays(np.stack([xs, ys], axis=1).astype(np.float64), K), centre, n)
     return out
 
 
@@ -617,30 +615,15 @@ class GeometryConfig(Frozen):
 
 def _runs(flags: np.ndarray, gap: int) -> list[tuple[int, int]]:
     """Inclusive (start, end) of the runs of True, runs at most `gap` frames apart merged."""
-    idx = np.nonzero(flags)[0]
-    if not len(idx):
-        return []
-    out = [[int(idx[0]), int(idx[0])]]
-    for t in idx[1:]:
-        if t - out[-1][1] <= gap + 1:
-            out[-1][1] = int(t)
+    from dppipe.vision.handmodel import runs
+
+    out: list[list[int]] = []
+    for a, b in runs(flags):
+        if out and a - out[-1][1] <= gap:
+            out[-1][1] = b
         else:
-            out.append([int(t), int(t)])
-    return [(a, b) for a, b in out]
-
-
-def _fill_gaps(x: np.ndarray, ok: np.ndarray, max_gap: int) -> tuple[np.ndarray, np.ndarray]:
-    """x (T, ...) with the runs of invalid rows of at most `max_gap` between two valid ones filled by linear
-    interpolation; (filled x, its validity)."""
-    x = np.array(x, np.float64)
-    ok = ok.copy()
-    idx = np.nonzero(ok)[0]
-    for a, b in zip(idx[:-1], idx[1:]):
-        if 1 < b - a <= max_gap + 1:
-            f = (np.arange(a + 1, b) - a) / (b - a)
-            x[a + 1 : b] = x[a] + f.reshape((-1,) + (1,) * (x.ndim - 1)) * (x[b] - x[a])
-            ok[a + 1 : b] = True
-    return x, ok
+            out.append([a, b])
+    return [(a, b - 1) for a, b in out]
 
 
 def _smooth(x: np.ndarray, ok: np.ndarray, win: int) -> np.ndarray:
@@ -680,6 +663,8 @@ def geometry_depth(
     down in view (then it follows the wrist's displacement, in which a constant depth bias cancels). Frames
     where the tracker lost the hand are interpolated across (`hand_gap_frames`). Without a hand every frame
     is lifted from the table."""
+    from dppipe.vision.handmodel import fill_gaps
+
     T, n_obj = valid.shape
     refs: dict[tuple[int, int], np.ndarray | None] = {}  # reference points only: depth maps are not kept
 
@@ -714,10 +699,10 @@ def geometry_depth(
     if hand_cam is not None and hand_valid is not None and hand_valid.any():
         hv = hand_valid & np.isfinite(hand_cam).all(axis=(1, 2))
         seen = hv
-        hand_cam, hv = _fill_gaps(np.where(hv[:, None, None], hand_cam, 0.0), hv, cfg.hand_gap_frames)
+        hand_cam, hv = fill_gaps(np.where(hv[:, None, None], hand_cam, 0.0), hv, cfg.hand_gap_frames)
         wrist = _smooth(np.nan_to_num(hand_cam[:, 0].astype(np.float64)), hv, cfg.smooth_frames)
         height = np.array([float(planes[t][0] @ wrist[t] + planes[t][1]) for t in range(T)])
-        uv = _project(np.where(hv[:, None, None], hand_cam, np.nan).astype(np.float64), K)  # (T, 21, 2)
+        uv = project(np.where(hv[:, None, None], hand_cam, np.nan).astype(np.float64), K)  # (T, 21, 2)
         seen_idx = np.nonzero(seen)[0]
         for k in range(n_obj):
             touch = np.zeros(T, bool)

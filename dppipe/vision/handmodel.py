@@ -991,16 +991,23 @@ def fit_sequence(
 def interpolate_gaps(fit: HandFit, max_gap: int) -> HandFit:
     """Fill runs of at most `max_gap` invalid frames between two valid ones by linear interpolation of
     the joints. Filled frames get valid=True, confidence 0 and interpolated=True. Returns a new fit."""
-    joints = fit.joints.copy()
-    valid = fit.valid.copy()
-    conf = fit.confidence.copy()
-    interp = fit.interpolated.copy()
-    for a, b in runs(~fit.valid):
+    joints, valid = fill_gaps(fit.joints, fit.valid, max_gap)
+    filled = valid & ~fit.valid
+    conf = np.where(filled, 0.0, fit.confidence).astype(fit.confidence.dtype)
+    interp = fit.interpolated | filled
+    return dataclasses.replace(fit, joints=joints.astype(fit.joints.dtype), valid=valid, confidence=conf,
+                               interpolated=interp)
+
+
+def fill_gaps(x: np.ndarray, valid: np.ndarray, max_gap: int) -> tuple[np.ndarray, np.ndarray]:
+    """x (T, ...) with each run of at most `max_gap` invalid rows between two valid ones filled by linear
+    interpolation; (filled copy, its validity)."""
+    x = np.array(x, copy=True)
+    valid = np.asarray(valid, bool).copy()
+    for a, b in runs(~valid):
         if a == 0 or b == len(valid) or b - a > max_gap:
             continue
-        w = (np.arange(a, b) - (a - 1)) / (b - (a - 1))
-        joints[a:b] = (1 - w)[:, None, None] * joints[a - 1] + w[:, None, None] * joints[b]
+        w = ((np.arange(a, b) - (a - 1)) / (b - (a - 1))).reshape((-1,) + (1,) * (x.ndim - 1))
+        x[a:b] = (1 - w) * x[a - 1] + w * x[b]
         valid[a:b] = True
-        conf[a:b] = 0.0
-        interp[a:b] = True
-    return dataclasses.replace(fit, joints=joints, valid=valid, confidence=conf, interpolated=interp)
+    return x, valid
