@@ -47,6 +47,7 @@ Everything is small on this shared 2-core CPU; `settings` says how small.
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 import tempfile
@@ -291,11 +292,13 @@ def main() -> None:
     # --- demonstrations -------------------------------------------------------------------------------
     def synth(sub: str, **kw):
         out = work / sub
-        if (out / "synth.json").is_file():
+        meta = out / "synth.json"
+        # the ground-truth route reads only ground_truth.zarr: no videos to film (about half the time)
+        if meta.is_file() and (json.loads(meta.read_text()).get("videos", True) or not extracted):
             return sorted(p for p in out.iterdir() if (p / "ground_truth.zarr").is_dir())
         t0 = time.perf_counter()
         eps = synthesize(out, resolution=res, seed=0, progress=lambda i, n, name: note(f"synth {sub} {i}/{n} {name}"),
-                         **kw)
+                         videos=extracted, **kw)
         note(f"synth {sub}: {len(eps)} episodes in {time.perf_counter() - t0:.0f}s")
         return eps
 

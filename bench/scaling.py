@@ -71,6 +71,7 @@ def synth(folder: Path, episodes: int, diverse: bool, seed: int, resolution) -> 
             return have[:episodes]
     t0 = time.perf_counter()
     eps = synthesize(folder, objects=OBJECTS, episodes=episodes, seed=seed, diverse=diverse, resolution=resolution,
+                     videos=False,  # the ground-truth route reads ground_truth.zarr alone
                      progress=lambda i, n, name: note(f"synth {folder.name} {i}/{n} {name}") if i % 10 == 0 else None)
     note(f"synth {folder.name}: {episodes} episodes in {time.perf_counter() - t0:.0f}s")
     return eps

@@ -3,8 +3,10 @@ on synthesized videos, synthesis speed, physics and render speed. One JSON line 
 
     python bench/sim.py [--quick] [--synth-only] [--hand-model hand_landmarker.task]
 
-`--synth-only` prints only the synthesizer's figures (synth_success, synth_s_per_10s_demo,
-synth_hand_detection), for re-measuring them after a change to the synthesizer.
+`--synth-only` prints only the synthesizer's figures (synth_success, synth_s_per_10s_demo[_160x90],
+synth_s_per_10s_demo_ground_truth[_160x90] and synth_speedup_ground_truth[_160x90]: the same episode filmed
+and written as ground truth alone, `synthesize(videos=False)`; synth_hand_detection), for re-measuring
+them after a change to the synthesizer.
 
 `synth_hand_detection` needs a MediaPipe HandLandmarker model (`--hand-model`, or $DPPIPE_HAND_LANDMARKER);
 without one that figure is not printed (a note goes to stderr).
@@ -81,15 +83,31 @@ def _fetched_model() -> str | None:
 def synth_speed_and_detection(hand_model: str | None, n_detect: int):
     from dppipe.sim.synth import synthesize
 
-    with tempfile.TemporaryDirectory() as tmp:
-        t = time.perf_counter()
-        eps = synthesize(tmp, objects=["ball"], episodes=1, seed=5, resolution=(640, 360))
-        dt = time.perf_counter() - t
-        import zarr
+    import zarr
 
+    with tempfile.TemporaryDirectory() as tmp:
+        # filmed and ground truth alone, alternated so a load change on this shared machine hits both alike
+        runs: dict[tuple, list[float]] = {}
+        for rep in range(2):
+            for res in ((640, 360), (160, 90)):
+                for videos in (True, False):
+                    t = time.perf_counter()
+                    eps = synthesize(Path(tmp) / f"{rep}_{res[0]}_{videos}", objects=["ball"], episodes=1, seed=5,
+                                     resolution=res, videos=videos)
+                    runs.setdefault((res, videos), []).append(time.perf_counter() - t)
         T = zarr.open_group(str(eps[0] / "ground_truth.zarr"), mode="r")["joints"].shape[0]
-        emit("synth_s_per_10s_demo", round(dt * 10.0 / (T / 30.0), 2), "s", "<= 30", resolution=[640, 360],
-             demo_seconds=round(T / 30.0, 2), includes="physics, 2 RGB + segmentation + depth renders, H.264, zarr")
+        per10 = {k: min(v) * 10.0 / (T / 30.0) for k, v in runs.items()}  # the best of 2: the least disturbed
+        for res in ((640, 360), (160, 90)):
+            tag = "" if res == (640, 360) else f"_{res[0]}x{res[1]}"
+            emit(f"synth_s_per_10s_demo{tag}", round(per10[(res, True)], 2), "s", "<= 30", resolution=list(res),
+                 demo_seconds=round(T / 30.0, 2), includes="physics, 2 RGB + segmentation + depth renders, H.264, zarr",
+                 runs=[round(x, 2) for x in runs[(res, True)]])
+            emit(f"synth_s_per_10s_demo_ground_truth{tag}", round(per10[(res, False)], 2), "s",
+                 "(the ground truth alone: videos=False, the ground-truth routes' corpus)", resolution=list(res),
+                 demo_seconds=round(T / 30.0, 2), includes="physics, segmentation + depth render, zarr",
+                 runs=[round(x, 2) for x in runs[(res, False)]])
+            emit(f"synth_speedup_ground_truth{tag}", round(per10[(res, True)] / per10[(res, False)], 3), "ratio",
+                 "> 1 (filmed / ground truth alone, same episode, same run)", resolution=list(res))
         if hand_model is None:
             print("synth_hand_detection: no HandLandmarker model given (--hand-model); figure omitted", file=sys.stderr)
             return

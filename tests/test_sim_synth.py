@@ -87,6 +87,22 @@ def test_same_seed_same_bytes_other_seed_differs(ball_episode, tmp_path):
     assert a.placements != b.placements and a.appearance != b.appearance
 
 
+def test_ground_truth_alone_has_the_filmed_episodes_arrays(ball_episode, tmp_path):
+    """videos=False skips the RGB views: no videos, no sidecar, and the same ground truth, array for array."""
+    import json
+
+    _, ep = ball_episode
+    bare = synthesize(tmp_path / "gt", objects=["ball"], episodes=1, seed=1, resolution=RES, videos=False)[0]
+    assert bare.name == ep.name and {p.name for p in bare.iterdir()} == {"ground_truth.zarr"}
+    a = zarr.open_group(str(ep / "ground_truth.zarr"), mode="r")
+    b = zarr.open_group(str(bare / "ground_truth.zarr"), mode="r")
+    assert sorted(a.array_keys()) == sorted(b.array_keys())
+    for k in a.array_keys():
+        assert np.array_equal(a[k][...], b[k][...]), k
+    assert a.attrs["videos"] is True and b.attrs["videos"] is False
+    assert json.loads((tmp_path / "gt" / "synth.json").read_text())["videos"] is False
+
+
 def test_diverse_mode_writes_captioned_episodes(tmp_path):
     from dppipe.sim.synth import plan_episode
 
@@ -165,8 +181,8 @@ def test_a_failed_pick_is_drawn_again(tmp_path, monkeypatch):
     seen = []
     real = S.run_plan
 
-    def flaky(plan, resolution, render=True, seed=0, on_frame=None, attempt=0):
-        demo, rec, ok = real(plan, resolution, render=render, seed=seed, attempt=attempt)
+    def flaky(plan, resolution, render=True, seed=0, on_frame=None, attempt=0, videos=True):
+        demo, rec, ok = real(plan, resolution, render=render, seed=seed, attempt=attempt, videos=videos)
         seen.append(attempt)
         return demo, rec, ok and attempt >= 1
 
@@ -176,8 +192,8 @@ def test_a_failed_pick_is_drawn_again(tmp_path, monkeypatch):
     assert seen == [0, 1] and g.attrs["attempt"] == 1 and g.attrs["success"] is True
     seen.clear()
 
-    def always_fails(plan, resolution, render=True, seed=0, on_frame=None, attempt=0):
-        demo, rec, _ = real(plan, resolution, render=render, seed=seed, attempt=attempt)
+    def always_fails(plan, resolution, render=True, seed=0, on_frame=None, attempt=0, videos=True):
+        demo, rec, _ = real(plan, resolution, render=render, seed=seed, attempt=attempt, videos=videos)
         seen.append(attempt)
         return demo, rec, False
 

@@ -16,7 +16,10 @@ Each episode is a folder `NAME/` that `dppipe extract` ingests:
   and `object_positions` (T,K,3) float32 camera frame, `masks` (T,K,H,W) uint8 (visible, left view),
   `depth_mm` (T,H,W) uint16 millimetres along the optical axis (left view, 0 = nothing), `timestamps`
   (T,) float64, `shape` (20,) float32 bone lengths; attrs `names`, `target`, `instruction`, `task`,
-  `cell`, `success`, `fps`.
+  `cell`, `success`, `fps`, `videos`.
+
+`videos=False` writes `ground_truth.zarr` alone, the same arrays without the two RGB views (no videos,
+no sidecar): for the routes that train on the ground truth, at about half the cost.
 
 The motion is scripted but varied: approach along a bent path, a per-category pre-shape, closing,
 lift, carry, place, release, retreat, with random durations, via points, speeds, wrist yaw and grasp
@@ -518,11 +521,12 @@ class Demo:
             cents.append(W.object_position(m, d, n))
         return np.stack(poses), W.to_cam(self.T, np.stack(cents))
 
-    def render(self):
-        """Left and right RGB, the left view's per-object masks and depth (uint16 mm, 0 = nothing)."""
+    def render(self, videos: bool = True):
+        """Left and right RGB (None without `videos`), the left view's per-object masks and depth (uint16 mm,
+        0 = nothing)."""
         r = self.renderer
-        left = r.rgb(self.data, "ego_left", self.opt)
-        right = r.rgb(self.data, "ego_right", self.opt)
+        left = r.rgb(self.data, "ego_left", self.opt) if videos else None
+        right = r.rgb(self.data, "ego_right", self.opt) if videos else None
         (ids, types), z = r.segmentation_and_depth(self.data, "ego_left", self.seg_opt)
         is_geom = types == int(self.mj.mjtObj.mjOBJ_GEOM)
         masks = np.stack([(is_geom & np.isin(ids, g)).astype(np.uint8) for g in self.geoms])
@@ -530,7 +534,8 @@ class Demo:
         depth = np.where(far, 0, np.clip(np.round(z * 1000.0), 0, 65535)).astype(np.uint16)
         return left, right, masks, depth
 
-    def run(self, segs: list[Segment], record: bool = True, on_frame: Callable | None = None) -> dict:
+    def run(self, segs: list[Segment], record: bool = True, on_frame: Callable | None = None,
+            videos: bool = True) -> dict:
         mj, m, d = self.mj, self.model, self.data
         p, q, h = segs[0].at(0.0)
         self.set_hand(p, q, h, teleport=True)
@@ -565,9 +570,10 @@ class Demo:
             rec["poses"].append(P)
             rec["cents"].append(C)
             if record and self.renderer is not None:
-                left, right, masks, depth = self.render()
-                rec["left"].append(left)
-                rec["right"].append(right)
+                left, right, masks, depth = self.render(videos)
+                if videos:
+                    rec["left"].append(left)
+                    rec["right"].append(right)
                 rec["masks"].append(masks)
                 rec["depth"].append(depth)
             if on_frame:
@@ -656,9 +662,10 @@ def _colour_word(rgba) -> str:
 
 
 def run_plan(plan: EpisodePlan, resolution=(640, 360), render: bool = True, seed: int = 0,
-             on_frame: Callable | None = None, attempt: int = 0):
+             on_frame: Callable | None = None, attempt: int = 0, videos: bool = True):
     """Run one planned episode; returns (demo, recording, success). `attempt` > 0 draws the script afresh
-    (the same scene: objects, placements, appearance)."""
+    (the same scene: objects, placements, appearance). `videos` False renders only the ground truth's masks
+    and depth, not the two RGB views (a third of the rendering)."""
     camera = W.Camera(width=resolution[0], height=resolution[1])
     scene = W.Scene(plan.placements, agent="human", appearance=plan.appearance, camera=camera, human=HumanHand())
     demo = Demo(scene, render=render)
@@ -680,7 +687,7 @@ def run_plan(plan: EpisodePlan, resolution=(640, 360), render: bool = True, seed
     else:
         segs, _ = pick_place_script(m, d, demo.target, cat, scale, rng, place_xy=plan.place_xy)
     start = W.object_position(m, d, demo.target)
-    rec = demo.run(segs, record=render, on_frame=on_frame)
+    rec = demo.run(segs, record=render, on_frame=on_frame, videos=videos)
     for _ in range(int(1.5 / TIMESTEP)):  # success is judged at rest: let it settle (not recorded)
         if W.object_speed(m, d, demo.target) < 0.02:
             break
@@ -700,16 +707,23 @@ def run_plan(plan: EpisodePlan, resolution=(640, 360), render: bool = True, seed
 
 
 def write_episode(out_dir: Path, plan: EpisodePlan, demo: Demo, rec: dict, success: bool, seed: int,
-                  attempt: int = 0, layout: str = "stereo_pair") -> Path:
-    import zarr
-
-    from dppipe.io.sidecar import Prompt, Sidecar
-    from dppipe.io.write import write_mp4, write_sidecar
-
+                  attempt: int = 0, layout: str = "stereo_pair", videos: bool = True) -> Path:
+    """The episode's folder: its videos and sidecar (with `videos`) and `ground_truth.zarr` (always)."""
     ep = Path(out_dir) / plan.name
     if ep.exists():
         shutil.rmtree(ep)
     ep.mkdir(parents=True)
+    if videos:
+        _write_videos(ep, plan, demo, rec, success, seed, attempt, layout)
+    _write_ground_truth(ep, plan, demo, rec, success, attempt, videos)
+    return ep
+
+
+def _write_videos(ep: Path, plan: EpisodePlan, demo: Demo, rec: dict, success: bool, seed: int, attempt: int,
+                  layout: str) -> None:
+    from dppipe.io.sidecar import Prompt, Sidecar
+    from dppipe.io.write import write_mp4, write_sidecar
+
     if layout == "mono":
         write_mp4(ep / "video.mp4", rec["left"], FPS)
     else:
@@ -731,6 +745,13 @@ def write_episode(out_dir: Path, plan: EpisodePlan, demo: Demo, rec: dict, succe
                  prompts=prompts, meta={"source": "dppipe.sim.synth", "task": plan.kind, "seed": seed,
                                         "success": success, "attempt": attempt}, **fields)
     write_sidecar(ep / "episode.json", sc)
+
+
+def _write_ground_truth(ep: Path, plan: EpisodePlan, demo: Demo, rec: dict, success: bool, attempt: int,
+                        videos: bool) -> None:
+    import zarr
+
+    cam = demo.scene.camera
     joints = np.asarray(rec["joints"], np.float32)
     g = zarr.open_group(str(ep / "ground_truth.zarr"), mode="w")
     comp = zarr.codecs.ZstdCodec(level=3)
@@ -752,17 +773,18 @@ def write_episode(out_dir: Path, plan: EpisodePlan, demo: Demo, rec: dict, succe
         g.create_array(k, data=a, chunks=chunks, compressors=comp)
     g.attrs.update({"names": demo.names, "target": demo.target, "instruction": plan.instruction, "task": plan.kind,
                     "cell": plan.cell, "success": success, "attempt": attempt, "fps": FPS, "image_size": [Wd, H],
-                    "frame": "left camera (OpenCV), = world", "depth_scale_m": 0.001})
-    return ep
+                    "frame": "left camera (OpenCV), = world", "depth_scale_m": 0.001, "videos": videos})
 
 
 def synthesize(out_dir, task: str = "pick-place", objects=("bottle", "box", "ball", "towel", "teddy"), episodes: int = 1,
                seed: int = 0, diverse: bool = False, resolution: tuple[int, int] = (640, 360),
                progress: Callable[[int, int, str], None] | None = None, attempts: int = 4,
-               layout: str = "stereo_pair") -> list[Path]:
+               layout: str = "stereo_pair", videos: bool = True) -> list[Path]:
     """Write `episodes` demonstrations into `out_dir`; returns their folders. See the module docstring.
     A pick (pick-place, grasp, place) that fails is run again with a fresh draw of its script, up to
-    `attempts` runs in all; the last one is written whatever its outcome."""
+    `attempts` runs in all; the last one is written whatever its outcome. `videos` False writes the ground
+    truth alone (`ground_truth.zarr`, no videos and no sidecar: nothing for extraction to read), for the
+    routes that train on it; its arrays are those of the same episode filmed, in about half the time."""
     from dppipe.errors import ConfigError
 
     objects = list(objects)
@@ -785,17 +807,18 @@ def synthesize(out_dir, task: str = "pick-place", objects=("bottle", "box", "bal
         plan = plan_episode(i, task, objects, seed, diverse)
         tries = attempts if plan.kind in ("pick-place", "grasp", "place") else 1
         for attempt in range(tries):
-            demo, rec, ok = run_plan(plan, resolution, render=True, seed=seed, attempt=attempt)
+            demo, rec, ok = run_plan(plan, resolution, render=True, seed=seed, attempt=attempt, videos=videos)
             if ok or attempt == tries - 1:
                 break
             demo.close()
         try:
-            done.append(write_episode(out_dir, plan, demo, rec, ok, seed, attempt, layout))
+            done.append(write_episode(out_dir, plan, demo, rec, ok, seed, attempt, layout, videos))
         finally:
             demo.close()
         if progress:
             progress(i + 1, episodes, plan.name)
     (out_dir / "synth.json").write_text(json.dumps({"task": task, "objects": objects, "episodes": episodes,
                                                     "seed": seed, "diverse": diverse,
-                                                    "resolution": list(resolution)}, indent=1) + "\n")
+                                                    "resolution": list(resolution), "videos": videos},
+                                                   indent=1) + "\n")
     return done
