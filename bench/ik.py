@@ -20,8 +20,15 @@ Figures (one JSON line each on stdout):
   (a robot hand floating free, no arm, fitted to the same six keypoints by least squares: the bound the
   hand's shape alone sets); and the fractions at 2 and 3 cm.
 - ik_arm_reachable_fraction: the first of those as its own figure.
+- ik_online_ms_per_step: the deploy loop's IK (`DeployConfig.ik_config()`) per control step on synthesized
+  human keypoints, each frame warm-started from the last; ik_online_ms_per_step_stall10 the same with
+  IKConfig's stall setting (10 iterations without progress end a phase), alternated with it in the same
+  run; ik_online_speedup their ratio, with how far the two solutions' worst-site residuals are apart.
+- deploy_wall_s_per_sim_s: the control loop without a policy (open-loop replays of synthesized
+  demonstrations: IK, force injection, physics), wall seconds per simulated second, with the stall10
+  reference and their ratio in its settings.
 
-    python bench/ik.py [--quick] [--only feasibility]
+    python bench/ik.py [--quick] [--only feasibility|online]
 """
 
 from __future__ import annotations
@@ -251,15 +258,96 @@ def feasibility_figures(quick: bool) -> None:
            reach_tolerance_mm=tol * 1e3)
 
 
+def online_figures(quick: bool) -> None:
+    """The deploy loop's IK on human keypoints: each frame warm-started from the last, as at 20 Hz control.
+    The deployed stall setting against IKConfig's (10), alternated per demonstration in the same run."""
+    from dppipe.robot.ik import MujocoIK
+    from dppipe.robot.kinematics import RobotKinematics, transform_points
+    from dppipe.sim.deploy import DeployConfig
+    from dppipe.sim.world import Camera
+
+    if not REAL_ROBOT.exists():
+        note("the openarm_inspire robot is not in this checkout: ik_online figures omitted")
+        return
+    kin = RobotKinematics.load(REAL_ROBOT)
+    T_base_from_cam = kin.T_base_from_camera(Camera().T_mj_from_cam())
+    deployed = DeployConfig().ik_config()
+    configs = {"deployed": deployed, "stall10": deployed.model_copy(update={"stall_iterations": 10})}
+    n, stride = (3, 2) if quick else (10, 1)
+    demos = human_keypoints(n, seed=1)
+    t = {k: 0.0 for k in configs}
+    its = {k: [] for k in configs}
+    res = {k: [] for k in configs}
+    steps = 0
+    for i, (name, kp_cam) in enumerate(demos):
+        kp = transform_points(T_base_from_cam, kp_cam[::stride])
+        order = list(configs) if i % 2 == 0 else list(configs)[::-1]
+        for key in order:  # alternated: a load change on this shared machine hits both alike
+            ik = MujocoIK(kin, configs[key])
+            q = None
+            t0 = time.perf_counter()
+            for x in kp:
+                q = ik.solve(x, q)
+                its[key].append(ik.last_iterations)
+                res[key].append(np.nanmax(ik.last_residual))
+            t[key] += time.perf_counter() - t0
+        steps += len(kp)
+    ms = {k: t[k] / steps * 1e3 for k in configs}
+    gap = np.abs(np.array(res["deployed"]) - np.array(res["stall10"])) * 1e3
+    common = {"demos": n, "steps": steps, "frame_stride": stride, "robot": kin.robot.name,
+              "source": "dppipe.sim.synth pick-and-place, ground-truth keypoints, seed 1 (physics only)",
+              "iterations": deployed.iterations, "polish_iterations": deployed.polish_iterations,
+              "load_average_1min_at_start": round(os.getloadavg()[0], 2)}
+    figure("ik_online_ms_per_step", round(ms["deployed"], 3), "ms", "(the deploy loop's IK per control step)",
+           stall_iterations=deployed.stall_iterations, mean_iterations=round(float(np.mean(its["deployed"])), 1),
+           worst_site_residual_median_mm=round(float(np.median(res["deployed"]) * 1e3), 2), **common)
+    figure("ik_online_ms_per_step_stall10", round(ms["stall10"], 3), "ms", "(IKConfig's stall setting, the reference)",
+           stall_iterations=10, mean_iterations=round(float(np.mean(its["stall10"])), 1),
+           worst_site_residual_median_mm=round(float(np.median(res["stall10"]) * 1e3), 2), **common)
+    figure("ik_online_speedup", round(ms["stall10"] / ms["deployed"], 3), "ratio", "> 1 at the same residual",
+           residual_gap_median_mm=round(float(np.median(gap)), 3), residual_gap_p99_mm=round(float(np.percentile(gap, 99)), 3),
+           **common)
+
+    # the whole loop without a policy: open-loop replays of synthesized demonstrations (IK, force injection,
+    # physics), wall seconds per simulated second, both settings alternated
+    from dppipe.sim.deploy import replay_demo
+    from dppipe.sim.synth import synthesize
+
+    with tempfile.TemporaryDirectory() as tmp:
+        eps = synthesize(tmp, objects=["bottle", "ball"], episodes=2 if quick else 4, seed=1, resolution=(64, 36),
+                         videos=False)
+        wall = {k: 0.0 for k in configs}
+        sim = {k: 0.0 for k in configs}
+        ok = {k: 0 for k in configs}
+        for i, ep in enumerate(eps):
+            for key in (list(configs) if i % 2 == 0 else list(configs)[::-1]):
+                cfg = DeployConfig(resolution=(64, 36), ik_stall_iterations=configs[key].stall_iterations)
+                t0 = time.perf_counter()
+                r = replay_demo(ep, cfg, speed=0.5)
+                wall[key] += time.perf_counter() - t0
+                sim[key] += r.time_s
+                ok[key] += int(r.success)
+    rate = {k: wall[k] / sim[k] for k in configs}
+    figure("deploy_wall_s_per_sim_s", round(rate["deployed"], 4), "ratio",
+           "(the control loop's cost: < 1 runs faster than real time)", replays=len(eps), successes=ok["deployed"],
+           stall_iterations=deployed.stall_iterations, stall10=round(rate["stall10"], 4),
+           successes_stall10=ok["stall10"], speedup=round(rate["stall10"] / rate["deployed"], 3),
+           what="open-loop replays at half speed (IK, force injection, 2 ms physics at 20 Hz control; no policy, no rendering)",
+           load_average_1min_at_start=common["load_average_1min_at_start"])
+
+
 # --- the figures -------------------------------------------------------------------------------------
 
 
 def main() -> None:
     ap = parser(__doc__)
-    ap.add_argument("--only", choices=["feasibility"], help="run one part only")
+    ap.add_argument("--only", choices=["feasibility", "online"], help="run one part only")
     args = ap.parse_args()
     if args.only == "feasibility":
         feasibility_figures(args.quick)
+        return
+    if args.only == "online":
+        online_figures(args.quick)
         return
     import torch
 
@@ -356,6 +444,7 @@ def main() -> None:
     figure("ik_residual_p95_mm", round(float(np.percentile(res_mm, 95)), 5), "mm", "small", solver="mujoco",
            max_mm=round(float(res_mm.max()), 4), **common)
     feasibility_figures(args.quick)
+    online_figures(args.quick)
 
 
 if __name__ == "__main__":

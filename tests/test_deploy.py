@@ -213,6 +213,30 @@ def test_replay_follows_reachable_keypoints():
         replay(env, kp[:, :5], np.zeros((T, 5)), fps=30.0)
 
 
+def test_the_loops_ik_takes_the_deploy_settings_and_still_tracks():
+    """DeployConfig's IK fields reach the online solver; with a stall of 1 the loop still follows reachable
+    keypoints (each control step starts from the last solution) while iterating less than the reference."""
+    from dppipe.sim.deploy import _Robot
+
+    cfg = DeployConfig(ik_iterations=7, ik_polish_iterations=4, ik_stall_iterations=1)
+    c = cfg.ik_config()
+    assert (c.iterations, c.polish_iterations, c.stall_iterations) == (7, 4, 1)
+    its = {}
+    for stall in (1, 10):
+        env = RobotEnv("pick-place", "bottle", cell=0, seed=2, resolution=RES)
+        robot = _Robot(env, DeployConfig(ik_stall_iterations=stall))
+        assert robot.ik.config.stall_iterations == stall
+        start = env.keypoints()
+        kp = start[None] + np.linspace(0, 1, 20)[:, None, None] * np.array([0.03, 0.02, 0.0])
+        res = replay(env, kp, np.zeros((20, 5), np.uint8), fps=30.0, approach_s=0.2, hold_s=0.5,
+                     cfg=DeployConfig(ik_stall_iterations=stall))
+        assert res.ik_residual_mm < 2.0 and np.linalg.norm(env.keypoints()[0] - kp[-1, 0]) < 0.01
+        robot.ik.solve(np.asarray(kp[-1]) + 0.2, robot.q)  # an unreachable target: the solve ends by stalling
+        its[stall] = robot.ik.last_iterations
+        env.close()
+    assert its[1] < its[10]
+
+
 # --- the stage ---------------------------------------------------------------------------------------
 
 

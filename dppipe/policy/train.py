@@ -609,7 +609,7 @@ def train(
 def robot_keypoints(arrays: Mapping[str, np.ndarray], robot: str) -> np.ndarray:
     """(N, 6, 3): the robot's view of the dataset's hands (`dppipe.robot.ik.robot_view`, with deploy's online
     IK settings), the keypoints in the simulated world's camera frame (the frame deploy works in)."""
-    from dppipe.robot.ik import IKConfig, robot_view
+    from dppipe.robot.ik import robot_view
     from dppipe.robot.kinematics import RobotKinematics
     from dppipe.robot.manifest import resolve_robot_path
     from dppipe.sim.deploy import DeployConfig
@@ -617,7 +617,7 @@ def robot_keypoints(arrays: Mapping[str, np.ndarray], robot: str) -> np.ndarray:
 
     kin = RobotKinematics.load(resolve_robot_path(robot))
     d = DeployConfig()
-    cfg = IKConfig(iterations=d.ik_iterations, polish_iterations=d.ik_polish_iterations)
+    cfg = d.ik_config()
     return robot_view(np.asarray(arrays["keypoints"]), kin, kin.T_base_from_camera(Camera().T_mj_from_cam()),
                       np.asarray(arrays["episode_ends"]), solver="mujoco", config=cfg).astype(np.float32)
 

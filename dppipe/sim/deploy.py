@@ -100,6 +100,11 @@ class DeployConfig(Frozen):
     contact_threshold: float = Field(0.5, gt=0, lt=1, description="Grip bit: the predicted contact probability above this.")
     ik_iterations: int = Field(50, ge=1, description="Online IK: first-phase iterations per control step (warm-started).")
     ik_polish_iterations: int = Field(25, ge=0, description="Online IK: second-phase iterations.")
+    ik_stall_iterations: int = Field(
+        3, ge=1, description="Online IK: iterations without progress that end a phase. Human keypoints are rarely "
+        "reachable exactly, so a solve ends by stalling, not at its tolerance; the next control step starts from its "
+        "solution, so the loop needs fewer than an offline solve (10, IKConfig's): the same replay success "
+        "with half the IK time (bench/ik.py ik_online_speedup).")
 
     # --- start ---
     start_keypoints: tuple[tuple[float, float, float], ...] | None = Field(
@@ -125,6 +130,13 @@ class DeployConfig(Frozen):
         "and has the training data's shape where it tracks (not in the paper). A joint-space policy: fk or its "
         "joint targets."
     )
+
+    def ik_config(self):
+        """The online IK's settings (`dppipe.robot.ik.IKConfig`): the solver's defaults with these iterations."""
+        from dppipe.robot.ik import IKConfig
+
+        return IKConfig(iterations=self.ik_iterations, polish_iterations=self.ik_polish_iterations,
+                        stall_iterations=self.ik_stall_iterations)
 
     @model_validator(mode="after")
     def _check_control(self):
@@ -469,7 +481,7 @@ class _Robot:
     """IK and force injection for one env: camera-frame keypoints -> actuated joint targets."""
 
     def __init__(self, env, cfg: DeployConfig, kin=None):
-        from dppipe.robot.ik import IKConfig, MujocoIK
+        from dppipe.robot.ik import MujocoIK
         from dppipe.robot.inject import ForceInjector
         from dppipe.robot.kinematics import RobotKinematics
 
@@ -479,7 +491,7 @@ class _Robot:
             raise ConfigError(f"robot kinematics joints {kin.joint_names} differ from the env's {env.actuated_joints}")
         self.kin = kin
         self.T_base_from_cam = kin.T_base_from_camera(env.camera.T_mj_from_cam())
-        self.ik = MujocoIK(kin, IKConfig(iterations=cfg.ik_iterations, polish_iterations=cfg.ik_polish_iterations))
+        self.ik = MujocoIK(kin, cfg.ik_config())
         self.inject = ForceInjector(kin, dt=1.0 / CONTROL_HZ, threshold=cfg.contact_threshold)
         self.q = env.qpos()
         self.residuals: list[float] = []
