@@ -2,6 +2,7 @@
 clips, agreement with VITRA's labels, speed, and whole-episode extraction time.
 
     python bench/hands.py [--quick] [--episodes N] [--demos DIR] [--models DIR] [--accuracy-only]
+                          [--labelled DIR [--labelled-only]]
 
 Figures (one JSON line each):
 - `kp6_error_median_mm`, `kp6_error_p90_mm`: six-keypoint error (camera frame, mm) of the mediapipe
@@ -30,6 +31,19 @@ Figures (one JSON line each):
   right view a shifted copy. `fps_mediapipe_lite_<res>` the same with the lite landmark model, when
   `dppipe models fetch` built it. `hand_fit_ms_per_frame`: the fit's share (640x360), ms CPU per
   stereo frame.
+- `labelled_images_2d_error_ratio`, `labelled_images_detection_ratio`, `labelled_images_2d_error_raw`,
+  `labelled_images_2d_error_fit` (with `--labelled DIR`: public labelled hand images, 2D keypoints, read by
+  bench/labelled_hands.py, which says what it reads and how it crops): each labelled hand goes through the
+  stage's mono path as one frame of a user's mono video (MediaPipe with the stage's defaults, then
+  `track_from_candidates` with its mono weights), with the data's intrinsics where it has them and fx = 0.9
+  x width elsewhere. Per image the 2D error is the median pixel distance over the labelled keypoints divided
+  by the labels' box diagonal, of MediaPipe's landmarks (raw) and of the fitted hand projected (fit);
+  `_raw` and `_fit` are their medians over the images where the fit is valid, the ratio is fit over raw,
+  and the detection ratio is valid fits over images where MediaPipe detected the labelled hand (a detection
+  nearer another labelled hand of the image counts for neither). The settings give the per-image ratio's
+  median and the share of images the fit made worse, the breakdown per data set, and the same with fx =
+  0.9 and 0.41 image widths everywhere (`by_K`; 0.41 is the README sidecar's ratio). Without `--labelled`
+  the script says so and skips them.
 - `extract_realtime_factor`: video seconds per wall second of the extraction pipeline (ingest,
   segment, depth-lift, hand-track: what `dppipe extract` runs) via `dppipe run --workers 2` on the
   synthesized 640x360 stereo demonstrations, from a cold store. Wall time, so it depends on how busy the
@@ -127,6 +141,114 @@ def vitra_figures(task: Path, quick: bool):
            p90=float(np.percentile(errs, 90)) if errs.size else None, image="480x368")  # fmt: skip
     det = np.mean([res.detected[f] for t, f in enumerate(vh.frames) if vh.valid[t] and f < len(frames)])
     figure("vitra_detection_rate", float(det), "fraction", "reference", frames=int(labelled))
+
+
+FOCAL_GUESSES = (0.9, 0.41)  # image widths: what the bench assumes for uncalibrated clips; the README sidecar's ratio
+
+
+def labelled_runs(folder: Path, task: Path) -> list[dict]:
+    """Each labelled hand of `folder` (bench/labelled_hands.py) through the stage's mono path, as one frame of a
+    user's mono video: MediaPipe with the stage's defaults, then `track_from_candidates` with the stage's mono
+    weights, once per set of intrinsics (the data's where it has them, and each of `FOCAL_GUESSES`)."""
+    import labelled_hands as LH
+
+    from dppipe.vision import hands as H
+    from dppipe.vision.vitra import project
+    from stages.hand_track import Params
+
+    hands = LH.load(folder)
+    p = Params()
+    by_image: dict[Path, list] = {}
+    for h in hands:
+        by_image.setdefault(h.image, []).append(h)
+    runs = []
+    for i, h in enumerate(hands):
+        pr = LH.prepare(h)
+        cands = H.detect_video([(0, pr.rgb)], 1, 30.0, task, p.hands_per_frame(), refine_tips=p.refine_tips(False))
+        row = {"hand": h, "cropped": pr.cropped, "size": pr.rgb.shape[1::-1], "detected": False, "other_hand": False}
+        h_px, w = pr.rgb.shape[:2]
+        Ks = {f"guess_{g}": LH.guessed_K(w, h_px, g) for g in FOCAL_GUESSES}
+        Ks["data"] = pr.K_data if pr.K_data is not None else Ks[f"guess_{FOCAL_GUESSES[0]}"]
+        for name, K in Ks.items():
+            res = H.track_from_candidates(cands, K, side=p.hand, model=p.hand_model, weights=p.weights(False),
+                                          both_views=p.both_views, mirror_margin=p.mirrored_margin)  # fmt: skip
+            raw = res.uv_left[0]
+            if not np.isfinite(raw).all():
+                break
+            if not LH.is_this_hand(raw + pr.offset, h, by_image[h.image]):
+                row["other_hand"] = True
+                break
+            row["detected"] = True
+            row["raw"] = LH.error_2d(raw, pr.uv, pr.visible, pr.diag)
+            f = res.fit
+            fit = LH.error_2d(project(f.joints[0], K), pr.uv, pr.visible, pr.diag) if f.valid[0] else None
+            row[name] = {"valid": bool(f.valid[0]), "rejected": bool(f.rejected[0]), "mirrored": bool(res.mirrored[0]),
+                         "norm_error": float(f.norm_error[0]), "fx_widths": float(K[0, 0] / w), "fit": fit}  # fmt: skip
+        if row["other_hand"] or not row["detected"]:
+            what = "another hand detected" if row["other_hand"] else "no detection"
+        else:
+            d = row["data"]
+            fit = f"fit {d['fit']:.3f}" if d["valid"] else f"fit invalid ({d['norm_error']:.2f} palm lengths)"
+            what = f"raw {row['raw']:.3f}, {fit}"
+        note(f"labelled {i + 1}/{len(hands)} {h.name}: {what}")
+        runs.append(row)
+    return runs
+
+
+def labelled_summary(runs: list[dict], K: str) -> dict:
+    """The 2D errors (median over images of each image's median keypoint error in label-box diagonals) of the
+    raw landmarks and the fitted hand over the same images (those where the fit is valid), their ratio, and
+    the detections kept (valid fits over raw detections of the labelled hand)."""
+    det = [r for r in runs if r["detected"]]
+    both = [r for r in det if r[K]["valid"]]
+    raw = np.array([r["raw"] for r in both])
+    fit = np.array([r[K]["fit"] for r in both])
+    out = {"labelled": len(runs), "detected": len(det), "valid": len(both),
+           "rejected_by_norm_check": sum(r[K]["rejected"] for r in det), "mirrored": sum(r[K]["mirrored"] for r in det),
+           "raw_error": round(float(np.median(raw)), 4) if raw.size else None,
+           "fit_error": round(float(np.median(fit)), 4) if fit.size else None}  # fmt: skip
+    out["ratio"] = round(out["fit_error"] / out["raw_error"], 3) if raw.size and out["raw_error"] > 0 else None
+    out["detection_ratio"] = round(len(both) / len(det), 3) if det else None
+    if raw.size:
+        per = fit / np.maximum(raw, 1e-9)
+        out["per_image_ratio_median"] = round(float(np.median(per)), 3)
+        out["fit_worse_share"] = round(float(np.mean(per > 1.0)), 3)
+    rej = [r[K]["norm_error"] for r in det if r[K]["rejected"]]
+    if rej:
+        out["rejected_norm_error_median"] = round(float(np.median(rej)), 3)
+    return out
+
+
+def labelled_figures(folder: Path | None, task: Path):
+    if folder is None:
+        note("hands bench: no --labelled folder; labelled_images_* figures skipped")
+        return
+    import labelled_hands as LH
+
+    runs = labelled_runs(folder, task)
+    if not runs:
+        note(f"hands bench: --labelled {folder} holds no labelled hand of {', '.join(LH.DATASETS)}; figures skipped")
+        return
+    main = labelled_summary(runs, "data")
+    per_ds = {}
+    for ds in LH.DATASETS:
+        sub = [r for r in runs if r["hand"].dataset == ds]
+        if sub:
+            per_ds[ds] = labelled_summary(sub, "data")
+    s = {"images": main["labelled"], "detected": main["detected"], "valid": main["valid"],
+         "other_hand_detected": sum(r["other_hand"] for r in runs), "cropped": sum(r["cropped"] for r in runs),
+         "K": f"the data's where given (rhd, interhand2.6m), else fx = fy = {FOCAL_GUESSES[0]} x width at the centre",
+         "image": f"the whole image, or where the hand's keypoint box is under {LH.SMALL_HAND} of its shorter side a "
+                  f"square crop {LH.CROP_MARGIN} times the box's longer side around it (no resizing)",
+         "error": "per image the median pixel distance over the labelled keypoints / the labels' box diagonal; "
+                  "the figures' errors are medians over images",
+         "path": "one frame through the stage's mono defaults (MediaPipe, then track_from_candidates)",
+         "summary": main, "by_dataset": per_ds,
+         "by_K": {k: labelled_summary(runs, k) for k in [f"guess_{g}" for g in FOCAL_GUESSES]}}  # fmt: skip
+    figure("labelled_images_2d_error_ratio", main["ratio"], "ratio", "<= 1.0", **s)
+    figure("labelled_images_detection_ratio", main["detection_ratio"], "ratio", ">= 1.0", **s)
+    figure("labelled_images_2d_error_raw", main["raw_error"], "label box diagonals", "reference", **s)
+    figure("labelled_images_2d_error_fit", main["fit_error"], "label box diagonals", "<= raw", **s)
 
 
 def make_demos(folder: Path, episodes: int | None) -> list[Path]:
@@ -298,13 +420,20 @@ def main():
     p.add_argument("--models", type=Path, default=Path(os.environ.get("DPPIPE_MODELS") or ROOT / "models"))
     p.add_argument("--accuracy-only", action="store_true",
                    help="only the synthesized demos' accuracy figures (kp6_*, hand_detection_rate)")
+    p.add_argument("--labelled", type=Path, default=None,
+                   help="a folder of public labelled hand images (see bench/labelled_hands.py) for the labelled_images_* figures")
+    p.add_argument("--labelled-only", action="store_true", help="only the labelled_images_* figures")
     args = p.parse_args()
     task = args.models / "hand_landmarker.task"
     if not task.is_file():
         note(f"hands bench: {task} absent; run `dppipe models fetch` first. No figures.")
         return 1
     quick = args.quick
+    if args.labelled_only:
+        labelled_figures(args.labelled, task)
+        return 0
     if not args.accuracy_only:
+        labelled_figures(args.labelled, task)
         if HAND_MP4.exists():
             frames, fps = read_frames(HAND_MP4, 150 if quick else None)
             h, w = frames[0].shape[:2]

@@ -25,7 +25,10 @@ Backends:
   draws it along the palm's thumb-side edge), the thumb's angles are also pulled towards a relaxed hand's
   (`w_thumb_rest_stereo`, `thumb_rest_deg`: from anatomy, see `handmodel.THUMB_REST_POSE`).
   Mono video without depth takes its metric scale from MediaPipe's world landmarks, a learned prior of
-  hand size (attrs `scale_source: "prior"`): the 3D is then right only as far as the hand matches it.
+  hand size (attrs `scale_source: "prior"`): the 3D is then right only as far as the hand matches it. There
+  the shape's proportions come from the landmarks' pixels lifted to MediaPipe's relative depths
+  (`dppipe.vision.hands.prior_shape`), and the fit has no bone-direction term (`w_bone_dir_mono`): both kept
+  the fitted hand off MediaPipe's own pixels.
 - `vitra-import`: a VITRA-1M episode annotation's joints as given (camera frame, mapped into this
   episode's world with the source's T_world_from_cam); a left hand is mirrored into a right-hand frame
   (camera x -> -x) as VITRA does.
@@ -44,11 +47,15 @@ keypoint (e.g. contact annotation). With interpolated frames (fill_gaps) it is 0
 
 A frame with no hand, whose detection has the other hand's geometry (`mirrored_margin`), or whose fit
 disagrees with the landmarks, is invalid: NaN joints, valid False, confidence 0. Interpolation across short gaps happens only with `fill_gaps > 0`, and every filled frame
-is flagged in `interpolated` (and has confidence 0).
+is flagged in `interpolated` (and has confidence 0). A detection the fit disagrees with (its RMS reprojection
+error above `max_norm_error` palm lengths) is never dropped silently: the metrics count such frames
+(`rejected_frames`, `rejected_norm_error_median`), and the run writes one warning line on stderr naming the
+episode's file, the count, the median error and what to check (kept in the attrs' `warnings`).
 """
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Literal
 
@@ -141,7 +148,17 @@ class Params(Frozen):
     )
     w_depth: float = Field(1.0, ge=0, description="Weight of the joint-depth term (triangulated or sensor depth).")
     sigma_depth_m: float = Field(0.015, gt=0, description="Depth scale in metres.")
-    w_bone_dir: float = Field(1.0, ge=0, description="Weight of the bone-direction term (detector's 3D landmarks), mono and RGB-D.")
+    w_bone_dir: float = Field(1.0, ge=0, description="Weight of the bone-direction term (detector's 3D landmarks), RGB-D.")
+    w_bone_dir_mono: float = Field(
+        0.0, ge=0,
+        description="The same on mono video without depth. MediaPipe's 3D landmarks disagree with its own pixels, and "
+        "the term pulls the fitted hand off them: on 15 public labelled images (single frames) the fitted hand's 2D "
+        "error was 1.20 times MediaPipe's at 1 and 1.06 at 0 (median over images of the per-image ratio, fx = 0.9 "
+        "widths), and at a short focal length (0.41 widths) the norm check rejected 2 of the 15 at 1, none at 0; "
+        "VITRA clip: six-keypoint 2D error 8.8 px at 1, 7.5 at 0 (MediaPipe's own: 9.0); left views of 4 synthesized "
+        "demos fitted mono: fingertips relative to the wrist 59 mm at 0 against 77, 2D 4.7 px against 5.6, the 3D six "
+        "keypoints 58.1 mm against 58.5 (the scale prior's depth dominates them).",
+    )
     w_bone_dir_stereo: float = Field(
         0.0, ge=0,
         description="The same with stereo, where triangulation fixes the 3D better than the detector's own landmarks "
@@ -221,12 +238,14 @@ class Params(Frozen):
             raise ValueError("hand_model 'mano' needs 'mano': the MANO_RIGHT.pkl (a name under $DPPIPE_MODELS or a path)")
         return self
 
-    def weights(self, stereo: bool = False):
+    def weights(self, stereo: bool = False, depth: bool = False):
+        """The fit's weights for a stereo episode, an RGB-D one (`depth`) or mono video without depth."""
         from dppipe.vision.handmodel import FitWeights
 
+        bone_dir = self.w_bone_dir_stereo if stereo else self.w_bone_dir if depth else self.w_bone_dir_mono
         return FitWeights(
             reproj=self.w_reproj, sigma_px=self.sigma_px_stereo if stereo else self.sigma_px, depth=self.w_depth, sigma_depth_m=self.sigma_depth_m,
-            bone_dir=self.w_bone_dir_stereo if stereo else self.w_bone_dir, sigma_dir=self.sigma_dir, smooth=self.w_smooth,
+            bone_dir=bone_dir, sigma_dir=self.sigma_dir, smooth=self.w_smooth,
             sigma_accel_m=self.sigma_accel_m, prior=self.w_prior,
             iterations=self.iterations if self.iterations is not None else (8 if stereo else 25),
             max_norm_error=self.max_norm_error,
@@ -236,6 +255,45 @@ class Params(Frozen):
             thumb_rest_pose=tuple(float(np.radians(a)) for a in self.thumb_rest_deg),
             tip_radius_m=self.tip_radius_m if self.tip_radius_m is not None else (0.008 if self.refine_tips(stereo) else 0.0),
         )  # fmt: skip
+
+
+def _source_file(src, episode: str | None) -> str:
+    """The episode's video as the user named it (the left view's with stereo; inside its folder for a folder
+    episode), else the episode's name."""
+    from stages.ingest import SIDECAR_IN_FOLDER
+
+    files = src.artifact.attrs.get("source_files") or {}
+    folder = (files.get("sidecar") or {}).get("name") == SIDECAR_IN_FOLDER
+    for role in ("video", "left", "rgb"):
+        if isinstance(files.get(role), dict) and files[role].get("name"):
+            return f"{episode}/{files[role]['name']}" if folder and episode else str(files[role]["name"])
+    return str(episode or "episode")
+
+
+def rejection_note(fit, where: str, K: np.ndarray, size: tuple[int, int], stereo: bool, depth: bool,
+                   max_norm_error: float) -> str | None:
+    """One line saying how many detected frames the fit's norm check (`max_norm_error`) made invalid and why,
+    or None when it rejected none (mirrored detections are counted apart, in `mirrored_fraction`). Such frames
+    had a hand the detector found; they are dropped because the fitted hand does not reproject onto its
+    landmarks. With mono video a wrong focal length can do that (it bends the hand's perspective out of the
+    fixed shape's reach: on labelled images a guess of 0.41 image widths did, before the mono shape came from
+    the lifted landmarks); with stereo, views that disagree."""
+    rej = np.asarray(fit.rejected, bool) if fit.rejected is not None else np.zeros(len(fit.valid), bool)
+    if not rej.any():
+        return None
+    fitted = int(np.isfinite(fit.norm_error).sum())
+    med = float(np.median(fit.norm_error[rej]))
+    fx, w = float(K[0, 0]), float(size[0])
+    if stereo:
+        hint = ("the views' landmarks do not meet in one hand (a hand hidden or misdetected in a view, or a wrong "
+                "stereo calibration)")
+    else:
+        hint = (f"the sidecar's focal length is fx = {fx:.0f} px ({fx / w:.2f} image widths): if it is a guess, "
+                "give the camera's calibrated intrinsics")  # fmt: skip
+        if depth:
+            hint += " (and check the depth images' registration)"
+    return (f"{where}: {int(rej.sum())} of {fitted} detected frames rejected: reprojection error above "
+            f"{max_norm_error:g} palm lengths (median {med:.2f}); {hint}")
 
 
 def _vitra_files(p: Params) -> list[Path]:
@@ -253,7 +311,7 @@ def _vitra_files(p: Params) -> list[Path]:
 @register
 class HandTrack(Stage):
     name = "hand_track"
-    version = "7"  # 2: mirrored detections invalid, fist-safe initial angles; 3: stereo fit models refined tips as outline ends (tip_radius_m), sigma_px_stereo 1.5, no stereo bone-direction term, thumb metacarpal lower bound, w_thumb_stereo, output finger_visibility; 4: output palm (one-view palm solves where the fit is invalid); 5: output palm_dir; 6: stereo thumb rest-pose prior where the palm hides the thumb (w_thumb_rest_stereo); 7: no handedness when no hand is seen
+    version = "8"  # 2: mirrored detections invalid, fist-safe initial angles; 3: stereo fit models refined tips as outline ends (tip_radius_m), sigma_px_stereo 1.5, no stereo bone-direction term, thumb metacarpal lower bound, w_thumb_stereo, output finger_visibility; 4: output palm (one-view palm solves where the fit is invalid); 5: output palm_dir; 6: stereo thumb rest-pose prior where the palm hides the thumb (w_thumb_rest_stereo); 7: no handedness when no hand is seen; 8: mono shape proportions from the lifted landmarks, no mono bone-direction term (w_bone_dir_mono), frames the norm check rejects counted, named in a warning
     Params = Params
     mode = "episode"
     doc = "Six hand keypoints (T, 6, 3) and 21 joints in the world frame from a fixed-shape hand model."
@@ -384,7 +442,8 @@ class HandTrack(Stage):
 
         res = H.track_from_candidates(
             left, src.K, right, K_r, T_rl, depth_xyz=depth_xyz, side=p.hand, model=p.hand_model,
-            mano_path=_resolve(p.mano) if p.mano else None, weights=p.weights(stereo), both_views=p.both_views,
+            mano_path=_resolve(p.mano) if p.mano else None, weights=p.weights(stereo, depth_xyz is not None),
+            both_views=p.both_views,
             mirror_margin=p.mirrored_margin,
             progress=lambda f, m: ctx.progress(0.6 + 0.4 * f, m),
         )  # fmt: skip
@@ -417,7 +476,14 @@ class HandTrack(Stage):
             "bone_cv_raw": raw_cv,
             "mirrored_fraction": float(res.mirrored.mean()) if T and res.mirrored is not None else 0.0,
             "interpolated_frames": int(fit.interpolated.sum()),
+            "rejected_frames": int(fit.rejected.sum()),
+            "rejected_norm_error_median": float(np.median(fit.norm_error[fit.rejected])) if fit.rejected.any() else None,
         }
+        note = rejection_note(fit, _source_file(src, ctx.episode), src.K, src.size, stereo, depth_xyz is not None,
+                              p.max_norm_error)
+        if note:
+            sys.stderr.write(f"hand_track: warning: {note}\n")
+            sys.stderr.flush()
         attrs = {
             "hand_model": p.hand_model,
             "handedness": fit.handedness if res.handedness_source != "none" else None,  # none: no hand was seen
@@ -427,6 +493,7 @@ class HandTrack(Stage):
             "backend": "mediapipe",
             "palm_dirs": np.asarray(res.shape.palm_dirs).round(6).tolist(),
             "interpolated": bool(fit.interpolated.any()),
+            "warnings": [note] if note else [],
         }
         return Outputs(arrays=arrays, attrs=attrs, metrics=metrics)
 

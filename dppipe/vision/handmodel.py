@@ -500,6 +500,8 @@ class HandFit:
     handedness: str
     reproj_px: np.ndarray  # (T,) RMS reprojection error over views that saw the hand
     interpolated: np.ndarray  # (T,) frames filled by interpolation (only when asked for)
+    norm_error: np.ndarray | None = None  # (T,) RMS reprojection error / palm length (mean over views); NaN where not fitted
+    rejected: np.ndarray | None = None  # (T,) fitted frames made invalid by `FitWeights.max_norm_error`
 
     @property
     def keypoints(self) -> np.ndarray:
@@ -549,6 +551,17 @@ def place_relative(rel: np.ndarray, uv: np.ndarray, K: np.ndarray, scale: float 
     A[1::2, 1], A[1::2, 2], b[1::2] = 1.0, -y, y * P[:, 2] - P[:, 1]
     t = np.linalg.lstsq(A, b, rcond=None)[0]
     return P + t
+
+
+def lift_along_rays(rel: np.ndarray, uv: np.ndarray, K: np.ndarray, scale: float = 1.0) -> np.ndarray:
+    """Metric joints (21, 3) that project exactly onto `uv`: each landmark's pixel back-projected to the depth
+    `place_relative` gives that joint. The detector's 2D landmarks and its 3D ones do not agree (MediaPipe's
+    world landmarks, placed as a rigid hand, reproject 0.06-0.4 palm lengths off its own pixels on labelled
+    images); this keeps the pixels and takes only the relative depths from the 3D."""
+    z = place_relative(rel, uv, K, scale)[:, 2]
+    x = (uv[:, 0] - K[0, 2]) / K[0, 0]
+    y = (uv[:, 1] - K[1, 2]) / K[1, 1]
+    return np.stack([x * z, y * z, z], axis=-1)
 
 
 # --- the solver: Levenberg-Marquardt over all frames ---------------------------------------------------
@@ -911,6 +924,7 @@ def fit_sequence(
         pose=np.full((T, model.n_pose), np.nan), global_orient=np.full((T, 3), np.nan),
         transl=np.full((T, 3), np.nan), shape=np.asarray(model.bone_lengths(), np.float64),
         handedness=handedness, reproj_px=np.full(T, np.nan), interpolated=np.zeros(T, bool),
+        norm_error=np.full(T, np.nan), rejected=np.zeros(T, bool),
     )  # fmt: skip
     if idx.size == 0:
         return out
@@ -985,6 +999,8 @@ def fit_sequence(
     out.global_orient[keep] = rot[good]
     out.transl[keep] = tr[good]
     out.reproj_px[idx] = rms_px
+    out.norm_error[idx] = norm_err
+    out.rejected[idx[~good]] = True
     return out
 
 

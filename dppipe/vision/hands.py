@@ -15,8 +15,10 @@ margin) does the majority MediaPipe label decide, and `handedness_source` says s
 Scale on mono video without depth. Nothing in one image fixes metric size: a small near hand and a
 large far one look the same. There the shape's scale is MediaPipe's metric world landmarks, i.e. the
 network's learned prior of an adult hand, and the output is flagged `scale_source: "prior"`: depths
-(and so the 3D keypoints) are right only as far as the person's hand matches that prior. The fixed
-shape still removes the frame-to-frame scale jitter. With stereo the scale is triangulated, with RGB-D
+(and so the 3D keypoints) are right only as far as the person's hand matches that prior. The shape's
+proportions there come from the landmarks' pixels lifted to the network's relative depths (`prior_shape`),
+so that the fixed shape can reach the pixels. The fixed shape still removes the frame-to-frame scale
+jitter. With stereo the scale is triangulated, with RGB-D
 it comes from the depth sensor.
 """
 
@@ -436,6 +438,30 @@ def lift_depth(uv: np.ndarray, depth: np.ndarray, K: np.ndarray, win: int = 2) -
 # --- the whole hand track --------------------------------------------------------------------------
 
 
+def prior_shape(world: np.ndarray, uv: np.ndarray, K: np.ndarray, side: str) -> hm.SkeletonShape:
+    """The sequence's shape where nothing metric is measured (mono video without depth): its proportions from
+    the detector's landmarks lifted along their viewing rays (`handmodel.lift_along_rays`: the pixels kept,
+    the depths from the detector's 3D), its size from the detector's own 3D landmarks (the learned hand-size
+    prior: the lift of each frame, and then the shape's total bone length, scaled to theirs).
+
+    Taken from the 3D landmarks alone, the shape disagrees with the detector's pixels, and a fit
+    with a fixed shape cannot reach them: on single labelled images the fitted hand's 2D error was 1.2-1.5
+    times MediaPipe's, with a short focal length beyond the norm check (`FitWeights.max_norm_error`)."""
+    T = len(world)
+    lifted = np.full((T, 21, 3), np.nan)
+    for t in np.flatnonzero(np.isfinite(world).all(axis=(1, 2)) & np.isfinite(uv).all(axis=(1, 2))):
+        lifted[t] = hm.lift_along_rays(world[t], uv[t], K)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        size = hm.bone_lengths(world).sum(-1) / hm.bone_lengths(lifted).sum(-1)
+    ok = np.isfinite(size) & (size > 0)
+    if not ok.any():
+        return hm.estimate_shape(world, side, "prior")
+    lifted = lifted[ok] * size[ok, None, None]
+    shape = hm.estimate_shape(lifted, side, "prior")
+    ref = hm.estimate_shape(world, side, "prior").bone_lengths.sum()
+    return dataclasses.replace(shape, bone_lengths=shape.bone_lengths * (ref / shape.bone_lengths.sum()))
+
+
 @dataclasses.dataclass
 class TrackResult:
     fit: hm.HandFit
@@ -563,7 +589,10 @@ def track_from_candidates(
         return TrackResult(fit, shape, source, info, world, world.copy(), xyz, detected, det_r, labels, mirrored,
                            _best_view(skin_views), uv_seen_raw)  # fmt: skip
 
-    shape = hm.estimate_shape(metric, handedness, scale_source)
+    if scale_source == "prior":
+        shape = prior_shape(world, uv_seen, K, handedness)
+    else:
+        shape = hm.estimate_shape(metric, handedness, scale_source)
     if model == "mano":
         from dppipe.vision.mano import ManoHand, load_mano
 
