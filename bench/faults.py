@@ -10,7 +10,10 @@ Figures (one JSON line each):
   runs at once on one store, a flipped byte in a committed chunk, and a store whose disk fills mid-run
   (a small tmpfs where this runs as root, else skipped); survived when the final store holds exactly the
   results of an undisturbed run and `verify` is clean. The pipeline is the engine's test stages over real
-  ingested episodes (`tests/stagelib.py`), so every fault meets the engine's own write path.
+  ingested episodes (`tests/stagelib.py`), so every fault meets the engine's own write path; without
+  `--quick`, also a SIGKILL inside each real stage in turn (`dppipe.testing.e2e_pipeline`: extraction,
+  retargeting, contacts, tokenize, train mid-checkpoints, deploy) then resumed, byte-identical to the
+  undisturbed run.
 - demo_bytes_identical_across_threads (`--repro`): the demo's pipeline (`manifests/smoke/demo.yaml`) run
   twice in separate processes, once with one worker and one thread per library, once with two workers
   and two threads; true when every artifact's arrays and files have the same bytes; otherwise the
@@ -191,6 +194,55 @@ def _full_disk(work: Path, pipe: Path, videos: Path, env: dict, ref: Path) -> bo
     return ok
 
 
+def real_stage_kills(work: Path, seed: int = 0) -> list[tuple[str, bool]]:
+    """SIGKILL inside each real stage in turn (`dppipe.testing.e2e_pipeline` on one synthesized episode: the
+    extraction, retargeting, contacts, tokenize, train with its resumable states, deploy), at a random
+    moment within that stage's undisturbed duration, then resume; survived when the resumed store holds
+    the undisturbed run's arrays, byte for byte, and `verify` is clean."""
+    import json
+
+    import yaml
+
+    from dppipe.sim.synth import synthesize
+    from dppipe.testing import e2e_pipeline
+
+    videos = work / "videos"
+    synthesize(videos, task="pick-place", objects=["ball"], episodes=1, seed=3, resolution=(320, 180))
+    pipe = work / "e2e.yaml"
+    pipe.write_text(yaml.safe_dump(e2e_pipeline(videos)))
+    env = _env()
+    ref, ref_ev = work / "reference", work / "reference.jsonl"
+    r = _dppipe("run", pipe, "--store", ref, "--events", ref_ev, env=env)
+    if r.returncode != 0:
+        raise SystemExit(f"bench/faults.py: the undisturbed e2e run failed: {r.stderr.strip().splitlines()[-1:]}")
+    want = _arrays_of(ref)
+    events = [json.loads(line) for line in ref_ev.read_text().splitlines() if line.strip()]
+    took = {e["step"]: e["seconds"] for e in events if e["kind"] == "RUN"}
+    rng = random.Random(seed)
+    results = []
+    for step in [s["id"] if "id" in s else s["stage"] for s in e2e_pipeline(videos)["steps"]]:
+        store, ev = work / f"kill_{step}", work / f"kill_{step}.jsonl"
+        p = subprocess.Popen([sys.executable, "-m", "dppipe.cli", "run", str(pipe), "--store", str(store),
+                              "--events", str(ev)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        mark = f'"MISS", "step": "{step}"'
+        deadline = time.time() + 600
+        while time.time() < deadline and p.poll() is None and mark not in (ev.read_text() if ev.exists() else ""):
+            time.sleep(0.02)
+        time.sleep(rng.uniform(0.0, max(took.get(step, 0.5), 0.05)))
+        killed = p.poll() is None
+        p.send_signal(signal.SIGKILL)
+        p.wait()
+        r2 = _dppipe("run", pipe, "--store", store, env=env)
+        v = _dppipe("verify", "--store", store)
+        same = _arrays_of(store) == want
+        results.append((f"kill in {step}" + ("" if killed else " (had finished)"),
+                        r2.returncode == 0 and v.returncode == 0 and same))
+        note(f"kill in {step}: killed={killed} resumed={r2.returncode == 0} verify={v.returncode == 0} same={same}")
+        shutil.rmtree(store, ignore_errors=True)
+    shutil.rmtree(ref, ignore_errors=True)
+    return results
+
+
 # --- reproducibility -------------------------------------------------------------------------------------
 
 
@@ -255,6 +307,8 @@ def main() -> None:
         if not args.no_faults:
             t0 = time.perf_counter()
             res = faults(work / "faults", args.kills or (2 if args.quick else 5))
+            if not args.quick:
+                res += real_stage_kills(work / "real")
             ok = sum(good for _, good in res)
             figure("faults_survived_fraction", round(ok / len(res), 4), "fraction", "1.0", cases=len(res), survived=ok,
                    trials=[n for n, _ in res], not_survived=[n for n, good in res if not good],

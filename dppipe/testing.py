@@ -108,6 +108,31 @@ def ingest_folder(store, folder: str | Path) -> dict[str, str]:
     return {ep.name: run_stage(store, "ingest", {}, source=ep) for ep in discover(folder)}
 
 
+def e2e_pipeline(sources: str | Path, name: str = "e2e") -> dict:
+    """A pipeline through every real stage at the smallest sizes that still do each stage's job: extraction,
+    retargeting, contacts, tokenize, a few steps of training with resumable states, one short deploy trial.
+    For synthesized pick-and-place episodes of the ball (`dppipe.sim.synth.synthesize`)."""
+    return {
+        "name": name,
+        "sources": str(sources),
+        "steps": [
+            {"stage": "ingest"},
+            {"stage": "hand_track"},
+            {"stage": "segment"},  # reads the hand from the earlier hand_track
+            {"stage": "depth_lift"},
+            {"stage": "ik_retarget", "params": {"solver": "mujoco"}},
+            {"stage": "contact_annotate", "params": {"mode": "auto"}},
+            {"stage": "tokenize", "params": {"language": "hashed", "val_fraction": 0.0}},
+            {"id": "finetune", "stage": "train", "ref": f"{name}/policy",
+             "params": {"stage": "finetune", "steps": 4, "batch_size": 4, "n_layer": 1, "n_head": 2, "n_embd": 16,
+                        "pointnet_width": 16, "warmup_steps": 1, "checkpoint_every": 2, "val_samples": 4}},
+            {"stage": "deploy", "ref": f"{name}/deploy",
+             "params": {"objects": ["ball"], "cells": [0], "trials_per_cell": 1, "timeout_s": 1.0,
+                        "resolution": [160, 90], "videos": 1}},
+        ],
+    }
+
+
 # --- the bad-input corpus -----------------------------------------------------------------------------
 
 

@@ -1,5 +1,5 @@
 """The whole path on one synthesized demonstration, through the real stages and the real store:
-video bytes -> extraction -> contacts -> tokenize -> train -> deploy on the simulated robot. Then a
+video bytes -> extraction -> retargeting -> contacts -> tokenize -> train -> deploy on the simulated robot. Then a
 rerun is a cache hit from end to end, and lineage reaches the video's sha256."""
 
 from __future__ import annotations
@@ -25,29 +25,13 @@ def models_dir():
 def test_video_to_policy_to_sim_and_back_again(tmp_path, models_dir, monkeypatch):
     from dppipe.cli import app
     from dppipe.sim.synth import synthesize
+    from dppipe.testing import e2e_pipeline
     from dppipe.store import Store
 
     monkeypatch.setenv("DPPIPE_MODELS", str(models_dir))
     videos = tmp_path / "videos"
     synthesize(videos, task="pick-place", objects=["ball"], episodes=1, seed=3, resolution=(320, 180))
-    pipe = {
-        "name": "e2e",
-        "sources": str(videos),
-        "steps": [
-            {"stage": "ingest"},
-            {"stage": "hand_track"},
-            {"stage": "segment"},  # reads the hand from the earlier hand_track
-            {"stage": "depth_lift"},
-            {"stage": "contact_annotate", "params": {"mode": "auto"}},
-            {"stage": "tokenize", "params": {"language": "hashed", "val_fraction": 0.0}},
-            {"id": "finetune", "stage": "train", "ref": "e2e/policy",
-             "params": {"stage": "finetune", "steps": 4, "batch_size": 4, "n_layer": 1, "n_head": 2, "n_embd": 16,
-                        "pointnet_width": 16, "warmup_steps": 1, "checkpoint_every": 2, "val_samples": 4}},
-            {"stage": "deploy", "ref": "e2e/deploy",
-             "params": {"objects": ["ball"], "cells": [0], "trials_per_cell": 1, "timeout_s": 1.0,
-                        "resolution": [160, 90], "videos": 1}},
-        ],
-    }
+    pipe = e2e_pipeline(videos)
     manifest = tmp_path / "e2e.yaml"
     manifest.write_text(yaml.safe_dump(pipe))
     store = str(tmp_path / "cache")

@@ -119,3 +119,49 @@ def test_pretrain_then_finetune_stages_rebuild_from_their_artifacts(store_and_da
     assert fa.attrs["init"] == pre and fa.attrs["model"]["use_contact"] and fa.attrs["model"]["n_embd"] == 16
     m = load_policy(fa.file_path("policy.safetensors"))
     assert m.cfg.use_contact and json.loads(fa.read_file("policy.json"))["train"]["stage"] == "finetune"
+
+
+def test_a_killed_train_stage_resumes_from_its_state_to_the_same_weights(store_and_dataset, tmp_path, monkeypatch):
+    """A real process running the train stage is SIGKILLed after its first resumable state; the rerun
+    resumes from that state (not from step 0) and commits the same weights, byte for byte, as an
+    undisturbed run in a copy of the store."""
+    import os
+    import shutil
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    store, ds = store_and_dataset
+    root = Path(store.root)
+    other = Store(shutil.copytree(root, tmp_path / "copy"))
+    params = {"stage": "pretrain", "steps": 600, "batch_size": 8, "checkpoint_every": 25, "val_samples": 8, **TINY}
+    script = ("import sys, torch; torch.set_num_threads(1); from dppipe.store import Store; from dppipe.run import run_stage; "
+              f"run_stage(Store(sys.argv[1]), 'train', {params!r}, {{'dataset': sys.argv[2]}})")
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    before = {k for s, k in other.iter_keys("train") if other.exists(s, k)}
+    proc = subprocess.Popen([sys.executable, "-c", script, str(other.root), ds], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    resume = Path(other.root) / ".resume" / "train"
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None and not list(resume.glob("*/state.pt")):
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    states = list(resume.glob("*/state.pt"))
+    assert states, "the run ended before its first resumable state"
+    killed_at = int(torch.load(states[0], weights_only=True)["step"])
+    assert 0 < killed_at < params["steps"]
+    assert {k for s, k in other.iter_keys("train") if other.exists(s, k)} == before  # nothing committed
+    import dppipe.policy.train as T
+
+    loaded = []
+    real_load = T._load_state
+    monkeypatch.setattr(T, "_load_state", lambda path: loaded.append(real_load(path)) or loaded[-1])
+    resumed = run_stage(other, "train", params, {"dataset": ds})
+    assert [int(st["step"]) for st in loaded] == [killed_at]  # it went on from the killed run's state
+    whole = run_stage(store, "train", params, {"dataset": ds})
+    assert resumed == whole
+    a, b = other.open("train", resumed), store.open("train", whole)
+    assert a.file_path("policy.safetensors").read_bytes() == b.file_path("policy.safetensors").read_bytes()
+    np.testing.assert_array_equal(a.array("history"), b.array("history"))
