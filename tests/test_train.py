@@ -200,11 +200,13 @@ def test_ddp_with_two_gloo_processes(data, tmp_path):
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
            "-m", "dppipe.policy.train", "--data", str(tmp_path / "data.npz"), "--out", str(tmp_path / "out"),
            "--steps", "3", "--batch-size", "8", "--size", "n_layer=1", "--size", "n_embd=16",
-           "--size", "n_head=2", "--size", "pointnet_width=16", "--size", "horizon=4"]
+           "--size", "n_head=2", "--size", "pointnet_width=16", "--size", "horizon=4",
+           "--frame", "target+world", "--hand-noise", "0.05", "--log-every", "1"]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-3000:]
     doc = json.loads((tmp_path / "out" / "policy.json").read_text())
     assert doc["metrics"]["world_size"] == 2 and doc["metrics"]["steps"] == 3
+    assert doc["model"]["frame"] == "target+world" and doc["train"]["hand_noise"] == 0.05 and doc["train"]["log_every"] == 1
     assert json.loads(proc.stdout.strip().splitlines()[-1])["world_size"] == 2  # rank 0 prints the metrics
     load_policy(tmp_path / "out")
 
