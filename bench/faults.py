@@ -105,6 +105,31 @@ def _arrays_of(store: Path) -> dict:
     return {(s, k): {n: a.checksum for n, a in st.manifest(s, k).arrays.items()} for s, k in st.iter_keys()}
 
 
+def _kill_during(run_args: list, store: Path, ev: Path, marker: str, delay_s: float, env: dict,
+                 wait_s: float = 120) -> bool:
+    """Start `dppipe run *run_args` on `store`, wait until its events name `marker`, SIGKILL it `delay_s`
+    later; True when it was still running (killed), False when it had already finished."""
+    p = subprocess.Popen([sys.executable, "-m", "dppipe.cli", "run", *map(str, run_args), "--store", str(store),
+                          "--events", str(ev)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + wait_s
+    while time.time() < deadline and p.poll() is None and marker not in (ev.read_text() if ev.exists() else ""):
+        time.sleep(0.02)
+    time.sleep(delay_s)
+    killed = p.poll() is None
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    return killed
+
+
+def _resumes_to(run_args: list, store: Path, want: dict, env: dict) -> bool:
+    """Run again on `store`: it completes, `verify` is clean and the arrays are `want`'s; the store is removed."""
+    r = _dppipe("run", *run_args, "--store", store, env=env)
+    v = _dppipe("verify", "--store", store)
+    ok = r.returncode == 0 and v.returncode == 0 and _arrays_of(store) == want
+    shutil.rmtree(store, ignore_errors=True)
+    return ok
+
+
 def faults(work: Path, kills: int) -> list[tuple[str, bool]]:
     videos, pipe = _world(work)
     env = _env(plugins=True)
@@ -115,25 +140,15 @@ def faults(work: Path, kills: int) -> list[tuple[str, bool]]:
     want = _arrays_of(ref)
     results: list[tuple[str, bool]] = []
 
+    args = [pipe, "--sources", videos]
+
     def check(name: str, store: Path) -> None:
-        r2 = _dppipe("run", pipe, "--store", store, "--sources", videos, env=env)
-        v = _dppipe("verify", "--store", store)
-        results.append((name, r2.returncode == 0 and v.returncode == 0 and _arrays_of(store) == want))
-        shutil.rmtree(store, ignore_errors=True)
+        results.append((name, _resumes_to(args, store, want, env)))
 
     rng = random.Random(0)
     for i in range(kills):  # SIGKILL at a random moment while the slow stage writes, then resume
-        store, ev = work / f"kill{i}", work / f"kill{i}.jsonl"
-        p = subprocess.Popen([sys.executable, "-m", "dppipe.cli", "run", str(pipe), "--store", str(store),
-                              "--sources", str(videos), "--events", str(ev)], env=env,
-                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        deadline = time.time() + 120
-        while time.time() < deadline and p.poll() is None and '"t_double"' not in (ev.read_text() if ev.exists() else ""):
-            time.sleep(0.02)
-        time.sleep(rng.uniform(0.0, 1.2))
-        killed = p.poll() is None
-        p.send_signal(signal.SIGKILL)
-        p.wait()
+        store = work / f"kill{i}"
+        killed = _kill_during(args, store, work / f"kill{i}.jsonl", '"t_double"', rng.uniform(0.0, 1.2), env)
         check(f"kill{i}" + ("" if killed else " (had finished)"), store)
     store = work / "concurrent"  # two runs at once on one store
     ps = [subprocess.Popen([sys.executable, "-m", "dppipe.cli", "run", str(pipe), "--store", str(store),
@@ -187,11 +202,8 @@ def _full_disk(work: Path, pipe: Path, videos: Path, env: dict, ref: Path) -> bo
         subprocess.run(["umount", str(mnt)], capture_output=True)
     if not moved.exists():
         return said and not leftovers
-    r2 = _dppipe("run", pipe, "--store", moved, "--sources", videos, env=env)
-    v = _dppipe("verify", "--store", moved)
-    ok = said and not leftovers and r2.returncode == 0 and v.returncode == 0 and _arrays_of(moved) == _arrays_of(ref)
-    shutil.rmtree(moved, ignore_errors=True)
-    return ok
+    resumed = _resumes_to([pipe, "--sources", videos], moved, _arrays_of(ref), env)
+    return said and not leftovers and resumed
 
 
 def real_stage_kills(work: Path, seed: int = 0) -> list[tuple[str, bool]]:
@@ -221,24 +233,12 @@ def real_stage_kills(work: Path, seed: int = 0) -> list[tuple[str, bool]]:
     rng = random.Random(seed)
     results = []
     for step in [s["id"] if "id" in s else s["stage"] for s in e2e_pipeline(videos)["steps"]]:
-        store, ev = work / f"kill_{step}", work / f"kill_{step}.jsonl"
-        p = subprocess.Popen([sys.executable, "-m", "dppipe.cli", "run", str(pipe), "--store", str(store),
-                              "--events", str(ev)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        mark = f'"MISS", "step": "{step}"'
-        deadline = time.time() + 600
-        while time.time() < deadline and p.poll() is None and mark not in (ev.read_text() if ev.exists() else ""):
-            time.sleep(0.02)
-        time.sleep(rng.uniform(0.0, max(took.get(step, 0.5), 0.05)))
-        killed = p.poll() is None
-        p.send_signal(signal.SIGKILL)
-        p.wait()
-        r2 = _dppipe("run", pipe, "--store", store, env=env)
-        v = _dppipe("verify", "--store", store)
-        same = _arrays_of(store) == want
-        results.append((f"kill in {step}" + ("" if killed else " (had finished)"),
-                        r2.returncode == 0 and v.returncode == 0 and same))
-        note(f"kill in {step}: killed={killed} resumed={r2.returncode == 0} verify={v.returncode == 0} same={same}")
-        shutil.rmtree(store, ignore_errors=True)
+        store = work / f"kill_{step}"
+        killed = _kill_during([pipe], store, work / f"kill_{step}.jsonl", f'"MISS", "step": "{step}"',
+                              rng.uniform(0.0, max(took.get(step, 0.5), 0.05)), env, wait_s=600)
+        ok = _resumes_to([pipe], store, want, env)
+        results.append((f"kill in {step}" + ("" if killed else " (had finished)"), ok))
+        note(f"kill in {step}: killed={killed}, resumed to the undisturbed arrays with verify clean: {ok}")
     shutil.rmtree(ref, ignore_errors=True)
     return results
 
