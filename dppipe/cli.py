@@ -589,8 +589,10 @@ def synth_cmd(
     attempts: Annotated[int, typer.Option(min=1, help="Runs of a pick whose grasp fails, each with a fresh draw of its script.")] = 4,
     mono: Annotated[bool, typer.Option(help="Film the left view alone (layout mono), as a head or phone camera does.")] = False,
     videos: Annotated[bool, typer.Option(help="Write the videos and sidecar; --no-videos writes the ground truth alone (about half the time), for training on it.")] = True,
+    workers: WorkersOpt = 1,
 ):
-    """Film human-hand demonstrations in the simulated world as ordinary stereo (or mono) videos with ground truth."""
+    """Film human-hand demonstrations in the simulated world as ordinary stereo (or mono) videos with ground truth.
+    With --workers N, N episodes at once in separate processes: the same folders as one process writes."""
     from dppipe.sim.synth import synthesize
 
     try:
@@ -599,7 +601,7 @@ def synth_cmd(
         raise DppipeError(f"--resolution must look like 640x360, got '{resolution}'") from None
     dirs = synthesize(out, task=task, objects=[o.strip() for o in objects.split(",") if o.strip()], episodes=episodes,
                       seed=seed, diverse=diverse, resolution=(w, h), attempts=attempts,
-                      layout="mono" if mono else "stereo_pair", videos=videos)
+                      layout="mono" if mono else "stereo_pair", videos=videos, workers=workers)
     import zarr
 
     failed = [d.name for d in dirs if not zarr.open_group(str(d / "ground_truth.zarr"), mode="r").attrs.get("success", True)]

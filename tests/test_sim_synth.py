@@ -11,6 +11,7 @@ import pytest
 pytest.importorskip("mujoco")
 zarr = pytest.importorskip("zarr")
 
+from dppipe.errors import ConfigError  # noqa: E402
 from dppipe.io.sidecar import Sidecar  # noqa: E402
 from dppipe.sim.synth import synthesize  # noqa: E402
 
@@ -101,6 +102,28 @@ def test_ground_truth_alone_has_the_filmed_episodes_arrays(ball_episode, tmp_pat
         assert np.array_equal(a[k][...], b[k][...]), k
     assert a.attrs["videos"] is True and b.attrs["videos"] is False
     assert json.loads((tmp_path / "gt" / "synth.json").read_text())["videos"] is False
+
+
+def test_workers_write_the_same_episodes_as_one_process(ball_episode, tmp_path):
+    """workers=2 synthesizes in two spawned processes; an episode depends only on the seed and its index,
+    so the folders come back in index order and episode 0 holds the arrays one process wrote for it (the
+    fixture, filmed: the ground truth alone has the same arrays)."""
+    from dppipe.sim.synth import plan_episode
+
+    _, ep = ball_episode
+    calls = []
+    two = synthesize(tmp_path / "two", objects=["ball"], episodes=2, seed=1, resolution=RES, videos=False,
+                     workers=2, progress=lambda *a: calls.append(a))
+    assert [p.name for p in two] == [plan_episode(i, "pick-place", ["ball"], 1, False).name for i in range(2)]
+    assert two[0].name == ep.name and sorted(c[0] for c in calls) == [1, 2] and {c[1] for c in calls} == {2}
+    a = zarr.open_group(str(ep / "ground_truth.zarr"), mode="r")
+    b = zarr.open_group(str(two[0] / "ground_truth.zarr"), mode="r")
+    for k in a.array_keys():
+        assert np.array_equal(a[k][...], b[k][...]), k
+    assert {k: v for k, v in a.attrs.items() if k != "videos"} == {k: v for k, v in b.attrs.items() if k != "videos"}
+    assert zarr.open_group(str(two[1] / "ground_truth.zarr"), mode="r")["keypoints"].shape[0] > 10
+    with pytest.raises(ConfigError, match="workers"):
+        synthesize(tmp_path / "bad", objects=["ball"], workers=0)
 
 
 def test_diverse_mode_writes_captioned_episodes(tmp_path):

@@ -779,12 +779,14 @@ def _write_ground_truth(ep: Path, plan: EpisodePlan, demo: Demo, rec: dict, succ
 def synthesize(out_dir, task: str = "pick-place", objects=("bottle", "box", "ball", "towel", "teddy"), episodes: int = 1,
                seed: int = 0, diverse: bool = False, resolution: tuple[int, int] = (640, 360),
                progress: Callable[[int, int, str], None] | None = None, attempts: int = 4,
-               layout: str = "stereo_pair", videos: bool = True) -> list[Path]:
+               layout: str = "stereo_pair", videos: bool = True, workers: int = 1) -> list[Path]:
     """Write `episodes` demonstrations into `out_dir`; returns their folders. See the module docstring.
     A pick (pick-place, grasp, place) that fails is run again with a fresh draw of its script, up to
     `attempts` runs in all; the last one is written whatever its outcome. `videos` False writes the ground
     truth alone (`ground_truth.zarr`, no videos and no sidecar: nothing for extraction to read), for the
-    routes that train on it; its arrays are those of the same episode filmed, in about half the time."""
+    routes that train on it; its arrays are those of the same episode filmed, in about half the time.
+    `workers` > 1 synthesizes that many episodes at once in separate processes; an episode depends only on
+    the seed and its index, so the folders are the same as one process writes."""
     from dppipe.errors import ConfigError
 
     objects = list(objects)
@@ -795,6 +797,8 @@ def synthesize(out_dir, task: str = "pick-place", objects=("bottle", "box", "bal
         raise ConfigError("synthesize needs at least one object")
     if attempts < 1:
         raise ConfigError(f"synthesize: attempts must be >= 1, got {attempts}")
+    if workers < 1:
+        raise ConfigError(f"synthesize: workers must be >= 1, got {workers}")
     if layout not in ("stereo_pair", "mono"):
         raise ConfigError(f"synthesize: layout must be 'stereo_pair' or 'mono', got '{layout}'")
     w, h = resolution
@@ -802,23 +806,44 @@ def synthesize(out_dir, task: str = "pick-place", objects=("bottle", "box", "bal
         raise ConfigError(f"resolution must be even and at least 16x16, got {w}x{h}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    done = []
-    for i in range(episodes):
-        plan = plan_episode(i, task, objects, seed, diverse)
-        tries = attempts if plan.kind in ("pick-place", "grasp", "place") else 1
-        for attempt in range(tries):
-            demo, rec, ok = run_plan(plan, resolution, render=True, seed=seed, attempt=attempt, videos=videos)
-            if ok or attempt == tries - 1:
-                break
-            demo.close()
-        try:
-            done.append(write_episode(out_dir, plan, demo, rec, ok, seed, attempt, layout, videos))
-        finally:
-            demo.close()
-        if progress:
-            progress(i + 1, episodes, plan.name)
+    job = dict(out_dir=out_dir, task=task, objects=objects, seed=seed, diverse=diverse, resolution=tuple(resolution),
+               attempts=attempts, layout=layout, videos=videos)
+    done: list[Path | None] = [None] * episodes
+    if workers == 1 or episodes == 1:
+        for i in range(episodes):
+            done[i] = _synthesize_one(i, **job)
+            if progress:
+                progress(i + 1, episodes, done[i].name)
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        # spawn, not fork: each worker makes its own MuJoCo model and GL context
+        with ProcessPoolExecutor(max_workers=min(workers, episodes),
+                                 mp_context=multiprocessing.get_context("spawn")) as pool:
+            futs = {pool.submit(_synthesize_one, i, **job): i for i in range(episodes)}
+            for k, f in enumerate(as_completed(futs)):
+                done[futs[f]] = f.result()
+                if progress:
+                    progress(k + 1, episodes, done[futs[f]].name)
     (out_dir / "synth.json").write_text(json.dumps({"task": task, "objects": objects, "episodes": episodes,
                                                     "seed": seed, "diverse": diverse,
                                                     "resolution": list(resolution), "videos": videos},
                                                    indent=1) + "\n")
     return done
+
+
+def _synthesize_one(i: int, out_dir: Path, task: str, objects: list[str], seed: int, diverse: bool, resolution,
+                    attempts: int, layout: str, videos: bool) -> Path:
+    """Episode `i` of a synthesis run, its picks drawn again up to `attempts` times; its folder."""
+    plan = plan_episode(i, task, objects, seed, diverse)
+    tries = attempts if plan.kind in ("pick-place", "grasp", "place") else 1
+    for attempt in range(tries):
+        demo, rec, ok = run_plan(plan, resolution, render=True, seed=seed, attempt=attempt, videos=videos)
+        if ok or attempt == tries - 1:
+            break
+        demo.close()
+    try:
+        return write_episode(out_dir, plan, demo, rec, ok, seed, attempt, layout, videos)
+    finally:
+        demo.close()
