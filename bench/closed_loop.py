@@ -12,8 +12,17 @@ replay of the same demonstrations. Modes (one figure each, `closed_loop_in_scene
   one demonstration frame at the policy rate); teacher-hand and teacher-contacts: only the one of them;
 - oracle-contacts: the demonstration's contacts as the grip bits, on its clock.
 
+For every closed-loop mode the bench also says where the robot's grasp went (`closed_loop_grasp_offset_mm_<mode>`):
+at the grasp (the first control step whose grip bits hold the thumb and a finger; without one, the closest
+approach), the six robot keypoints relative to the target, against the demonstration's at its own grasp
+(its first frame with the thumb and a finger in contact), the mean over sites; and the same against the
+mean grasp of all the demonstrations of that object in `--demos` (`..._to_mean_mm`): a policy that
+averages between demonstrations sits nearer the mean than its own scene's demonstration. `--trace DIR`
+keeps each trial's per-step trace (`run_trial(trace=True)`) as DIR/<mode>/<episode>.npz.
+
     python bench/closed_loop.py --ckpt POLICY --demos DIR [--modes replay,fk,...] [--episodes 0,1,2]
                                 [--resolution 160 90] [--policy-fps 15] [--timeout 30] [--hand-history fk]
+                                [--trace DIR]
 
 `--ckpt` is a policy trained on the demonstrations in `--demos` (for example by `bench/deploy.py --data
 ground-truth --work W`: W/ckpt<tag>/ground-truth/<arch>, demonstrations in W/demos). Without both the
@@ -61,6 +70,31 @@ class DemoClock:
         return chunk
 
 
+def demo_grasp(demo) -> tuple[int, np.ndarray] | None:
+    """The demonstration's grasp: its first frame with the thumb and a finger touching the target, and the
+    six keypoints relative to the target's origin then (camera frame); None if it never grasps."""
+    c = np.asarray(demo.contacts) > 0
+    hit = np.flatnonzero(c[:, 0] & c[:, 1:].any(1))
+    if not len(hit):
+        return None
+    f = int(hit[0])
+    k = demo.names.index(demo.target)
+    return f, demo.keypoints[f] - demo.object_poses[f, k, :3, 3]
+
+
+def trial_grasp(trace: dict) -> tuple[int, np.ndarray, bool]:
+    """A trial's grasp from its trace: the first step whose grip bits hold the thumb and a finger (else the
+    closest approach of the thumb-index midpoint), the robot's keypoints relative to the target then, and
+    whether the grip bits closed."""
+    g = np.asarray(trace["grip"]) > 0
+    hit = np.flatnonzero(g[:, 0] & g[:, 1:].any(1))
+    rel = trace["robot"] - trace["target"][:, None]
+    if len(hit):
+        return int(hit[0]), rel[hit[0]], True
+    s = int(np.argmin(np.linalg.norm(rel[:, 1:3].mean(1), axis=1)))
+    return s, rel[s], False
+
+
 def main() -> None:
     ap = parser(__doc__.split("\n\n")[0])
     ap.add_argument("--ckpt", help="the policy (policy.safetensors or its folder)")
@@ -72,6 +106,7 @@ def main() -> None:
     ap.add_argument("--timeout", type=float, default=30.0)
     ap.add_argument("--hand-history", choices=("fk", "commanded", "fk+residual"), default="fk",
                     help="the hand token of the teacher-obs and oracle-contacts modes between the demonstration's (default fk)")
+    ap.add_argument("--trace", help="keep each closed-loop trial's per-step trace here (DIR/<mode>/<episode>.npz)")
     args = ap.parse_args()
     if not args.ckpt or not args.demos or not Path(args.ckpt).exists() or not Path(args.demos).is_dir():
         note("bench/closed_loop.py: needs --ckpt (a policy) and --demos (the demonstrations it was trained on); skipped")
@@ -90,12 +125,20 @@ def main() -> None:
     demos = sorted(p for p in Path(args.demos).iterdir() if (p / "ground_truth.zarr").is_dir())
     idx = [int(i) for i in args.episodes.split(",")] if args.episodes else list(range(2 if args.quick else len(demos)))
     runner = PolicyRunner.load(args.ckpt, embed=embedder("minilm"))
+    # every demonstration's grasp (relative to its target), per object: the mean a policy might average to
+    grasps: dict[str, list[np.ndarray]] = {}
+    for d in demos:
+        truth = load_demo(d)
+        g = demo_grasp(truth)
+        if g is not None:
+            grasps.setdefault(truth.target, []).append(g[1])
+    mean_grasp = {o: np.mean(v, 0) for o, v in grasps.items()}
     res = tuple(args.resolution)
     load = os.getloadavg()[0]
     for mode in modes:
         t0 = time.perf_counter()
         per: dict[str, list[bool]] = {}
-        reasons = []
+        reasons, offsets, to_mean, closed, lag = [], [], [], [], []
         for i in idx:
             d = demos[i]
             demo = load_demo(d)
@@ -107,9 +150,21 @@ def main() -> None:
                                    observe="target", resolution=res, hand_history=hh)
                 env = env_for_demo(demo, res)
                 try:
-                    r = run_trial(DemoClock(runner, env, demo, mode, args.policy_fps), env, cfg, seed=0)
+                    r = run_trial(DemoClock(runner, env, demo, mode, args.policy_fps), env, cfg, seed=0, trace=True)
                 finally:
                     env.close()
+                if args.trace:
+                    out = Path(args.trace) / mode
+                    out.mkdir(parents=True, exist_ok=True)
+                    np.savez(out / f"{d.name}.npz", **r.trace)
+                dg = demo_grasp(demo)
+                if dg is not None:
+                    s, rel, shut = trial_grasp(r.trace)
+                    offsets.append(float(np.linalg.norm(rel - dg[1], axis=-1).mean() * 1e3))
+                    to_mean.append(float(np.linalg.norm(rel - mean_grasp[demo.target], axis=-1).mean() * 1e3))
+                    closed.append(shut)
+                    # seconds after the demonstration's grasp at the trial's speed (the demo plays at policy fps)
+                    lag.append(float(r.trace["t"][s] - dg[0] / args.policy_fps))
             per.setdefault(demo.target, []).append(bool(r.success))
             reasons.append(f"{d.name}: {r.reason}")
             note(f"{mode} {d.name}: {r.reason}")
@@ -121,6 +176,16 @@ def main() -> None:
                resolution=list(res), policy_fps=args.policy_fps, timeout_s=args.timeout, hand_history=args.hand_history,
                s_per_trial=round((time.perf_counter() - t0) / n, 1), load_avg_start=round(load, 2),
                reasons=reasons)
+        if offsets:
+            common = dict(trials=len(offsets), per_trial=[round(v, 1) for v in offsets],
+                          grip_closed_fraction=round(float(np.mean(closed)), 3),
+                          grasp_lag_s_median=round(float(np.median(lag)), 2), ckpt=str(args.ckpt),
+                          demos_per_object={o: len(v) for o, v in grasps.items()}, load_avg_start=round(load, 2))
+            figure(f"closed_loop_grasp_offset_mm_{mode}", round(float(np.median(offsets)), 1), "mm",
+                   "small: the robot grasps where the demonstration did", **common)
+            figure(f"closed_loop_grasp_offset_to_mean_mm_{mode}", round(float(np.median(to_mean)), 1), "mm",
+                   "above the offset to the scene's own demonstration (no averaging between demonstrations)",
+                   **{**common, "per_trial": [round(v, 1) for v in to_mean]})
 
 
 if __name__ == "__main__":

@@ -92,6 +92,26 @@ def test_short_episode_runs_with_a_tiny_policy():
     assert 0 < res.closest_mm < 1000 and res.lift_mm > -5  # graded progress: the approach, the lift
 
 
+def test_trace_keeps_each_control_steps_command_robot_and_target():
+    from dppipe.sim import world as W
+
+    cfg = DeployConfig(timeout_s=0.5, resolution=RES, policy_fps=20.0)
+    plain = run_trial(tiny_policy(), RobotEnv("pick-place", "ball", cell=1, seed=3, resolution=RES), cfg, seed=3)
+    env = RobotEnv("pick-place", "ball", cell=1, seed=3, resolution=RES)
+    res = run_trial(tiny_policy(), env, cfg, seed=3, trace=True)
+    assert plain.trace is None and (res.steps, res.closest_mm) == (plain.steps, plain.closest_mm)  # tracing changes nothing
+    tr = res.trace
+    assert {k: v.shape for k, v in tr.items()} == {"commanded": (10, 6, 3), "robot": (10, 6, 3), "target": (10, 3),
+                                                   "grip": (10, 5), "t": (10,)}
+    np.testing.assert_allclose(tr["t"], np.arange(1, 11) * 0.05, atol=1e-6)
+    np.testing.assert_allclose(tr["robot"][-1], env.keypoints(), atol=1e-6)
+    ball = W.to_cam(env.T_cam_from_mj, W.object_position(env.model, env.data, env.target)[None])[0]
+    np.testing.assert_allclose(tr["target"][-1], ball, atol=1e-6)
+    mid = tr["robot"][:, 1:3].mean(1)
+    assert np.linalg.norm(mid - tr["target"], axis=1).min() * 1e3 == pytest.approx(res.closest_mm, rel=1e-4)
+    assert np.linalg.norm(tr["commanded"] - tr["robot"], axis=-1).max() < 0.3  # targets near the hand they move
+
+
 def test_target_frame_policy_gets_the_first_observations_target_centroid():
     from dppipe.errors import ConfigError
     from dppipe.policy.dataset import scene_origin

@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -32,6 +33,51 @@ def test_scaling_bench_smallest_setting_prints_every_figure(tmp_path):
     assert (tmp_path / "scaling.png").stat().st_size > 5000
     rows = json.loads((tmp_path / "scaling.json").read_text())["rows"]
     assert {(r["arch"], r["n"]) for r in rows} == {("dpp", 1), ("no-pretrain", 1)}
+
+    # bench/closed_loop.py on the same policy and demonstration: the in-scene rate, the grasp offsets, a trace
+    ckpt = next((tmp_path / "ckpt").glob("ft-n1-pre0-*"))
+    cmd = [sys.executable, str(ROOT / "bench" / "closed_loop.py"), "--ckpt", str(ckpt), "--demos", str(tmp_path / "demos"),
+           "--modes", "fk", "--episodes", "0", "--timeout", "1", "--resolution", "64", "36",
+           "--trace", str(tmp_path / "trace")]
+    out = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    figs = {d["figure"]: d for d in map(json.loads, out.stdout.splitlines())}
+    assert set(figs) == {"closed_loop_in_scene_success_fk", "closed_loop_grasp_offset_mm_fk",
+                         "closed_loop_grasp_offset_to_mean_mm_fk"}
+    off = figs["closed_loop_grasp_offset_mm_fk"]
+    assert off["settings"]["trials"] == 1 and off["value"] > 0
+    # one demonstration per object: the mean grasp is its grasp, so both offsets are the same
+    assert figs["closed_loop_grasp_offset_to_mean_mm_fk"]["value"] == pytest.approx(off["value"], abs=0.11)
+    trace = np.load(next((tmp_path / "trace" / "fk").glob("*.npz")))
+    assert trace["robot"].shape == (20, 6, 3) and trace["grip"].shape == (20, 5)
+
+
+def test_grasps_of_a_demonstration_and_a_trace():
+    sys.path.insert(0, str(ROOT))
+    from types import SimpleNamespace
+
+    from bench.closed_loop import demo_grasp, trial_grasp
+
+    kp = np.zeros((6, 6, 3))
+    kp[:, :, 0] = np.arange(6)[:, None]  # the hand moves 1 m per frame along x
+    poses = np.tile(np.eye(4), (6, 2, 1, 1))
+    poses[:, 1, 0, 3] = 10.0  # the target (second object) at x = 10
+    contacts = np.zeros((6, 5), np.uint8)
+    contacts[2, 1] = 1  # a finger alone: not a grasp
+    contacts[3, [0, 2]] = 1  # the thumb and a finger: the grasp
+    demo = SimpleNamespace(keypoints=kp, contacts=contacts, object_poses=poses, names=["bowl", "ball"], target="ball")
+    f, rel = demo_grasp(demo)
+    assert f == 3 and np.allclose(rel[:, 0], -7.0)
+    assert demo_grasp(SimpleNamespace(**{**vars(demo), "contacts": np.zeros_like(contacts)})) is None
+
+    robot = np.zeros((4, 6, 3))
+    robot[:, :, 1] = np.array([3.0, 1.0, 2.0, 5.0])[:, None]
+    grip = np.zeros((4, 5), np.uint8)
+    tr = dict(robot=robot, target=np.zeros((4, 3)), grip=grip)
+    assert trial_grasp(tr)[0] == 1 and not trial_grasp(tr)[2]  # no grip: the closest approach
+    grip[2, [0, 4]] = 1
+    s, rel, shut = trial_grasp(tr)
+    assert s == 2 and shut and np.allclose(rel[:, 1], 2.0)
 
 
 def test_nested_sets_take_episodes_in_index_order_not_by_name(tmp_path):

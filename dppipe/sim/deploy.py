@@ -475,6 +475,10 @@ class TrialResult:
     frames: list | None = None  # left-view RGB frames when recording
     closest_mm: float = float("nan")  # closest approach of the thumb-index midpoint to the target's origin
     lift_mm: float = float("nan")  # the target's largest rise above its start height
+    # with `trace`: per control step, camera frame, `commanded` (N, 6, 3) the keypoint targets sent to IK,
+    # `robot` (N, 6, 3) the robot's keypoints after the step, `target` (N, 3) the target object's origin,
+    # `grip` (N, 5) the grip bits, `t` (N,) seconds (joint-space policies: `commanded` holds joint targets)
+    trace: dict | None = None
 
 
 class _Robot:
@@ -591,8 +595,9 @@ def start_pose(policy, cfg: DeployConfig) -> np.ndarray | None:
 
 
 def run_trial(policy, env, cfg: DeployConfig = DeployConfig(), *, seed: int = 0, record: bool = False,
-              kin=None, progress: Callable[[float, str], None] | None = None) -> TrialResult:
-    """One closed-loop trial of `policy` in `env` (freshly reset) until success, a drop or the timeout."""
+              kin=None, progress: Callable[[float, str], None] | None = None, trace: bool = False) -> TrialResult:
+    """One closed-loop trial of `policy` in `env` (freshly reset) until success, a drop or the timeout;
+    `trace` keeps what each control step commanded and what the robot and the target did (TrialResult.trace)."""
     from dppipe.policy.dataset import scene_origin
     from dppipe.sim import world as W
     dt = 1.0 / CONTROL_HZ
@@ -633,6 +638,7 @@ def run_trial(policy, env, cfg: DeployConfig = DeployConfig(), *, seed: int = 0,
     origin = None  # a target-frame policy's origin, from the first observation
     z0 = float(W.object_position(env.model, env.data, env.target)[2])
     closest, lift = np.inf, 0.0
+    log: dict[str, list] | None = {k: [] for k in ("commanded", "robot", "target", "grip", "t")} if trace else None
     for step in range(n_steps):
         t = step * dt
         current = chunks[-1] if chunks else None
@@ -679,8 +685,13 @@ def run_trial(policy, env, cfg: DeployConfig = DeployConfig(), *, seed: int = 0,
             hist_kp.append(env.qpos() if joint_space else kp)
         hist_c.append(robot.inject.grip.astype(np.uint8))
         p_obj = W.object_position(env.model, env.data, env.target)
-        closest = min(closest, float(np.linalg.norm(W.to_cam(env.T_cam_from_mj, p_obj[None])[0] - kp[1:3].mean(0))))
+        p_cam = W.to_cam(env.T_cam_from_mj, p_obj[None])[0]
+        closest = min(closest, float(np.linalg.norm(p_cam - kp[1:3].mean(0))))
         lift = max(lift, float(p_obj[2]) - z0)
+        if log is not None:
+            for k, v in (("commanded", target), ("robot", kp), ("target", p_cam), ("grip", robot.inject.grip),
+                         ("t", t + dt)):
+                log[k].append(np.array(v, np.float32))
         if record:
             frames.append(env.render_stereo()[0])
         if progress is not None and step % 20 == 0:
@@ -697,7 +708,8 @@ def run_trial(policy, env, cfg: DeployConfig = DeployConfig(), *, seed: int = 0,
             break
     success = reason == "success" or (reason == "timeout" and env.success())
     return TrialResult(bool(success), step + 1, (step + 1) * dt, "success" if success else reason, calls,
-                       robot.residual_mm(), robot.tracking_mm(), frames, closest * 1e3, lift * 1e3)
+                       robot.residual_mm(), robot.tracking_mm(), frames, closest * 1e3, lift * 1e3,
+                       None if log is None else {k: np.stack(v) for k, v in log.items()})
 
 
 # --- the protocol ----------------------------------------------------------------------------------------
