@@ -6,7 +6,7 @@ Figures (one JSON line each on stdout):
   median of alternated runs; train_samples_per_s_reference: the same loop with the reference object
   encoder (every slot through the PointNet), and train_speedup_vs_reference their ratio;
   train_samples_per_s_2threads (two torch threads), train_samples_per_s_ddp2 (two data-parallel
-  processes of one thread each under torchrun, the one-process rate measured right beside it and their
+  processes of one thread each, the train stage's `processes: 2`, the one-process rate measured right beside it and their
   ratio in its settings) and train_samples_per_s_default_size (4 x 128);
 - chunk_latency_ms_kv / chunk_latency_ms_nokv: one 16-step autoregressive chunk (batch 1, default size,
   contact channel on), with the KV cache and recomputing the whole sequence per step (goal <= 20 ms
@@ -104,25 +104,18 @@ def synth_arrays(folder: Path, contacts: bool, val_fraction: float, seed: int):
 
 
 def ddp_throughput(arrays, tmp: Path, sizes: dict, steps: int) -> float | None:
-    """Samples per second of `torchrun --nproc_per_node 2 -m dppipe.policy.train` (each process one thread,
-    half of every batch of 64) on the same data and model; None (with a note) where torchrun fails here."""
-    import json
-    import subprocess
+    """Samples per second of two data-parallel processes (`train_parallel`, what the train stage's
+    `processes: 2` runs; each process one thread, half of every batch of 64) on the same data and model;
+    None (with a note) where the process group cannot start here."""
+    from dppipe.policy.train import train_parallel
 
-    data = tmp / "ddp_data.npz"
-    np.savez(data, **{k: np.asarray(v) for k, v in arrays.items()})
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m",
-           "dppipe.policy.train", "--data", str(data), "--out", str(tmp / "ddp"), "--stage", "finetune",
-           "--steps", str(steps), "--batch-size", "64", "--hand-noise", "0.05", "--log-every", str(steps),
-           "--frame", sizes["frame"]] + [a for k, v in sizes.items() if k != "frame" for a in ("--size", f"{k}={v}")]
-    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(Path(__file__).resolve().parents[1]))
-    r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=900)
-    lines = [line for line in r.stdout.splitlines() if line.startswith("{")]
-    if r.returncode != 0 or not lines:
-        note(f"policy bench: torchrun with 2 processes failed here ({(r.stderr.strip().splitlines() or ['?'])[-1]}); "
-             "train_samples_per_s_ddp2 omitted")
+    try:
+        r = train_parallel(arrays, tmp / "ddp", processes=2, threads=1, stage="finetune", arch="dpp", sizes=sizes,
+                           steps=steps, batch_size=64, hand_noise=0.05, log_every=steps)
+    except Exception as exc:  # noqa: BLE001 - a bench reports and goes on
+        note(f"policy bench: two data-parallel processes failed here ({exc}); train_samples_per_s_ddp2 omitted")
         return None
-    return float(json.loads(lines[-1])["train_samples_per_s"])
+    return float(r.metrics["train_samples_per_s"])
 
 
 def main() -> None:
@@ -208,7 +201,7 @@ def main() -> None:
         if ddp is not None:
             one, _ = throughput("fast_beside_ddp", demo_sizes)  # the one-process baseline right beside it
             figure("train_samples_per_s_ddp2", round(ddp, 1), "samples/s",
-                   "(both cores: two data-parallel processes, one thread each, torchrun + gloo)",
+                   "(both cores: two data-parallel processes, one thread each, gloo: the train stage's processes 2)",
                    one_process=round(one, 1), speedup=round(ddp / one, 3), **dict(tp, threads=1, processes=2, runs=1))
         big, mt = throughput("default_size", {})
         figure("train_samples_per_s_default_size", round(big, 1), "samples/s",

@@ -58,7 +58,7 @@ def episode_index(folder: Path) -> int:
     return int(tail) if tail.isdigit() else 10**9
 
 
-def synth(folder: Path, episodes: int, diverse: bool, seed: int, resolution) -> list[Path]:
+def synth(folder: Path, episodes: int, diverse: bool, seed: int, resolution, workers: int = 1) -> list[Path]:
     """`episodes` synthesized demonstrations in `folder` (reused when a run left them there)."""
     from dppipe.sim.synth import synthesize
 
@@ -71,7 +71,7 @@ def synth(folder: Path, episodes: int, diverse: bool, seed: int, resolution) -> 
             return have[:episodes]
     t0 = time.perf_counter()
     eps = synthesize(folder, objects=OBJECTS, episodes=episodes, seed=seed, diverse=diverse, resolution=resolution,
-                     videos=False,  # the ground-truth route reads ground_truth.zarr alone
+                     videos=False, workers=workers,  # the ground-truth route reads ground_truth.zarr alone
                      progress=lambda i, n, name: note(f"synth {folder.name} {i}/{n} {name}") if i % 10 == 0 else None)
     note(f"synth {folder.name}: {episodes} episodes in {time.perf_counter() - t0:.0f}s")
     return eps
@@ -172,6 +172,11 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0, help="training seed (initialisation, batches, noise): its spread "
                                                       "is part of a setting's uncertainty")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--processes", type=int, default=1,
+                    help="data-parallel training processes (dppipe.policy.train.train_parallel; 2 on this 2-core CPU "
+                         "when nothing else runs)")
+    ap.add_argument("--synth-workers", type=int, default=os.cpu_count() or 1,
+                    help="processes synthesizing demonstrations at once (default: one per core)")
     ap.add_argument("--plot", help="the picture (default <work>/scaling.png)")
     args = ap.parse_args()
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -179,7 +184,7 @@ def main() -> None:
 
     torch.set_num_threads(args.threads)
     from dppipe.policy.inference import PolicyRunner
-    from dppipe.policy.train import train
+    from dppipe.policy.train import train_parallel
     from dppipe.sim.deploy import DeployConfig, Protocol, embedder, evaluate
 
     q = args.quick
@@ -204,9 +209,9 @@ def main() -> None:
     load = os.getloadavg()[0]
     t_all = time.perf_counter()
 
-    demos = synth(work / "demos", 5 * max(demos_n), False, 0, res)
+    demos = synth(work / "demos", 5 * max(demos_n), False, 0, res, args.synth_workers)
     need_pre = max([n_pre if "dpp" in archs else 0, *pre_sizes])
-    diverse = synth(work / "diverse", need_pre, True, 100, res) if need_pre else []
+    diverse = synth(work / "diverse", need_pre, True, 100, res, args.synth_workers) if need_pre else []
     opt = dict(batch_size=args.batch_size, lr=args.lr, warmup_steps=50, checkpoint_every=10**6, val_samples=256,
                hand_noise=0.05, idle_m=0.001, seed=args.seed)
     ft_noise = {"hand_noise": args.hand_noise}
@@ -217,7 +222,8 @@ def main() -> None:
         if not (out / "policy.safetensors").is_file():
             arrays = datasets(diverse[:m], False, 0.0, work / "lifted", False)
             t0 = time.perf_counter()
-            train(arrays, out, stage="pretrain", arch="dpp", sizes=sizes, steps=pre_steps, **opt)
+            train_parallel(arrays, out, processes=args.processes, threads=args.threads, stage="pretrain", arch="dpp",
+                           sizes=sizes, steps=pre_steps, **opt)
             note(f"pretrain on {m} episodes: {time.perf_counter() - t0:.0f}s")
         return out
 
@@ -233,8 +239,9 @@ def main() -> None:
             es = (dict(eval_every=eval_every, patience=args.patience, restore_best=args.keep == "best")
                   if np.asarray(arrays["is_val"]).any() else {})
             t0 = time.perf_counter()
-            r = train(arrays, out, stage="finetune", arch="dpp", init=init, sizes=None if init else sizes,
-                      steps=max_steps, hand_token=args.hand_token, **es, **{**opt, **ft_noise})
+            r = train_parallel(arrays, out, processes=args.processes, threads=args.threads, stage="finetune", arch="dpp",
+                               init=init, sizes=None if init else sizes, steps=max_steps, hand_token=args.hand_token,
+                               **es, **{**opt, **ft_noise})
             note(f"{name}: {time.perf_counter() - t0:.0f}s, {r.metrics['steps']} steps, best val "
                  f"{r.metrics.get('best_val_l1_tf')}, final L1 {r.metrics.get('final_l1')}")
         return out

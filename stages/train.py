@@ -115,6 +115,13 @@ class Params(Frozen):
         "(false; an offline loss can rank closed-loop behaviour badly, see docs/closed_loop.md)."
     )
 
+    # --- where it runs ---
+    processes: int = Field(
+        1, ge=1, description="Data-parallel training processes (DDP: gloo, one per CPU core; NCCL, one per GPU), each "
+        "taking its share of every global batch; the same steps as one process up to float summation order. Worth "
+        "it when this training has the cores to itself."
+    )
+
     # --- bookkeeping ---
     checkpoint_every: int = Field(500, ge=1, description="Steps between resumable states.")
     val_samples: int = Field(512, ge=1, description="Held-out samples for the final val metrics.")
@@ -140,7 +147,7 @@ class Train(Stage):
 
     def run(self, ctx: Context) -> Outputs:
         from dppipe.policy.dataset import JOINT_ARRAYS, REQUIRED
-        from dppipe.policy.train import CONFIG, WEIGHTS, train
+        from dppipe.policy.train import CONFIG, WEIGHTS, train_parallel
 
         p: Params = ctx.params
         ds = ctx.inputs["dataset"]
@@ -156,17 +163,19 @@ class Train(Stage):
             raise StageError(f"slot 'init' must be a train artifact, got a '{init_art.stage}' artifact")
         init = None if init_art is None else init_art.file_path(WEIGHTS)
         work = _resume_dir(ds, ctx)
-        kw = p.model_dump(exclude={"stage", "arch", *SIZE_FIELDS})
+        kw = p.model_dump(exclude={"stage", "arch", "processes", *SIZE_FIELDS})
         language = ds.attrs.get("language", "minilm")
         import torch
 
         threads = torch.get_num_threads()
+        per_process = int(os.environ.get("DPPIPE_TRAIN_THREADS", "1"))
         if not torch.cuda.is_available():  # small batches on a shared CPU: threads only wait on each other
-            torch.set_num_threads(int(os.environ.get("DPPIPE_TRAIN_THREADS", "1")))
+            torch.set_num_threads(per_process)
         try:
-            res = train(arrays, work, stage=p.stage, arch=p.arch, init=init, sizes=p.sizes(), progress=ctx.progress,
-                        log_every=max(1, min(50, p.steps // 100)), language=language,
-                        joint_names=ds.attrs.get("joint_names"), **kw)
+            res = train_parallel(arrays, work, processes=p.processes, threads=per_process, stage=p.stage, arch=p.arch,
+                                 init=init, sizes=p.sizes(), progress=ctx.progress,
+                                 log_every=max(1, min(50, p.steps // 100)), language=language,
+                                 joint_names=ds.attrs.get("joint_names"), **kw)
         finally:
             torch.set_num_threads(threads)
         # move the results out of the resume folder (into the run's scratch) and drop it

@@ -211,6 +211,32 @@ def test_ddp_with_two_gloo_processes(data, tmp_path):
     load_policy(tmp_path / "out")
 
 
+def test_two_data_parallel_processes_take_the_one_process_steps(data, tmp_path):
+    """train_parallel(processes=2) splits every global batch between two gloo ranks and averages their
+    gradients: the logged losses, the early stop and the weights are one process's, to float tolerance
+    (the hand noise is drawn for the whole batch and sliced, so each sample gets the same noise)."""
+    from safetensors.numpy import load_file
+
+    from dppipe.policy.train import train_parallel
+
+    kw = dict(stage="finetune", arch="dpp", sizes=TINY, steps=12, batch_size=16, log_every=1, val_samples=32,
+              hand_noise=0.05, eval_every=2, patience=1, restore_best=False, lr=3e-3, warmup_steps=1)
+    one = train(data, tmp_path / "one", **kw)
+    heard = []
+    two = train_parallel(data, tmp_path / "two", processes=2, progress=lambda f, m: heard.append(f), **kw)
+    assert two.metrics["world_size"] == 2 and one.metrics["world_size"] == 1
+    assert two.metrics["steps"] == one.metrics["steps"] == 4 and heard and max(heard) <= 1.0  # stopped together
+    np.testing.assert_allclose(two.history["l1"], one.history["l1"], rtol=2e-4, atol=1e-6)
+    np.testing.assert_allclose(two.history["val_l1_tf"], one.history["val_l1_tf"], rtol=2e-4, atol=1e-6)
+    w1, w2 = load_file(str(one.weights)), load_file(str(two.weights))
+    assert w1.keys() == w2.keys()
+    for k in w1:
+        np.testing.assert_allclose(w2[k], w1[k], atol=2e-4, err_msg=k)
+    assert train_parallel(data, tmp_path / "inline", processes=1, **{**kw, "steps": 2}).metrics["world_size"] == 1
+    with pytest.raises(ConfigError, match="processes must be >= 1"):
+        train_parallel(data, tmp_path / "none", processes=0, **kw)
+
+
 def test_runner_on_raw_observations_matches_the_dataset_batch(pretrained, data):
     from dppipe.policy.inference import PolicyRunner
     from dppipe.policy.language import hashed_embed

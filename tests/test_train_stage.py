@@ -165,3 +165,21 @@ def test_a_killed_train_stage_resumes_from_its_state_to_the_same_weights(store_a
     a, b = other.open("train", resumed), store.open("train", whole)
     assert a.file_path("policy.safetensors").read_bytes() == b.file_path("policy.safetensors").read_bytes()
     np.testing.assert_array_equal(a.array("history"), b.array("history"))
+
+
+def test_train_stage_in_two_data_parallel_processes(store_and_dataset):
+    """processes: 2 trains in two DDP ranks: the committed policy says so, and its weights and losses are the
+    one-process run's to float tolerance, with frames masked out of the loss (a hand frame invalid, one
+    interpolated), so the two halves of a batch hold different numbers of targets."""
+    from safetensors.numpy import load_file
+
+    store, ds = store_and_dataset
+    common = dict(stage="pretrain", steps=4, batch_size=8, val_samples=8, hand_noise=0.05, lr=3e-3, warmup_steps=1, **TINY)
+    one = store.open("train", run_stage(store, "train", common, {"dataset": ds}))
+    two = store.open("train", run_stage(store, "train", {**common, "processes": 2}, {"dataset": ds}))
+    assert two.key != one.key and two.manifest.metrics["world_size"] == 2 and one.manifest.metrics["world_size"] == 1
+    w1, w2 = (load_file(str(a.file_path("policy.safetensors"))) for a in (one, two))
+    for k in w1:
+        np.testing.assert_allclose(w2[k], w1[k], atol=2e-5, err_msg=k)
+    np.testing.assert_allclose(two.array("history"), one.array("history"), rtol=2e-4, atol=1e-6)
+    assert abs(one.array("history")[-1, 1] - one.array("history")[0, 1]) > 0.01  # the steps moved the weights

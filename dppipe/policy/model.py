@@ -450,9 +450,13 @@ class PointPolicy(nn.Module):
         return out, self.loss(out, targets)
 
     def loss(self, out, targets):
+        """Masked means over the batch. `targets["loss_denominators"]` (data-parallel training): the global
+        batch's (hand, contact) mask counts divided by the ranks, in place of this part's own counts, so the
+        ranks' averaged gradients are the whole batch's."""
+        den = targets.get("loss_denominators")
         mask = targets["fut_mask"].to(out["hand"].dtype)  # (B, H)
         err = (out["hand"].float() - targets["hand_fut"].float()).abs().mean(-1)  # (B, H)
-        l1 = (err * mask).sum() / mask.sum().clamp_min(1.0)
+        l1 = (err * mask).sum() / (mask.sum().clamp_min(1.0) if den is None else den[0])
         losses = {"l1": l1, "total": l1}
         if out["contact_logits"] is not None and "contact_fut" in targets:
             cmask = (targets["contact_mask"] & targets["fut_mask"]).to(torch.float32)  # (B, H)
@@ -462,7 +466,7 @@ class PointPolicy(nn.Module):
                 pos_weight=self.contact_pos_weight,
                 reduction="none",
             ).mean(-1)  # (B, H)
-            bce = (bce * cmask).sum() / cmask.sum().clamp_min(1.0)
+            bce = (bce * cmask).sum() / (cmask.sum().clamp_min(1.0) if den is None else den[1])
             losses["bce"] = bce
             losses["total"] = l1 + bce  # lambda = 1 (paper)
         return losses

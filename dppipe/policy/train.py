@@ -1,5 +1,5 @@
 """Training: pretraining (no contacts) and fine-tuning (with the contact channel) of the point policy and
-its baselines, on one CPU/GPU or under `torchrun` (DDP).
+its baselines, on one CPU/GPU, in data-parallel processes (`train_parallel`, DDP) or under `torchrun`.
 
 Optimisation follows the paper: AdamW (lr 1e-4, weight decay 1e-4), LinearLR warm-up from 0.01 over 1k
 steps then constant, gradient clip 1.0, bf16 autocast where the device does it well (CUDA with bf16)
@@ -290,14 +290,22 @@ def evaluate(model, ds, *, n_samples: int = 512, batch_size: int = 128, device="
 # --- the loop ----------------------------------------------------------------------------------------
 
 
-def add_hand_noise(batch: dict, targets: dict, std: float, rng: np.random.Generator) -> None:
+def add_hand_noise(batch: dict, targets: dict, std: float, rng: np.random.Generator,
+                   share: tuple[int, int, int] | None = None) -> None:
     """Noise the hand inputs of one training batch in place (new tensors, the dataset is untouched):
     batch["hand_obs"] += N(0, std^2); targets["hand_fut_in"] = hand_fut + N(0, std^2), the teacher-forced
-    inputs of the causal archs. Targets (hand_fut) stay clean. Seeded by `rng`."""
+    inputs of the causal archs. Targets (hand_fut) stay clean. Seeded by `rng`. `share` (rank, world,
+    global batch) is a data-parallel rank's part of a global batch (its samples rank::world): the noise is
+    drawn for the whole batch and sliced, so every sample gets the noise it gets on one process."""
     import torch
 
     def noised(x):
-        return x + torch.from_numpy(rng.standard_normal(tuple(x.shape)).astype(np.float32) * std).to(x.device)
+        if share is None:
+            z = rng.standard_normal(tuple(x.shape))
+        else:
+            rank, world, n = share
+            z = rng.standard_normal((n, *x.shape[1:]))[rank::world]
+        return x + torch.from_numpy(z.astype(np.float32) * std).to(x.device)
 
     batch["hand_obs"] = noised(batch["hand_obs"])
     targets["hand_fut_in"] = noised(targets["hand_fut"])
@@ -468,8 +476,6 @@ def train(
 
     history: dict[str, list] = {"step": [], "loss": [], "l1": [], "bce": []}
     step = 0
-    if tc.patience and world > 1:
-        raise ConfigError("patience (early stopping) runs on one process; under torchrun set a fixed number of steps")
     if tc.patience and not len(val_ds):
         raise ConfigError("patience (early stopping) needs held-out episodes (a dataset tokenized with val_fraction > 0)")
     # early stopping: the best held-out loss so far, its step, its weights, and evaluations since
@@ -512,11 +518,17 @@ def train(
     t0, n_seen, t_start_step = None, 0, step
     while step < tc.steps:
         rng = np.random.default_rng([tc.seed, step])
-        idx = rng.integers(0, len(train_ds), tc.batch_size)[rank::world]
+        idx = rng.integers(0, len(train_ds), tc.batch_size)[rank::world]  # each rank its share of one global batch
         torch.manual_seed(tc.seed * 1_000_003 + step)
         batch, tgt = train_ds.batch(idx, device)
         if tc.hand_noise > 0:
-            add_hand_noise(batch, tgt, tc.hand_noise, np.random.default_rng([tc.seed, step, 1]))
+            add_hand_noise(batch, tgt, tc.hand_noise, np.random.default_rng([tc.seed, step, 1]),
+                           share=(rank, world, tc.batch_size) if world > 1 else None)
+        if world > 1:  # each rank divides by the global batch's mask counts (see PointPolicy.loss)
+            counts = torch.stack([tgt["fut_mask"].sum(), (tgt["contact_mask"] & tgt["fut_mask"]).sum()
+                                  if "contact_mask" in tgt else tgt["fut_mask"].sum()]).to(torch.float64)
+            dist.all_reduce(counts)
+            tgt["loss_denominators"] = (counts / world).clamp_min(1.0 / world).to(torch.float32)
         with torch.autocast(device.type, dtype=ac_dtype or torch.float32, enabled=ac_dtype is not None):
             _, losses = ddp_model(batch, tgt)
         opt.zero_grad(set_to_none=True)
@@ -531,6 +543,11 @@ def train(
             n_seen += len(idx) * world
         if step % tc.log_every == 0 or step == tc.steps:
             vals = {k: float(v.detach()) for k, v in losses.items()}
+            if world > 1:  # the global batch's loss, the ranks' mean (equal shares)
+                names = sorted(vals)
+                both = torch.tensor([vals[k] for k in names], dtype=torch.float64, device=device)
+                dist.all_reduce(both)
+                vals = {k: float(v) / world for k, v in zip(names, both)}
             history["step"].append(step)
             history["loss"].append(vals["total"])
             history["l1"].append(vals["l1"])
@@ -555,6 +572,10 @@ def train(
                 else:
                     best["since"] += 1
                 stop = best["since"] >= tc.patience
+        if world > 1 and tc.patience and tc.eval_every and step % tc.eval_every == 0 and len(val_ds):
+            flag = torch.tensor([int(stop)], device=device)  # rank 0 evaluated: every rank stops with it
+            dist.broadcast(flag, 0)
+            stop = bool(flag.item())
         if step % tc.checkpoint_every == 0 or stop:
             save_state()
         if stop:
@@ -604,6 +625,72 @@ def train(
     if world > 1:
         dist.barrier()
     return TrainResult(out, out / WEIGHTS, doc, metrics, history)
+
+
+# --- data-parallel processes on this machine --------------------------------------------------------
+
+
+def train_parallel(arrays: Mapping[str, np.ndarray], out_dir: str | Path, *, processes: int = 1,
+                   progress: Callable[[float, str], None] | None = None, threads: int = 1, **kw) -> TrainResult:
+    """`train` in `processes` data-parallel processes (DDP: gloo on a CPU, one process per core; NCCL with
+    one GPU each), each taking its share (samples rank::processes) of every global batch, as torchrun runs
+    it; gradients are averaged, so a step is the one-process step on the same global batch up to float
+    summation order. `threads` is each process's torch threads. Rank 0 writes the run folder; `progress`
+    hears from it. processes 1 is `train` itself."""
+    if processes < 1:
+        raise ConfigError(f"train_parallel: processes must be >= 1, got {processes}")
+    if processes == 1:
+        return train(arrays, out_dir, progress=progress, **kw)
+    import socket
+
+    import torch
+    import torch.multiprocessing as mp
+
+    if torch.cuda.is_available() and processes > torch.cuda.device_count():
+        raise ConfigError(f"train_parallel: {processes} processes, but this machine has "
+                          f"{torch.cuda.device_count()} GPUs (one process per GPU)")
+    with socket.socket() as sock:  # a free port for the process group's rendezvous
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    queue = mp.get_context("spawn").SimpleQueue()
+    run = mp.start_processes(_parallel_rank, args=(processes, port, dict(arrays), str(out_dir), kw, threads, queue),
+                             nprocs=processes, join=False, start_method="spawn")
+    done = None
+
+    def drain():
+        nonlocal done
+        while not queue.empty():
+            msg = queue.get()
+            if msg[0] == "progress" and progress is not None:
+                progress(msg[1], msg[2])
+            elif msg[0] == "done":
+                done = msg[1:]
+
+    while not run.join(timeout=0.25):
+        drain()
+    drain()
+    if done is None:
+        raise StageError("train_parallel: the processes ended without rank 0's result")
+    config, metrics, history = done
+    out = Path(out_dir)
+    return TrainResult(out, out / WEIGHTS, config, metrics, history)
+
+
+def _parallel_rank(rank: int, world: int, port: int, arrays: dict, out_dir: str, kw: dict, threads: int, queue) -> None:
+    import torch
+    import torch.distributed as dist
+
+    os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
+                      MASTER_PORT=str(port))
+    torch.set_num_threads(threads)
+    prog = (lambda f, msg: queue.put(("progress", f, msg))) if rank == 0 else None
+    try:
+        res = train(arrays, out_dir, progress=prog, **kw)
+        if rank == 0:
+            queue.put(("done", res.config, res.metrics, res.history))
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()
 
 
 def robot_keypoints(arrays: Mapping[str, np.ndarray], robot: str) -> np.ndarray:
