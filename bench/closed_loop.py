@@ -14,10 +14,12 @@ replay of the same demonstrations. Modes (one figure each, `closed_loop_in_scene
 
 For every closed-loop mode the bench also says where the robot's grasp went (`closed_loop_grasp_offset_mm_<mode>`):
 at the grasp (the first control step whose grip bits hold the thumb and a finger; without one, the closest
-approach), the six robot keypoints relative to the target, against the demonstration's at its own grasp
+approach), the six keypoints the policy commanded, relative to the target, against the demonstration's at its own grasp
 (its first frame with the thumb and a finger in contact), the mean over sites; and the same against the
 mean grasp of all the demonstrations of that object in `--demos` (`..._to_mean_mm`): a policy that
-averages between demonstrations sits nearer the mean than its own scene's demonstration. `--trace DIR`
+averages between demonstrations sits nearer the mean than its own scene's demonstration. Their settings
+carry when each trial's grip closed (`grip_s`) and, per object, how close the plan's thumb-index midpoint
+came to the target against the demonstrations' (to a second past their grasp). `--trace DIR`
 keeps each trial's per-step trace (`run_trial(trace=True)`) as DIR/<mode>/<episode>.npz.
 
     python bench/closed_loop.py --ckpt POLICY --demos DIR [--modes replay,fk,...] [--episodes 0,1,2]
@@ -82,13 +84,19 @@ def demo_grasp(demo) -> tuple[int, np.ndarray] | None:
     return f, demo.keypoints[f] - demo.object_poses[f, k, :3, 3]
 
 
-def trial_grasp(trace: dict) -> tuple[int, np.ndarray, bool]:
+def closest_approach(keypoints: np.ndarray, target: np.ndarray) -> float:
+    """The thumb-index midpoint's closest approach to the target's origin, metres ((T, 6, 3), (T, 3))."""
+    return float(np.linalg.norm(keypoints[:, 1:3].mean(1) - target, axis=1).min())
+
+
+def trial_grasp(trace: dict, site: str = "commanded") -> tuple[int, np.ndarray, bool]:
     """A trial's grasp from its trace: the first step whose grip bits hold the thumb and a finger (else the
-    closest approach of the thumb-index midpoint), the robot's keypoints relative to the target then, and
-    whether the grip bits closed."""
+    closest approach of the thumb-index midpoint), the keypoints relative to the target then (`site`
+    "commanded": the policy's plan, in the human keypoints' space, so the robot hand's own shape does
+    not enter; "robot": the robot's keypoints), and whether the grip bits closed."""
     g = np.asarray(trace["grip"]) > 0
     hit = np.flatnonzero(g[:, 0] & g[:, 1:].any(1))
-    rel = trace["robot"] - trace["target"][:, None]
+    rel = trace[site] - trace["target"][:, None]
     if len(hit):
         return int(hit[0]), rel[hit[0]], True
     s = int(np.argmin(np.linalg.norm(rel[:, 1:3].mean(1), axis=1)))
@@ -106,6 +114,8 @@ def main() -> None:
     ap.add_argument("--timeout", type=float, default=30.0)
     ap.add_argument("--hand-history", choices=("fk", "commanded", "fk+residual"), default="fk",
                     help="the hand token of the teacher-obs and oracle-contacts modes between the demonstration's (default fk)")
+    ap.add_argument("--contact-threshold", type=float, default=0.5,
+                    help="grip bit: the predicted contact probability above this (DeployConfig.contact_threshold)")
     ap.add_argument("--trace", help="keep each closed-loop trial's per-step trace here (DIR/<mode>/<episode>.npz)")
     args = ap.parse_args()
     if not args.ckpt or not args.demos or not Path(args.ckpt).exists() or not Path(args.demos).is_dir():
@@ -127,11 +137,15 @@ def main() -> None:
     runner = PolicyRunner.load(args.ckpt, embed=embedder("minilm"))
     # every demonstration's grasp (relative to its target), per object: the mean a policy might average to
     grasps: dict[str, list[np.ndarray]] = {}
+    demo_depth: dict[str, list[float]] = {}  # and how close the demonstrations' hands come to the target
     for d in demos:
         truth = load_demo(d)
         g = demo_grasp(truth)
         if g is not None:
             grasps.setdefault(truth.target, []).append(g[1])
+            k = truth.names.index(truth.target)
+            demo_depth.setdefault(truth.target, []).append(
+                closest_approach(truth.keypoints[: g[0] + 30], truth.object_poses[: g[0] + 30, k, :3, 3]) * 1e3)
     mean_grasp = {o: np.mean(v, 0) for o, v in grasps.items()}
     res = tuple(args.resolution)
     load = os.getloadavg()[0]
@@ -139,6 +153,8 @@ def main() -> None:
         t0 = time.perf_counter()
         per: dict[str, list[bool]] = {}
         reasons, offsets, to_mean, closed, lag = [], [], [], [], []
+        depth: dict[str, list[float]] = {}  # per object: the plan's closest approach (mm)
+        grip_s: list[float] = []
         for i in idx:
             d = demos[i]
             demo = load_demo(d)
@@ -147,7 +163,8 @@ def main() -> None:
             else:
                 hh = mode if mode in ("commanded", "fk+residual") else "fk" if mode == "fk" else args.hand_history
                 cfg = DeployConfig(timeout_s=args.timeout, policy_fps=args.policy_fps, perception="depth",
-                                   observe="target", resolution=res, hand_history=hh)
+                                   observe="target", resolution=res, hand_history=hh,
+                                   contact_threshold=args.contact_threshold)
                 env = env_for_demo(demo, res)
                 try:
                     r = run_trial(DemoClock(runner, env, demo, mode, args.policy_fps), env, cfg, seed=0, trace=True)
@@ -158,13 +175,16 @@ def main() -> None:
                     out.mkdir(parents=True, exist_ok=True)
                     np.savez(out / f"{d.name}.npz", **r.trace)
                 dg = demo_grasp(demo)
-                if dg is not None:
+                if dg is not None and r.trace["commanded"].shape[1:] == (6, 3):  # keypoint policies
                     s, rel, shut = trial_grasp(r.trace)
                     offsets.append(float(np.linalg.norm(rel - dg[1], axis=-1).mean() * 1e3))
                     to_mean.append(float(np.linalg.norm(rel - mean_grasp[demo.target], axis=-1).mean() * 1e3))
                     closed.append(shut)
                     # seconds after the demonstration's grasp at the trial's speed (the demo plays at policy fps)
                     lag.append(float(r.trace["t"][s] - dg[0] / args.policy_fps))
+                    grip_s.append(round(float(r.trace["t"][s]), 2))
+                    depth.setdefault(demo.target, []).append(
+                        closest_approach(r.trace["commanded"], r.trace["target"]) * 1e3)
             per.setdefault(demo.target, []).append(bool(r.success))
             reasons.append(f"{d.name}: {r.reason}")
             note(f"{mode} {d.name}: {r.reason}")
@@ -172,14 +192,18 @@ def main() -> None:
         n = sum(len(v) for v in per.values())
         figure(f"closed_loop_in_scene_success_{mode}", round(ok / n, 4), "fraction",
                "reaches the replay's (the loop keeps what the policy learnt)", successes=ok, trials=n,
-               per_object={o: [sum(v), len(v)] for o, v in per.items()}, ckpt=str(args.ckpt),
+               per_object={o: [sum(v), len(v)] for o, v in per.items()}, ckpt=Path(args.ckpt).name,
                resolution=list(res), policy_fps=args.policy_fps, timeout_s=args.timeout, hand_history=args.hand_history,
+               contact_threshold=args.contact_threshold,
                s_per_trial=round((time.perf_counter() - t0) / n, 1), load_avg_start=round(load, 2),
                reasons=reasons)
         if offsets:
             common = dict(trials=len(offsets), per_trial=[round(v, 1) for v in offsets],
                           grip_closed_fraction=round(float(np.mean(closed)), 3),
-                          grasp_lag_s_median=round(float(np.median(lag)), 2), ckpt=str(args.ckpt),
+                          grasp_lag_s_median=round(float(np.median(lag)), 2), grip_s=grip_s,
+                          plan_closest_mm_per_object={o: round(float(np.median(v)), 1) for o, v in depth.items()},
+                          demo_closest_mm_per_object={o: round(float(np.median(v)), 1) for o, v in demo_depth.items()},
+                          ckpt=Path(args.ckpt).name,
                           demos_per_object={o: len(v) for o, v in grasps.items()}, load_avg_start=round(load, 2))
             figure(f"closed_loop_grasp_offset_mm_{mode}", round(float(np.median(offsets)), 1), "mm",
                    "small: the robot grasps where the demonstration did", **common)

@@ -163,11 +163,16 @@ def main() -> None:
     ap.add_argument("--hand-noise", type=float, default=0.05,
                     help="fine-tuning: std of the noise on the hand input tokens, normalisation units (default 0.05)")
     ap.add_argument("--lr", type=float, default=5e-4)
+    ap.add_argument("--idle-m", type=float, default=0.001,
+                    help="metres per frame under which the hand rests: such frames start no sample but a rest's last "
+                         "(train idle_m; 0 keeps every frame)")
     ap.add_argument("--hand-token", choices=("human", "robot"), default="human",
                     help="training's observed hand token (see dppipe.policy.dataset)")
     ap.add_argument("--hand-history", choices=("fk", "commanded", "fk+residual"), default="fk",
                     help="deploy's observed hand token (see dppipe.sim.deploy.DeployConfig)")
     ap.add_argument("--size", choices=("demo", "tiny"), help="model size (default demo; quick tiny)")
+    ap.add_argument("--model", default="", help="PolicyConfig sizes over --size's, e.g. n_embd=128,pointnet_width=128 "
+                                                "(use another --work: checkpoint names do not carry the size)")
     ap.add_argument("--resolution", type=int, nargs=2, help="synthesized and rendered size (default 160 90; quick 64 36)")
     ap.add_argument("--seed", type=int, default=0, help="training seed (initialisation, batches, noise): its spread "
                                                       "is part of a setting's uncertainty")
@@ -203,6 +208,9 @@ def main() -> None:
     sizes = (dict(n_layer=1, n_head=1, n_embd=16, pointnet_width=16) if (args.size or ("tiny" if q else "demo")) == "tiny"
              else dict(n_layer=2, n_head=2, n_embd=64, pointnet_width=64))
     sizes["frame"] = "target+world"
+    for item in (x for x in args.model.split(",") if x):
+        k, _, v = item.partition("=")
+        sizes[k.strip()] = float(v) if k.strip() == "dropout" else int(v)
     cells = tuple(ints(args.cells))
     objects = tuple(o for o in args.objects.split(",") if o)
     work = Path(args.work or tempfile.mkdtemp(prefix="dppipe-bench-scaling-"))
@@ -213,7 +221,7 @@ def main() -> None:
     need_pre = max([n_pre if "dpp" in archs else 0, *pre_sizes])
     diverse = synth(work / "diverse", need_pre, True, 100, res, args.synth_workers) if need_pre else []
     opt = dict(batch_size=args.batch_size, lr=args.lr, warmup_steps=50, checkpoint_every=10**6, val_samples=256,
-               hand_noise=0.05, idle_m=0.001, seed=args.seed)
+               hand_noise=0.05, idle_m=args.idle_m, seed=args.seed)
     ft_noise = {"hand_noise": args.hand_noise}
     embed = embedder("minilm")
 
@@ -267,7 +275,7 @@ def main() -> None:
                     s_per_trial=round((time.perf_counter() - t0) / n, 1))
 
     common = dict(route="ground-truth", seed=args.seed, hand_token=args.hand_token, hand_history=args.hand_history, keep=args.keep,
-                  hand_noise_finetune=args.hand_noise,
+                  hand_noise_finetune=args.hand_noise, idle_m=args.idle_m, processes=args.processes,
                   model=sizes, batch_size=opt["batch_size"],
                   lr=opt["lr"], max_steps=max_steps, eval_every=eval_every, patience=args.patience,
                   pretrain_steps=pre_steps, trials_per_cell=args.trials, cells=list(cells), objects=list(objects),

@@ -48,6 +48,9 @@ def test_scaling_bench_smallest_setting_prints_every_figure(tmp_path):
     assert off["settings"]["trials"] == 1 and off["value"] > 0
     # one demonstration per object: the mean grasp is its grasp, so both offsets are the same
     assert figs["closed_loop_grasp_offset_to_mean_mm_fk"]["value"] == pytest.approx(off["value"], abs=0.11)
+    depth = off["settings"]["plan_closest_mm_per_object"]
+    assert len(depth) == 1 and 0 < next(iter(depth.values())) < 1000 and len(off["settings"]["grip_s"]) == 1
+    assert set(depth) <= set(off["settings"]["demo_closest_mm_per_object"]) <= {"bottle", "box", "ball", "towel", "teddy"}
     trace = np.load(next((tmp_path / "trace" / "fk").glob("*.npz")))
     assert trace["robot"].shape == (20, 6, 3) and trace["grip"].shape == (20, 5)
 
@@ -56,7 +59,7 @@ def test_grasps_of_a_demonstration_and_a_trace():
     sys.path.insert(0, str(ROOT))
     from types import SimpleNamespace
 
-    from bench.closed_loop import demo_grasp, trial_grasp
+    from bench.closed_loop import closest_approach, demo_grasp, trial_grasp
 
     kp = np.zeros((6, 6, 3))
     kp[:, :, 0] = np.arange(6)[:, None]  # the hand moves 1 m per frame along x
@@ -73,11 +76,13 @@ def test_grasps_of_a_demonstration_and_a_trace():
     robot = np.zeros((4, 6, 3))
     robot[:, :, 1] = np.array([3.0, 1.0, 2.0, 5.0])[:, None]
     grip = np.zeros((4, 5), np.uint8)
-    tr = dict(robot=robot, target=np.zeros((4, 3)), grip=grip)
+    tr = dict(commanded=robot, robot=robot + 1.0, target=np.zeros((4, 3)), grip=grip)
     assert trial_grasp(tr)[0] == 1 and not trial_grasp(tr)[2]  # no grip: the closest approach
     grip[2, [0, 4]] = 1
     s, rel, shut = trial_grasp(tr)
-    assert s == 2 and shut and np.allclose(rel[:, 1], 2.0)
+    assert s == 2 and shut and np.allclose(rel[:, 1], 2.0)  # the plan's keypoints, not the robot's
+    assert np.allclose(trial_grasp(tr, "robot")[1][:, 1], 3.0)
+    assert closest_approach(robot, np.zeros((4, 3))) == pytest.approx(1.0)
 
 
 def test_nested_sets_take_episodes_in_index_order_not_by_name(tmp_path):
