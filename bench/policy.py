@@ -121,7 +121,8 @@ def ddp_throughput(arrays, tmp: Path, sizes: dict, steps: int) -> float | None:
 def main() -> None:
     ap = parser(__doc__.split("\n")[0])
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--only", choices=["latency"], default=None, help="print only the latency figures")
+    ap.add_argument("--only", choices=["latency", "throughput"], default=None,
+                    help="print only the latency figures, or those and the training throughput")
     ap.add_argument("--pretrain-steps", type=int, default=400)
     ap.add_argument("--finetune-steps", type=int, default=400)
     ap.add_argument("--synth-pre", help="folder of dppipe.sim.synth episodes (diverse=True) for pretraining")
@@ -207,6 +208,8 @@ def main() -> None:
         figure("train_samples_per_s_default_size", round(big, 1), "samples/s",
                "(measure; paper: 100k steps x 256 in 36 A100-hours)",
                **dict(tp, model=PolicyConfig().to_dict(), n_params=mt["n_params"], runs=1))
+        if args.only == "throughput":
+            return
 
         # --- held-out L1 per arch ---
         s_pre, s_ft = (40, 40) if args.quick else (args.pretrain_steps, args.finetune_steps)

@@ -636,7 +636,8 @@ def train_parallel(arrays: Mapping[str, np.ndarray], out_dir: str | Path, *, pro
     one GPU each), each taking its share (samples rank::processes) of every global batch, as torchrun runs
     it; gradients are averaged, so a step is the one-process step on the same global batch up to float
     summation order. `threads` is each process's torch threads. Rank 0 writes the run folder; `progress`
-    hears from it. processes 1 is `train` itself."""
+    hears from it. processes 1 is `train` itself. The ranks are spawned: a script that calls this must do
+    so under `if __name__ == "__main__":`, as for any spawned process."""
     if processes < 1:
         raise ConfigError(f"train_parallel: processes must be >= 1, got {processes}")
     if processes == 1:
