@@ -414,3 +414,20 @@ def test_early_stopping_can_keep_the_last_weights(tmp_path):
     assert ev_best["val_l1_tf"] == pytest.approx(best.metrics["best_val_l1_tf"], rel=1e-5)
     assert ev_last["val_l1_tf"] > ev_best["val_l1_tf"]  # the last evaluation was not the best one
     assert ev_last["val_l1_tf"] == pytest.approx(last.history["val_l1_tf"][-1], rel=1e-5)
+
+
+def test_train_parallel_from_a_script_without_a_main_guard_fails_with_the_reason(tmp_path):
+    """Spawned ranks re-import the calling script; without `if __name__ == "__main__":` they die at import.
+    The caller gets a one-line StageError naming the guard (it used to block, writing the dataset down a
+    dead child's pipe)."""
+    script = tmp_path / "unguarded.py"
+    script.write_text(
+        "from dppipe.policy.synthetic import make_arrays\n"
+        "from dppipe.policy.train import train_parallel\n"
+        "arrays, _ = make_arrays(n=2, T=20, val_fraction=0.0, seed=3)\n"
+        f"train_parallel(arrays, {str(tmp_path / 'out')!r}, processes=2, stage='pretrain', steps=2, batch_size=4,\n"
+        "               sizes=dict(n_layer=1, n_head=1, n_embd=16, pointnet_width=16, horizon=4))\n")
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    proc = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True, timeout=180)
+    assert proc.returncode != 0
+    assert 'StageError: train_parallel' in proc.stderr and '__name__ == "__main__"' in proc.stderr.splitlines()[-1]

@@ -650,12 +650,31 @@ def train_parallel(arrays: Mapping[str, np.ndarray], out_dir: str | Path, *, pro
     if torch.cuda.is_available() and processes > torch.cuda.device_count():
         raise ConfigError(f"train_parallel: {processes} processes, but this machine has "
                           f"{torch.cuda.device_count()} GPUs (one process per GPU)")
+    import shutil
+    import tempfile
+
     with socket.socket() as sock:  # a free port for the process group's rendezvous
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
-    queue = mp.get_context("spawn").SimpleQueue()
-    run = mp.start_processes(_parallel_rank, args=(processes, port, dict(arrays), str(out_dir), kw, threads, queue),
-                             nprocs=processes, join=False, start_method="spawn")
+    # the ranks read the dataset from a file: the arrays are not pickled down each spawn pipe (twice the
+    # memory; and a child that dies before reading its pipe, as in a script without a main guard, left
+    # the parent blocked writing to it)
+    tmp = Path(tempfile.mkdtemp(prefix="dppipe-ddp-"))
+    try:
+        data = tmp / "dataset.npz"
+        np.savez(data, **{k: np.asarray(v) for k, v in arrays.items()})
+        queue = mp.get_context("spawn").SimpleQueue()
+        run = mp.start_processes(_parallel_rank, args=(processes, port, str(data), str(out_dir), kw, threads, queue),
+                                 nprocs=processes, join=False, start_method="spawn")
+        config, metrics, history = _await_ranks(run, queue, progress)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    out = Path(out_dir)
+    return TrainResult(out, out / WEIGHTS, config, metrics, history)
+
+
+def _await_ranks(run, queue, progress) -> tuple:
+    """Wait for the spawned ranks, passing rank 0's progress on; its (config, metrics, history)."""
     done = None
 
     def drain():
@@ -667,17 +686,21 @@ def train_parallel(arrays: Mapping[str, np.ndarray], out_dir: str | Path, *, pro
             elif msg[0] == "done":
                 done = msg[1:]
 
-    while not run.join(timeout=0.25):
-        drain()
+    import torch.multiprocessing as mp
+
+    try:
+        while not run.join(timeout=0.25):
+            drain()
+    except mp.ProcessExitedException as exc:  # died before train() could raise (at import, or killed)
+        raise StageError(f"train_parallel: {exc} (a script that calls it needs `if __name__ == \"__main__\":`; "
+                         "the rank's stderr says more)") from exc
     drain()
     if done is None:
         raise StageError("train_parallel: the processes ended without rank 0's result")
-    config, metrics, history = done
-    out = Path(out_dir)
-    return TrainResult(out, out / WEIGHTS, config, metrics, history)
+    return done
 
 
-def _parallel_rank(rank: int, world: int, port: int, arrays: dict, out_dir: str, kw: dict, threads: int, queue) -> None:
+def _parallel_rank(rank: int, world: int, port: int, data: str, out_dir: str, kw: dict, threads: int, queue) -> None:
     import torch
     import torch.distributed as dist
 
@@ -686,7 +709,7 @@ def _parallel_rank(rank: int, world: int, port: int, arrays: dict, out_dir: str,
     torch.set_num_threads(threads)
     prog = (lambda f, msg: queue.put(("progress", f, msg))) if rank == 0 else None
     try:
-        res = train(arrays, out_dir, progress=prog, **kw)
+        res = train(load_arrays(data), out_dir, progress=prog, **kw)
         if rank == 0:
             queue.put(("done", res.config, res.metrics, res.history))
     finally:
