@@ -138,8 +138,8 @@ def main() -> None:
     # every demonstration's grasp (relative to its target), per object: the mean a policy might average to
     grasps: dict[str, list[np.ndarray]] = {}
     demo_depth: dict[str, list[float]] = {}  # and how close the demonstrations' hands come to the target
-    for d in demos:
-        truth = load_demo(d)
+    truths = {d: load_demo(d) for d in demos}  # read once: the grasp statistics and the trials use them
+    for d, truth in truths.items():
         g = demo_grasp(truth)
         if g is not None:
             grasps.setdefault(truth.target, []).append(g[1])
@@ -157,7 +157,7 @@ def main() -> None:
         grip_s: list[float] = []
         for i in idx:
             d = demos[i]
-            demo = load_demo(d)
+            demo = truths[d]
             if mode == "replay":
                 r = replay_demo(d, DeployConfig(resolution=(64, 36)), speed=args.policy_fps / demo.fps)
             else:

@@ -642,7 +642,9 @@ def train_parallel(arrays: Mapping[str, np.ndarray], out_dir: str | Path, *, pro
         raise ConfigError(f"train_parallel: processes must be >= 1, got {processes}")
     if processes == 1:
         return train(arrays, out_dir, progress=progress, **kw)
+    import shutil
     import socket
+    import tempfile
 
     import torch
     import torch.multiprocessing as mp
@@ -650,9 +652,6 @@ def train_parallel(arrays: Mapping[str, np.ndarray], out_dir: str | Path, *, pro
     if torch.cuda.is_available() and processes > torch.cuda.device_count():
         raise ConfigError(f"train_parallel: {processes} processes, but this machine has "
                           f"{torch.cuda.device_count()} GPUs (one process per GPU)")
-    import shutil
-    import tempfile
-
     with socket.socket() as sock:  # a free port for the process group's rendezvous
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
@@ -675,6 +674,8 @@ def train_parallel(arrays: Mapping[str, np.ndarray], out_dir: str | Path, *, pro
 
 def _await_ranks(run, queue, progress) -> tuple:
     """Wait for the spawned ranks, passing rank 0's progress on; its (config, metrics, history)."""
+    import torch.multiprocessing as mp
+
     done = None
 
     def drain():
@@ -685,8 +686,6 @@ def _await_ranks(run, queue, progress) -> tuple:
                 progress(msg[1], msg[2])
             elif msg[0] == "done":
                 done = msg[1:]
-
-    import torch.multiprocessing as mp
 
     try:
         while not run.join(timeout=0.25):
