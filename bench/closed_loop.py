@@ -19,7 +19,10 @@ approach), the six keypoints the policy commanded, relative to the target, again
 mean grasp of all the demonstrations of that object in `--demos` (`..._to_mean_mm`): a policy that
 averages between demonstrations sits nearer the mean than its own scene's demonstration. Their settings
 carry when each trial's grip closed (`grip_s`) and, per object, how close the plan's thumb-index midpoint
-came to the target against the demonstrations' (to a second past their grasp). `--trace DIR`
+came to the target against the demonstrations' (to a second past their grasp). What held each carried
+object (`closed_loop_carry_kept_<mode>`, the fraction of lifted objects not lost on the way; see `carry`):
+which parts of the hand touched it, and, where it was lost, when, how fast the wrist moved and how far
+the plan and the robot had opened the hand. `--trace DIR`
 keeps each trial's per-step trace (`run_trial(trace=True)`) as DIR/<mode>/<episode>.npz.
 
     python bench/closed_loop.py --ckpt POLICY --demos DIR [--modes replay,fk,...] [--episodes 0,1,2]
@@ -103,6 +106,57 @@ def trial_grasp(trace: dict, site: str = "commanded") -> tuple[int, np.ndarray, 
     return s, rel[s], False
 
 
+PARTS = ("thumb", "index", "middle", "ring", "pinky", "palm")
+
+
+def aperture(keypoints: np.ndarray) -> np.ndarray:
+    """(T,) the mean distance of the four fingertips from the thumb tip, metres ((T, 6, 3) keypoints)."""
+    return np.linalg.norm(keypoints[:, 2:6] - keypoints[:, 1:2], axis=-1).mean(-1)
+
+
+def carry(trace: dict, moved_m: float = 0.10, slip_m: float = 0.03) -> dict | None:
+    """What held the target in a trial's carry, from its trace; None if it was never carried.
+
+    Carried: the target moved `moved_m` from where it stood. The hold starts at the first step the target
+    has moved 2 cm, with the target's offset from the robot's wrist then as the grasp; the object is lost
+    at the first later step it sits `slip_m` from that offset while the grip bits still hold the thumb and
+    a finger (a release over the bowl opens the bits first). Returns, over the hold up to the loss (or its
+    end): the fraction of steps each part of the hand touched the target, the fraction with the thumb
+    opposing a finger, the wrist's median speed; at the loss, its time, the wrist's speed, and how far the
+    plan's and the robot's apertures (`aperture`) opened from the grasp."""
+    tgt = np.asarray(trace["target"], np.float64)
+    moved = np.linalg.norm(tgt - tgt[0], axis=1)
+    if moved.max() < moved_m:
+        return None
+    rob = np.asarray(trace["robot"], np.float64)
+    cmd = np.asarray(trace["commanded"], np.float64)
+    touch = np.asarray(trace["touch"]) > 0
+    g = np.asarray(trace["grip"]) > 0
+    t = np.asarray(trace["t"], np.float64)
+    s0 = int(np.flatnonzero(moved > 0.02)[0])
+    rel = tgt - rob[:, 0]
+    slip = np.linalg.norm(rel - rel[s0], axis=1)
+    opposed_bits = g[:, 0] & g[:, 1:].any(1)
+    after = np.arange(len(t)) > s0
+    lost = np.flatnonzero(after & (slip > slip_m) & opposed_bits)
+    released = np.flatnonzero(after & ~opposed_bits)
+    s1 = int(lost[0]) if len(lost) and (not len(released) or lost[0] < released[0]) else None
+    end = s1 if s1 is not None else (int(released[0]) if len(released) else len(t))
+    hold = slice(s0, max(end, s0 + 1))
+    speed = np.r_[0.0, np.linalg.norm(np.diff(rob[:, 0], axis=0), axis=1) / np.diff(t)]
+    out = dict(start_s=round(float(t[s0]), 2), hold_s=round(float(t[end - 1] - t[s0]) if end > s0 else 0.0, 2),
+               touch={p: round(float(touch[hold, k].mean()), 2) for k, p in enumerate(PARTS)},
+               opposed=round(float((touch[hold, 0] & touch[hold, 1:5].any(1)).mean()), 2),
+               wrist_speed_median=round(float(np.median(speed[hold])), 3), lost=s1 is not None)
+    if s1 is not None:
+        before = slice(max(s0, s1 - 20), s1 + 1)  # the second before the loss
+        out.update(lost_s=round(float(t[s1]), 2), wrist_speed_at_loss=round(float(speed[before].max()), 3),
+                   touch_before_loss={p: round(float(touch[before, k].mean()), 2) for k, p in enumerate(PARTS)},
+                   plan_opened_mm=round(float((aperture(cmd[s1:s1 + 1]) - aperture(cmd[s0:s0 + 1]))[0] * 1e3), 1),
+                   robot_opened_mm=round(float((aperture(rob[s1:s1 + 1]) - aperture(rob[s0:s0 + 1]))[0] * 1e3), 1))
+    return out
+
+
 def main() -> None:
     ap = parser(__doc__.split("\n\n")[0])
     ap.add_argument("--ckpt", help="the policy (policy.safetensors or its folder)")
@@ -114,6 +168,8 @@ def main() -> None:
     ap.add_argument("--timeout", type=float, default=30.0)
     ap.add_argument("--hand-history", choices=("fk", "commanded", "fk+residual"), default="fk",
                     help="the hand token of the teacher-obs and oracle-contacts modes between the demonstration's (default fk)")
+    ap.add_argument("--grip-latch", action="store_true", help="a holding finger does not open under the plan "
+                    "(DeployConfig.grip_latch)")
     ap.add_argument("--contact-threshold", type=float, default=0.5,
                     help="grip bit: the predicted contact probability above this (DeployConfig.contact_threshold)")
     ap.add_argument("--trace", help="keep each closed-loop trial's per-step trace here (DIR/<mode>/<episode>.npz)")
@@ -155,6 +211,7 @@ def main() -> None:
         reasons, offsets, to_mean, closed, lag = [], [], [], [], []
         depth: dict[str, list[float]] = {}  # per object: the plan's closest approach (mm)
         grip_s: list[float] = []
+        carries: dict[str, dict] = {}  # per carried trial: what held the target (see `carry`)
         for i in idx:
             d = demos[i]
             demo = truths[d]
@@ -164,7 +221,7 @@ def main() -> None:
                 hh = mode if mode in ("commanded", "fk+residual") else "fk" if mode == "fk" else args.hand_history
                 cfg = DeployConfig(timeout_s=args.timeout, policy_fps=args.policy_fps, perception="depth",
                                    observe="target", resolution=res, hand_history=hh,
-                                   contact_threshold=args.contact_threshold)
+                                   contact_threshold=args.contact_threshold, grip_latch=args.grip_latch)
                 env = env_for_demo(demo, res)
                 try:
                     r = run_trial(DemoClock(runner, env, demo, mode, args.policy_fps), env, cfg, seed=0, trace=True)
@@ -185,6 +242,9 @@ def main() -> None:
                     grip_s.append(round(float(r.trace["t"][s]), 2))
                     depth.setdefault(demo.target, []).append(
                         closest_approach(r.trace["commanded"], r.trace["target"]) * 1e3)
+                c = carry(r.trace)
+                if c is not None:
+                    carries[d.name] = {"object": demo.target, "success": bool(r.success), **c}
             per.setdefault(demo.target, []).append(bool(r.success))
             reasons.append(f"{d.name}: {r.reason}")
             note(f"{mode} {d.name}: {r.reason}")
@@ -194,9 +254,24 @@ def main() -> None:
                "reaches the replay's (the loop keeps what the policy learnt)", successes=ok, trials=n,
                per_object={o: [sum(v), len(v)] for o, v in per.items()}, ckpt=Path(args.ckpt).name,
                resolution=list(res), policy_fps=args.policy_fps, timeout_s=args.timeout, hand_history=args.hand_history,
-               contact_threshold=args.contact_threshold,
+               contact_threshold=args.contact_threshold, grip_latch=args.grip_latch,
                s_per_trial=round((time.perf_counter() - t0) / n, 1), load_avg_start=round(load, 2),
                reasons=reasons)
+        if carries:
+            kept = [c for c in carries.values() if not c["lost"]]
+            lost = [c for c in carries.values() if c["lost"]]
+
+            def mean_touch(cs, key="touch"):
+                return {p: round(float(np.mean([c[key][p] for c in cs])), 2) for p in PARTS} if cs else {}
+
+            figure(f"closed_loop_carry_kept_{mode}", round(len(kept) / len(carries), 4), "fraction",
+                   "1: what the hand lifts it carries to the bowl", carried=len(carries), lost=len(lost),
+                   placed=sum(c["success"] for c in carries.values()),
+                   touch_kept=mean_touch(kept), touch_lost=mean_touch(lost),
+                   touch_before_loss=mean_touch(lost, "touch_before_loss"),
+                   opposed_kept=round(float(np.mean([c["opposed"] for c in kept])), 2) if kept else None,
+                   opposed_lost=round(float(np.mean([c["opposed"] for c in lost])), 2) if lost else None,
+                   per_trial=carries, ckpt=Path(args.ckpt).name, load_avg_start=round(load, 2))
         if offsets:
             common = dict(trials=len(offsets), per_trial=[round(v, 1) for v in offsets],
                           grip_closed_fraction=round(float(np.mean(closed)), 3),

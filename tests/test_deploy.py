@@ -102,7 +102,7 @@ def test_trace_keeps_each_control_steps_command_robot_and_target():
     assert plain.trace is None and (res.steps, res.closest_mm) == (plain.steps, plain.closest_mm)  # tracing changes nothing
     tr = res.trace
     assert {k: v.shape for k, v in tr.items()} == {"commanded": (10, 6, 3), "robot": (10, 6, 3), "target": (10, 3),
-                                                   "grip": (10, 5), "t": (10,)}
+                                                   "grip": (10, 5), "touch": (10, 6), "t": (10,)}
     np.testing.assert_allclose(tr["t"], np.arange(1, 11) * 0.05, atol=1e-6)
     np.testing.assert_allclose(tr["robot"][-1], env.keypoints(), atol=1e-6)
     ball = W.to_cam(env.T_cam_from_mj, W.object_position(env.model, env.data, env.target)[None])[0]
@@ -200,6 +200,8 @@ def test_camera_frame_keypoints_map_onto_the_robot_model():
     # and the IK of those keypoints from rest lands on them
     q = robot.ik.solve(transform_points(robot.T_base_from_cam, env.keypoints()), kin.rest)
     assert robot.ik.last_residual.max() < 1e-3
+    # the config's grip latch reaches the force injector
+    assert not robot.inject.latch and _Robot(env, DeployConfig(resolution=RES, grip_latch=True), kin).inject.latch
 
 
 def test_home_moves_the_robot_to_the_start_keypoints():

@@ -49,6 +49,30 @@ def test_ramp_is_continuous_and_reaches_the_offset(robot):
     assert np.all(offset[-1] == 0)  # ramped fully out
 
 
+def test_latch_keeps_a_holding_finger_from_opening_and_ramps_out(robot):
+    dt = 0.05
+    joints = robot.actuated_joints
+    i, r = joints.index("index_prox"), joints.index("ring_prox")
+    on, off = np.array([0, 1, 0, 0, 0], bool), np.zeros(5, bool)
+    plan = np.full((40, len(joints)), 0.2)
+    plan[10:20, i] = np.linspace(0.2, -0.3, 10)  # the plan opens the index while its bit holds
+    plan[10:20, r] = np.linspace(0.2, -0.3, 10)  # and the ring, whose bit is off
+    bits = [on] * 25 + [off] * 15
+    plain, latched = ForceInjector(robot, dt), ForceInjector(robot, dt, latch=True)
+    a = np.stack([plain.update_bits(b, q) for b, q in zip(bits, plan)])
+    b = np.stack([latched.update_bits(b, q) for b, q in zip(bits, plan)])
+    held = b[9, i]
+    assert held == pytest.approx(0.2 + 0.25)  # ramped in fully by then
+    assert np.all(b[9:25, i] >= held - 1e-12) and a[19, i] < held - 0.4  # latched: never opens; plain: follows
+    np.testing.assert_array_equal(a[:, r], b[:, r])  # a finger without its bit is not latched
+    np.testing.assert_allclose(a[:10], b[:10])  # closing with the plan: the same targets
+    # the bit goes off: the latch ramps out with the offset (no jump), down to the plain plan
+    step = np.abs(np.diff(b[24:, i]))
+    assert step.max() <= 0.5 * 1.5 * dt / robot.ramp_time_s + 1e-9 and b[-1, i] == pytest.approx(plan[-1, i])
+    latched.reset()
+    np.testing.assert_allclose(latched.update_bits(on, plan[0]), ForceInjector(robot, dt).update_bits(on, plan[0]))
+
+
 def test_threshold_applies_to_the_sigmoid(robot):
     inj = ForceInjector(robot, 0.05, threshold=0.8)
     p = np.array([0.7, 0.85, 0.5, 0.95, 0.1])

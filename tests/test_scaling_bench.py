@@ -85,6 +85,43 @@ def test_grasps_of_a_demonstration_and_a_trace():
     assert closest_approach(robot, np.zeros((4, 3))) == pytest.approx(1.0)
 
 
+def _carried(lose_at: int | None, open_at: int) -> dict:
+    """A trace: the hand grips the target at step 5 and lifts it 0.01 m per step; the target stays in the hand
+    until `lose_at` (then it stays where it is) and the grip bits open at `open_at`."""
+    n = 40
+    t = np.arange(1, n + 1) * 0.05
+    robot = np.zeros((n, 6, 3))
+    robot[:, 2:6, 0] = 0.05  # fingertips 5 cm from the thumb
+    robot[:, :, 2] = np.clip(np.arange(n) - 5, 0, None)[:, None] * 0.01
+    target = robot[:, 0].copy() + [0.0, 0.0, 0.02]
+    target[:6, 2] = 0.02
+    if lose_at is not None:
+        target[lose_at:] = target[lose_at - 1]
+    grip = np.zeros((n, 5), np.uint8)
+    grip[5:open_at, :3] = 1
+    touch = np.zeros((n, 6), np.uint8)
+    touch[5:open_at if lose_at is None else lose_at, [0, 1]] = 1
+    commanded = robot.copy()
+    commanded[30:, 2:6, 0] = 0.07  # the plan opens the hand 2 cm from step 30
+    return dict(commanded=commanded, robot=robot, target=target, grip=grip, touch=touch, t=t)
+
+
+def test_carry_tells_an_object_lost_in_the_hand_from_a_release():
+    sys.path.insert(0, str(ROOT))
+    from bench.closed_loop import aperture, carry
+
+    assert aperture(np.ones((2, 6, 3)))[0] == pytest.approx(0.0)
+    kept = carry(_carried(None, 35))
+    assert not kept["lost"] and kept["opposed"] == pytest.approx(1.0) and kept["touch"]["middle"] == 0.0
+    assert kept["wrist_speed_median"] == pytest.approx(0.2, abs=1e-6)  # 1 cm per 50 ms step
+    lost = carry(_carried(32, 38))
+    # the target stops rising at step 32 (1.65 s) while the bits still hold: lost once 3 cm from the hand
+    assert lost["lost"] and 1.75 - 1e-6 <= lost["lost_s"] <= 1.8 + 1e-6
+    assert lost["plan_opened_mm"] == pytest.approx(20.0) and lost["robot_opened_mm"] == pytest.approx(0.0)
+    assert lost["touch_before_loss"]["thumb"] < 1.0 and lost["touch"]["index"] > 0.5
+    assert carry({**_carried(None, 35), "target": np.zeros((40, 3))}) is None  # never moved: not carried
+
+
 def test_nested_sets_take_episodes_in_index_order_not_by_name(tmp_path):
     sys.path.insert(0, str(ROOT))
     from bench.scaling import episode_index

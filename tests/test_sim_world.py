@@ -123,7 +123,22 @@ def test_oracle_picks_and_places_the_ball():
     from dppipe.sim.oracle import run_oracle
 
     env = RobotEnv("pick-place", "ball", cell=0, seed=0, resolution=(32, 18))
+    step, seen = env.step, []
+
+    def logged(ctrl, *a, **k):  # which parts of the hand touch the ball, and how high it is, per control step
+        out = step(ctrl, *a, **k)
+        seen.append((env.touching(), W.object_position(env.model, env.data, "ball")[2]))
+        return out
+
+    env.step = logged
+    z0 = W.object_position(env.model, env.data, "ball")[2]
     assert run_oracle(env)
+    touch = np.array([t for t, _ in seen])
+    up = np.array([z - z0 > 0.05 for _, z in seen])
+    assert touch.shape[1] == 6 and not touch[0].any()  # nothing touches it before the reach
+    # carried 5 cm above the table: held between the thumb and at least one finger (an opposed grasp)
+    held = touch[up][:, 0] & touch[up][:, 1:5].any(1)
+    assert up.sum() > 20 and held.mean() > 0.8
 
 
 @pytest.mark.parametrize("obj,seed,cell,across", [("box", 0, 0, False), ("box", 1, 2, True), ("towel", 0, 0, False)])

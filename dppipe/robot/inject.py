@@ -16,6 +16,13 @@ Per finger f, with a ramp state s_f in [0, 1]:
 
 A bit that flips mid-ramp reverses from where the ramp is, so the level never jumps: per control step
 each joint target moves by at most 1.5 * |offset| * dt / ramp_time_s.
+
+With `latch`, a finger that holds does not open under the plan: while its bit stays on, each of its joints
+keeps the most closed target (IK + offset, closed in the offset's direction) it has had since the bit came
+on, weighted by the same level, so the latch ramps out with the offset when the bit goes off:
+
+    held_j   = the most closed (q_j + level_f offset_j) while bit_f has been on, kept while level_f > 0
+    q_target = (1 - level_f) (q + level_f offset_f) + level_f held_j   where held_j is more closed
 """
 
 from __future__ import annotations
@@ -63,6 +70,7 @@ class ForceInjector:
         ramp_time_s: float | None = None,
         lower: np.ndarray | None = None,
         upper: np.ndarray | None = None,
+        latch: bool = False,
     ):
         from dppipe.robot.kinematics import RobotKinematics
 
@@ -90,6 +98,11 @@ class ForceInjector:
         self.upper = np.full(n, np.inf) if upper is None else np.asarray(upper, dtype=np.float64)
         self._s = np.zeros(len(FINGERS))
         self._bits = np.zeros(len(FINGERS), dtype=bool)
+        self.latch = bool(latch)
+        # per joint: the closing direction (sign of its finger's offset) and the finger it belongs to
+        self._dir = np.sign(self.offsets.sum(0))
+        self._finger = np.where(self.offsets.any(0), np.abs(self.offsets).argmax(0), -1)
+        self._held = np.full(n, np.nan)  # per joint: the most closed target while its finger holds
 
     @property
     def joint_names(self) -> list[str]:
@@ -108,6 +121,7 @@ class ForceInjector:
     def reset(self) -> None:
         self._s[:] = 0.0
         self._bits[:] = False
+        self._held[:] = np.nan
 
     def grip_bits(self, contact_logits: np.ndarray) -> np.ndarray:
         logits = np.asarray(contact_logits, dtype=np.float64)
@@ -132,7 +146,17 @@ class ForceInjector:
             )
         self._bits = grip.copy()
         self._s = np.clip(self._s + np.where(grip, 1.0, -1.0) * self.dt / self.ramp_time_s, 0.0, 1.0)
-        return np.clip(q + self.levels @ self.offsets, self.lower, self.upper)
+        out = q + self.levels @ self.offsets
+        if self.latch:
+            f, on = self._finger, self._finger >= 0
+            holding, level = np.zeros(len(out), bool), np.zeros(len(out))
+            holding[on], level[on] = grip[f[on]], self.levels[f[on]]
+            closed = self._dir * out
+            self._held = np.where(holding, np.fmax(self._held, closed), self._held)  # fmax: nan takes `closed`
+            self._held[level <= 0] = np.nan  # a finger whose offset has ramped out forgets its hold
+            gap = np.where(np.isnan(self._held), 0.0, np.maximum(0.0, self._held - closed))
+            out = out + level * self._dir * gap
+        return np.clip(out, self.lower, self.upper)
 
 
 def inject_sequence(robot, q: np.ndarray, grip: np.ndarray, dt: float, **kwargs) -> np.ndarray:

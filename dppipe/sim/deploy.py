@@ -98,6 +98,10 @@ class DeployConfig(Frozen):
 
     # --- robot ---
     contact_threshold: float = Field(0.5, gt=0, lt=1, description="Grip bit: the predicted contact probability above this.")
+    grip_latch: bool = Field(
+        False, description="While a finger's grip bit stays on, its joints keep the most closed target they have had "
+        "since the bit came on (ForceInjector latch): the plan cannot open a holding finger; it ramps out with the "
+        "closing offset when the bit goes off.")
     ik_iterations: int = Field(50, ge=1, description="Online IK: first-phase iterations per control step (warm-started).")
     ik_polish_iterations: int = Field(25, ge=0, description="Online IK: second-phase iterations.")
     ik_stall_iterations: int = Field(
@@ -477,7 +481,8 @@ class TrialResult:
     lift_mm: float = float("nan")  # the target's largest rise above its start height
     # with `trace`: per control step, camera frame, `commanded` (N, 6, 3) the keypoint targets sent to IK,
     # `robot` (N, 6, 3) the robot's keypoints after the step, `target` (N, 3) the target object's origin,
-    # `grip` (N, 5) the grip bits, `t` (N,) seconds (joint-space policies: `commanded` holds joint targets)
+    # `grip` (N, 5) the grip bits, `touch` (N, 6) which of thumb..pinky and the palm touch the target,
+    # `t` (N,) seconds (joint-space policies: `commanded` holds joint targets)
     trace: dict | None = None
 
 
@@ -496,7 +501,7 @@ class _Robot:
         self.kin = kin
         self.T_base_from_cam = kin.T_base_from_camera(env.camera.T_mj_from_cam())
         self.ik = MujocoIK(kin, cfg.ik_config())
-        self.inject = ForceInjector(kin, dt=1.0 / CONTROL_HZ, threshold=cfg.contact_threshold)
+        self.inject = ForceInjector(kin, dt=1.0 / CONTROL_HZ, threshold=cfg.contact_threshold, latch=cfg.grip_latch)
         self.q = env.qpos()
         self.residuals: list[float] = []
         self.errors: list[float] = []
@@ -638,7 +643,7 @@ def run_trial(policy, env, cfg: DeployConfig = DeployConfig(), *, seed: int = 0,
     origin = None  # a target-frame policy's origin, from the first observation
     z0 = float(W.object_position(env.model, env.data, env.target)[2])
     closest, lift = np.inf, 0.0
-    log: dict[str, list] | None = {k: [] for k in ("commanded", "robot", "target", "grip", "t")} if trace else None
+    log: dict[str, list] | None = {k: [] for k in ("commanded", "robot", "target", "grip", "touch", "t")} if trace else None
     for step in range(n_steps):
         t = step * dt
         current = chunks[-1] if chunks else None
@@ -690,7 +695,7 @@ def run_trial(policy, env, cfg: DeployConfig = DeployConfig(), *, seed: int = 0,
         lift = max(lift, float(p_obj[2]) - z0)
         if log is not None:
             for k, v in (("commanded", target), ("robot", kp), ("target", p_cam), ("grip", robot.inject.grip),
-                         ("t", t + dt)):
+                         ("touch", env.touching()), ("t", t + dt)):
                 log[k].append(np.array(v, np.float32))
         if record:
             frames.append(env.render_stereo()[0])

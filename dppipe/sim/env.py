@@ -81,7 +81,57 @@ class RobotEnv:
                                        max_speed=np.array([3.0 if j in arm else np.inf for j in self.actuated_joints]))
         self._renderer = None
         self._geoms = W.object_geoms(m, self.object_names)
+        self._target_geoms = set(self._geoms[0].tolist())
+        self._part = self._hand_parts()
         self.reset()
+
+    def _hand_parts(self) -> np.ndarray:
+        """Per body: 0-4 the finger (thumb..pinky) whose chain holds it (the bodies between the palm and that
+        fingertip's keypoint site), 5 the palm and any other link under the wrist site's body, -1 elsewhere."""
+        m = self.model
+        part = np.full(m.nbody, -1, np.int64)
+        palm = int(m.site_bodyid[self._sites[0]])
+
+        def chain(b):
+            out = []
+            while b > 0:
+                out.append(b)
+                b = int(m.body_parentid[b])
+            return out
+
+        above_palm = set(chain(palm)) - {palm}
+        for b in range(1, m.nbody):
+            if palm in chain(b):
+                part[b] = 5
+        for f, s in enumerate(self._sites[1:]):
+            for b in chain(int(m.site_bodyid[s])):
+                if b == palm or b in above_palm:
+                    break
+                part[b] = f
+            # links below the fingertip's body (a distal pad) belong to the finger too
+            tip = int(m.site_bodyid[s])
+            for b in range(1, m.nbody):
+                if tip in chain(b):
+                    part[b] = f
+        return part
+
+    def touching(self) -> np.ndarray:
+        """(6,) bool: which parts of the hand touch the target now, [thumb, index, middle, ring, pinky, palm]."""
+        out = np.zeros(6, bool)
+        d, m = self.data, self.model
+        for i in range(d.ncon):
+            c = d.contact[i]
+            g1, g2 = int(c.geom1), int(c.geom2)
+            if g1 in self._target_geoms:
+                other = g2
+            elif g2 in self._target_geoms:
+                other = g1
+            else:
+                continue
+            k = self._part[m.geom_bodyid[other]]
+            if k >= 0:
+                out[k] = True
+        return out
 
     # -- state ---------------------------------------------------------------------------------------
     def reset(self) -> dict:
