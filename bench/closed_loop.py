@@ -118,9 +118,10 @@ def carry(trace: dict, moved_m: float = 0.10, slip_m: float = 0.03) -> dict | No
     """What held the target in a trial's carry, from its trace; None if it was never carried.
 
     Carried: the target moved `moved_m` from where it stood. The hold starts at the first step the target
-    has moved 2 cm, with the target's offset from the robot's wrist then as the grasp; the object is lost
-    at the first later step it sits `slip_m` from that offset while the grip bits still hold the thumb and
-    a finger (a release over the bowl opens the bits first). Returns, over the hold up to the loss (or its
+    has moved 2 cm; the fingertips touching it then (the thumb if none) hold it. The object is lost at the
+    first later step it is `slip_m` further from every one of them than at the start of the hold, while
+    the grip bits still hold the thumb and a finger (a release over the bowl opens the bits first);
+    distances, so turning the hand with the object in it is no slip. Returns, over the hold up to the loss (or its
     end): the fraction of steps each part of the hand touched the target, the fraction with the thumb
     opposing a finger, the wrist's median speed; at the loss, its time, the wrist's speed, and how far the
     plan's and the robot's apertures (`aperture`) opened from the grasp."""
@@ -134,8 +135,9 @@ def carry(trace: dict, moved_m: float = 0.10, slip_m: float = 0.03) -> dict | No
     g = np.asarray(trace["grip"]) > 0
     t = np.asarray(trace["t"], np.float64)
     s0 = int(np.flatnonzero(moved > 0.02)[0])
-    rel = tgt - rob[:, 0]
-    slip = np.linalg.norm(rel - rel[s0], axis=1)
+    tips = np.flatnonzero(touch[s0, :5]) + 1 if touch[s0, :5].any() else np.array([1])
+    dist = np.linalg.norm(tgt[:, None] - rob[:, tips], axis=-1)  # (T, k) from the holding fingertips
+    slip = (dist - dist[s0]).min(axis=1)
     opposed_bits = g[:, 0] & g[:, 1:].any(1)
     after = np.arange(len(t)) > s0
     lost = np.flatnonzero(after & (slip > slip_m) & opposed_bits)
@@ -168,6 +170,9 @@ def main() -> None:
     ap.add_argument("--timeout", type=float, default=30.0)
     ap.add_argument("--hand-history", choices=("fk", "commanded", "fk+residual"), default="fk",
                     help="the hand token of the teacher-obs and oracle-contacts modes between the demonstration's (default fk)")
+    ap.add_argument("--control", choices=("replan", "ensemble"), default="replan",
+                    help="chunk execution (DeployConfig.control): a new chunk when one is used up, or temporal ensembling")
+    ap.add_argument("--replan-every", type=int, help="control steps between policy calls (DeployConfig.replan_every)")
     ap.add_argument("--grip-latch", action="store_true", help="a holding finger does not open under the plan "
                     "(DeployConfig.grip_latch)")
     ap.add_argument("--contact-threshold", type=float, default=0.5,
@@ -207,6 +212,7 @@ def main() -> None:
     load = os.getloadavg()[0]
     for mode in modes:
         t0 = time.perf_counter()
+        hh = mode if mode in ("commanded", "fk+residual") else "fk" if mode == "fk" else args.hand_history
         per: dict[str, list[bool]] = {}
         reasons, offsets, to_mean, closed, lag = [], [], [], [], []
         depth: dict[str, list[float]] = {}  # per object: the plan's closest approach (mm)
@@ -218,10 +224,10 @@ def main() -> None:
             if mode == "replay":
                 r = replay_demo(d, DeployConfig(resolution=(64, 36)), speed=args.policy_fps / demo.fps)
             else:
-                hh = mode if mode in ("commanded", "fk+residual") else "fk" if mode == "fk" else args.hand_history
                 cfg = DeployConfig(timeout_s=args.timeout, policy_fps=args.policy_fps, perception="depth",
                                    observe="target", resolution=res, hand_history=hh,
-                                   contact_threshold=args.contact_threshold, grip_latch=args.grip_latch)
+                                   contact_threshold=args.contact_threshold, grip_latch=args.grip_latch,
+                                   control=args.control, replan_every=args.replan_every)
                 env = env_for_demo(demo, res)
                 try:
                     r = run_trial(DemoClock(runner, env, demo, mode, args.policy_fps), env, cfg, seed=0, trace=True)
@@ -253,9 +259,9 @@ def main() -> None:
         figure(f"closed_loop_in_scene_success_{mode}", round(ok / n, 4), "fraction",
                "reaches the replay's (the loop keeps what the policy learnt)", successes=ok, trials=n,
                per_object={o: [sum(v), len(v)] for o, v in per.items()}, ckpt=Path(args.ckpt).name,
-               resolution=list(res), policy_fps=args.policy_fps, timeout_s=args.timeout, hand_history=args.hand_history,
-               contact_threshold=args.contact_threshold, grip_latch=args.grip_latch,
-               s_per_trial=round((time.perf_counter() - t0) / n, 1), load_avg_start=round(load, 2),
+               resolution=list(res), policy_fps=args.policy_fps, timeout_s=args.timeout, hand_history=hh,
+               contact_threshold=args.contact_threshold, grip_latch=args.grip_latch, control=args.control,
+               replan_every=args.replan_every, s_per_trial=round((time.perf_counter() - t0) / n, 1), load_avg_start=round(load, 2),
                reasons=reasons)
         if carries:
             kept = [c for c in carries.values() if not c["lost"]]

@@ -93,8 +93,7 @@ def _carried(lose_at: int | None, open_at: int) -> dict:
     robot = np.zeros((n, 6, 3))
     robot[:, 2:6, 0] = 0.05  # fingertips 5 cm from the thumb
     robot[:, :, 2] = np.clip(np.arange(n) - 5, 0, None)[:, None] * 0.01
-    target = robot[:, 0].copy() + [0.0, 0.0, 0.02]
-    target[:6, 2] = 0.02
+    target = robot[:, 0].copy() + [0.0, 0.0, -0.02]  # held 2 cm under the thumb
     if lose_at is not None:
         target[lose_at:] = target[lose_at - 1]
     grip = np.zeros((n, 5), np.uint8)
@@ -115,11 +114,25 @@ def test_carry_tells_an_object_lost_in_the_hand_from_a_release():
     assert not kept["lost"] and kept["opposed"] == pytest.approx(1.0) and kept["touch"]["middle"] == 0.0
     assert kept["wrist_speed_median"] == pytest.approx(0.2, abs=1e-6)  # 1 cm per 50 ms step
     lost = carry(_carried(32, 38))
-    # the target stops rising at step 32 (1.65 s) while the bits still hold: lost once 3 cm from the hand
-    assert lost["lost"] and 1.75 - 1e-6 <= lost["lost_s"] <= 1.8 + 1e-6
+    # the target stops rising at step 32 (1.65 s) while the bits still hold: lost once 3 cm further from
+    # both fingertips that held it (the thumb above it, the index 5 cm aside), at step 36
+    assert lost["lost"] and lost["lost_s"] == pytest.approx(1.85)
     assert lost["plan_opened_mm"] == pytest.approx(20.0) and lost["robot_opened_mm"] == pytest.approx(0.0)
     assert lost["touch_before_loss"]["thumb"] < 1.0 and lost["touch"]["index"] > 0.5
     assert carry({**_carried(None, 35), "target": np.zeros((40, 3))}) is None  # never moved: not carried
+    # the hand turns a quarter turn about its wrist with the object held: the object moves against the
+    # wrist by 5.7 cm, but its distance from each fingertip does not change: no slip
+    tr = _carried(None, 35)
+    tr["target"] += [0.04, 0.0, 0.0]  # held between the fingertips, 4 cm out from the wrist
+    for k in range(10, 40):
+        a = np.pi / 2 * min(1.0, (k - 10) / 10)
+        R = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+        w = tr["robot"][k, 0].copy()
+        tr["robot"][k] = (tr["robot"][k] - w) @ R.T + w
+        tr["target"][k] = (tr["target"][k] - w) @ R.T + w
+    turned = carry(tr)
+    assert np.linalg.norm((tr["target"] - tr["robot"][:, 0])[30] - (tr["target"] - tr["robot"][:, 0])[6]) > 0.05
+    assert turned is not None and not turned["lost"]
 
 
 def test_nested_sets_take_episodes_in_index_order_not_by_name(tmp_path):
