@@ -22,8 +22,11 @@ carry when each trial's grip closed (`grip_s`) and, per object, how close the pl
 came to the target against the demonstrations' (to a second past their grasp). What held each carried
 object (`closed_loop_carry_kept_<mode>`, the fraction of lifted objects not lost on the way; see `carry`):
 which parts of the hand touched it, and, where it was lost, when, how fast the wrist moved and how far
-the plan and the robot had opened the hand. `--trace DIR`
-keeps each trial's per-step trace (`run_trial(trace=True)`) as DIR/<mode>/<episode>.npz.
+the plan and the robot had opened the hand. Where the robot's thumb and index tips sat as the grip closed,
+for every mode, the replay too (`closed_loop_grip_opposed_<mode>`, see `grip_hold`): how often the thumb and
+a finger touched the target together while the bits held, and the thumb and index tips' heights above the
+target's centre in the grip's first second, per object for successes and failures apart. `--trace DIR` keeps each
+trial's per-step trace (`run_trial(trace=True)`, `replay(trace=True)`) as DIR/<mode>/<episode>.npz.
 
     python bench/closed_loop.py --ckpt POLICY --demos DIR [--modes replay,fk,...] [--episodes 0,1,2]
                                 [--resolution 160 90] [--policy-fps 15] [--timeout 30] [--hand-history fk]
@@ -109,6 +112,25 @@ def trial_grasp(trace: dict, site: str = "commanded") -> tuple[int, np.ndarray, 
 PARTS = ("thumb", "index", "middle", "ring", "pinky", "palm")
 
 
+def grip_hold(trace: dict, window_s: float = 1.0) -> dict | None:
+    """Where the robot's thumb and index tips sit as the grip closes, from a trial's trace; None if the grip
+    bits never held the thumb and a finger. Heights (metres, along the trace's `up`) above the target's
+    origin, medians over the first `window_s` seconds of that grip; `opposed`: the fraction of the steps
+    whose bits hold the thumb and a finger in which the thumb and a finger touch the target together."""
+    g = np.asarray(trace["grip"]) > 0
+    on = g[:, 0] & g[:, 1:].any(1)
+    if not on.any():
+        return None
+    t = np.asarray(trace["t"], np.float64)
+    s0 = int(np.flatnonzero(on)[0])
+    w = on & (t >= t[s0]) & (t < t[s0] + window_s)
+    h = (np.asarray(trace["robot"], np.float64)[:, 1:3] - np.asarray(trace["target"], np.float64)[:, None]) @ trace["up"]
+    touch = np.asarray(trace["touch"]) > 0
+    return {"thumb_m": float(np.median(h[w, 0])), "index_m": float(np.median(h[w, 1])),
+            "opposed": float((touch[on, 0] & touch[on, 1:5].any(1)).mean())}
+
+
+
 def aperture(keypoints: np.ndarray) -> np.ndarray:
     """(T,) the mean distance of the four fingertips from the thumb tip, metres ((T, 6, 3) keypoints)."""
     return np.linalg.norm(keypoints[:, 2:6] - keypoints[:, 1:2], axis=-1).mean(-1)
@@ -173,6 +195,8 @@ def main() -> None:
     ap.add_argument("--control", choices=("replan", "ensemble"), default="replan",
                     help="chunk execution (DeployConfig.control): a new chunk when one is used up, or temporal ensembling")
     ap.add_argument("--replan-every", type=int, help="control steps between policy calls (DeployConfig.replan_every)")
+    ap.add_argument("--grip-gate", type=float, help="metres: a finger's grip bit comes on only with its fingertip this "
+                    "near the target's observed points (DeployConfig.grip_gate_m)")
     ap.add_argument("--grip-latch", action="store_true", help="a holding finger does not open under the plan "
                     "(DeployConfig.grip_latch)")
     ap.add_argument("--contact-threshold", type=float, default=0.5,
@@ -218,25 +242,22 @@ def main() -> None:
         depth: dict[str, list[float]] = {}  # per object: the plan's closest approach (mm)
         grip_s: list[float] = []
         carries: dict[str, dict] = {}  # per carried trial: what held the target (see `carry`)
+        holds: dict[str, dict] = {}  # per gripping trial: where thumb and index sat as it closed (`grip_hold`)
         for i in idx:
             d = demos[i]
             demo = truths[d]
             if mode == "replay":
-                r = replay_demo(d, DeployConfig(resolution=(64, 36)), speed=args.policy_fps / demo.fps)
+                r = replay_demo(d, DeployConfig(resolution=(64, 36)), speed=args.policy_fps / demo.fps, trace=True)
             else:
                 cfg = DeployConfig(timeout_s=args.timeout, policy_fps=args.policy_fps, perception="depth",
                                    observe="target", resolution=res, hand_history=hh,
                                    contact_threshold=args.contact_threshold, grip_latch=args.grip_latch,
-                                   control=args.control, replan_every=args.replan_every)
+                                   grip_gate_m=args.grip_gate, control=args.control, replan_every=args.replan_every)
                 env = env_for_demo(demo, res)
                 try:
                     r = run_trial(DemoClock(runner, env, demo, mode, args.policy_fps), env, cfg, seed=0, trace=True)
                 finally:
                     env.close()
-                if args.trace:
-                    out = Path(args.trace) / mode
-                    out.mkdir(parents=True, exist_ok=True)
-                    np.savez(out / f"{d.name}.npz", **r.trace)
                 dg = demo_grasp(demo)
                 if dg is not None and r.trace["commanded"].shape[1:] == (6, 3):  # keypoint policies
                     s, rel, shut = trial_grasp(r.trace)
@@ -248,9 +269,16 @@ def main() -> None:
                     grip_s.append(round(float(r.trace["t"][s]), 2))
                     depth.setdefault(demo.target, []).append(
                         closest_approach(r.trace["commanded"], r.trace["target"]) * 1e3)
-                c = carry(r.trace)
-                if c is not None:
-                    carries[d.name] = {"object": demo.target, "success": bool(r.success), **c}
+            if args.trace:
+                out = Path(args.trace) / mode
+                out.mkdir(parents=True, exist_ok=True)
+                np.savez(out / f"{d.name}.npz", **r.trace)
+            c = carry(r.trace)
+            if c is not None:
+                carries[d.name] = {"object": demo.target, "success": bool(r.success), **c}
+            h = grip_hold(r.trace)
+            if h is not None:
+                holds[d.name] = {"object": demo.target, "success": bool(r.success), **h}
             per.setdefault(demo.target, []).append(bool(r.success))
             reasons.append(f"{d.name}: {r.reason}")
             note(f"{mode} {d.name}: {r.reason}")
@@ -260,7 +288,8 @@ def main() -> None:
                "reaches the replay's (the loop keeps what the policy learnt)", successes=ok, trials=n,
                per_object={o: [sum(v), len(v)] for o, v in per.items()}, ckpt=Path(args.ckpt).name,
                resolution=list(res), policy_fps=args.policy_fps, timeout_s=args.timeout, hand_history=hh,
-               contact_threshold=args.contact_threshold, grip_latch=args.grip_latch, control=args.control,
+               contact_threshold=args.contact_threshold, grip_latch=args.grip_latch, grip_gate_m=args.grip_gate,
+               control=args.control,
                replan_every=args.replan_every, s_per_trial=round((time.perf_counter() - t0) / n, 1), load_avg_start=round(load, 2),
                reasons=reasons)
         if carries:
@@ -278,6 +307,22 @@ def main() -> None:
                    opposed_kept=round(float(np.mean([c["opposed"] for c in kept])), 2) if kept else None,
                    opposed_lost=round(float(np.mean([c["opposed"] for c in lost])), 2) if lost else None,
                    per_trial=carries, ckpt=Path(args.ckpt).name, load_avg_start=round(load, 2))
+        if holds:
+            def summary(hs):
+                return {"trials": len(hs), "index_mm": round(float(np.median([h["index_m"] for h in hs])) * 1e3, 1),
+                        "thumb_mm": round(float(np.median([h["thumb_m"] for h in hs])) * 1e3, 1),
+                        "opposed": round(float(np.median([h["opposed"] for h in hs])), 2)} if hs else None
+
+            by_obj = {o: {k: summary([h for h in holds.values() if h["object"] == o and h["success"] == ok])
+                          for k, ok in (("success", True), ("failure", False))}
+                      for o in sorted({h["object"] for h in holds.values()})}
+            figure(f"closed_loop_grip_opposed_{mode}", round(float(np.median([h["opposed"] for h in holds.values()])), 2),
+                   "fraction", "1: while the grip bits hold, the thumb and a finger touch the target", trials=len(holds),
+                   per_object=by_obj,
+                   per_trial={k: {"object": h["object"], "success": h["success"], "index_mm": round(h["index_m"] * 1e3, 1),
+                                  "thumb_mm": round(h["thumb_m"] * 1e3, 1), "opposed": round(h["opposed"], 2)}
+                              for k, h in holds.items()},
+                   ckpt=Path(args.ckpt).name, load_avg_start=round(load, 2))
         if offsets:
             common = dict(trials=len(offsets), per_trial=[round(v, 1) for v in offsets],
                           grip_closed_fraction=round(float(np.mean(closed)), 3),

@@ -102,7 +102,11 @@ def test_trace_keeps_each_control_steps_command_robot_and_target():
     assert plain.trace is None and (res.steps, res.closest_mm) == (plain.steps, plain.closest_mm)  # tracing changes nothing
     tr = res.trace
     assert {k: v.shape for k, v in tr.items()} == {"commanded": (10, 6, 3), "robot": (10, 6, 3), "target": (10, 3),
-                                                   "grip": (10, 5), "touch": (10, 6), "t": (10,)}
+                                                   "grip": (10, 5), "touch": (10, 6), "t": (10,), "up": (3,)}
+    # heights along `up` differ as the world's z does: the ball against the wrist
+    wrist = env.data.site_xpos[env._sites[0]]
+    ball_z = W.object_position(env.model, env.data, env.target)[2]
+    assert (tr["target"][-1] - tr["robot"][-1, 0]) @ tr["up"] == pytest.approx(ball_z - wrist[2], abs=1e-5)
     np.testing.assert_allclose(tr["t"], np.arange(1, 11) * 0.05, atol=1e-6)
     np.testing.assert_allclose(tr["robot"][-1], env.keypoints(), atol=1e-6)
     ball = W.to_cam(env.T_cam_from_mj, W.object_position(env.model, env.data, env.target)[None])[0]
@@ -228,9 +232,13 @@ def test_replay_follows_reachable_keypoints():
     T = 20
     drift = np.linspace(0, 1, T)[:, None, None] * np.array([0.03, 0.02, 0.0])
     kp = start[None] + drift  # the rest hand slid 3.6 cm, 30 fps
-    res = replay(env, kp, np.zeros((T, 5), np.uint8), fps=30.0, approach_s=0.2, hold_s=0.5)
+    res = replay(env, kp, np.zeros((T, 5), np.uint8), fps=30.0, approach_s=0.2, hold_s=0.5, trace=True)
     assert res.reason in ("demo-end", "success") and res.ik_residual_mm < 2.0
     assert np.linalg.norm(env.keypoints()[0] - kp[-1, 0]) < 0.01  # the wrist got there
+    tr = res.trace  # the run's log as run_trial keeps it: every control step, the last one where the robot is
+    assert len(tr["t"]) == res.steps and tr["robot"].shape == (res.steps, 6, 3) and not tr["grip"].any()
+    np.testing.assert_allclose(tr["robot"][-1], env.keypoints(), atol=1e-6)
+    np.testing.assert_allclose(tr["commanded"][-1], kp[-1], atol=1e-6)  # the hold keeps the last frame
     with pytest.raises(ConfigError, match="replay: keypoints must be"):
         replay(env, kp[:, :5], np.zeros((T, 5)), fps=30.0)
 
@@ -437,3 +445,45 @@ def test_evaluation_progress_figures():
                     closest_mm=np.array([10, 30, 50, 200], np.float32), lift_mm=np.array([0, 20, 21, 90], np.float32))
     assert ev.progress() == {"closest_mm_median": 40.0, "lifted_20mm_fraction": 0.5}
     assert ev.progress(lifted_mm=5.0)["lifted_20mm_fraction"] == 0.75
+
+
+def test_grip_gate_lets_a_finger_close_only_near_the_seen_object_and_holds_it():
+    from dppipe.sim.deploy import GripGate
+
+    gate = GripGate(0.03)
+    on = np.ones(5, bool)
+    tips = np.zeros((5, 3))
+    tips[:, 0] = [0.02, 0.05, 0.10, 0.10, 0.10]  # thumb 2 cm and index 5 cm from the point at the origin
+    assert not gate(on, tips).any()  # nothing seen yet: nothing is near
+    pts = np.full((4, 3), np.nan)
+    pts[0] = 0.0
+    gate.observe(pts)
+    assert gate(on, tips).tolist() == [True, False, False, False, False]
+    gate.observe(np.full((4, 3), np.nan))  # the hand hides the object: the last points stay
+    tips[1, 0] = 0.025
+    assert gate(on, tips).tolist() == [True, True, False, False, False]
+    # once passed, a finger's bit follows the policy's while it stays on, wherever the object went ...
+    gate.observe(np.array([[1.0, 1.0, 1.0]]))
+    assert gate(on, tips).tolist() == [True, True, False, False, False]
+    # ... and a bit the policy turns off has to pass again
+    off_thumb = on.copy()
+    off_thumb[0] = False
+    assert gate(off_thumb, tips).tolist() == [False, True, False, False, False]
+    assert gate(on, tips).tolist() == [False, True, False, False, False]
+
+
+def test_grip_gate_keeps_the_grip_open_in_the_loop_until_the_hand_is_at_the_object():
+    class Gripping(_Recorder):  # predicts contact everywhere, from the first chunk on
+        def predict(self, **kw):
+            ch = super().predict(**kw)
+            ch.contact_prob = np.ones_like(ch.contact_prob)
+            return ch
+
+    grips = {}
+    for gate in (None, 0.01):
+        env = RobotEnv("pick-place", "ball", cell=0, seed=2, resolution=RES)
+        cfg = DeployConfig(timeout_s=0.3, resolution=RES, policy_fps=20.0, start="rest", perception="depth",
+                           observe="target", grip_gate_m=gate)
+        grips[gate] = run_trial(Gripping(), env, cfg, seed=2, trace=True).trace["grip"]
+    assert grips[None][-1].all()  # the policy's bits alone: the hand closes at rest, far from the ball
+    assert not grips[0.01].any()  # gated: no fingertip came within 1 cm of the ball

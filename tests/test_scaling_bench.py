@@ -37,13 +37,23 @@ def test_scaling_bench_smallest_setting_prints_every_figure(tmp_path):
     # bench/closed_loop.py on the same policy and demonstration: the in-scene rate, the grasp offsets, a trace
     ckpt = next((tmp_path / "ckpt").glob("ft-n1-pre0-*"))
     cmd = [sys.executable, str(ROOT / "bench" / "closed_loop.py"), "--ckpt", str(ckpt), "--demos", str(tmp_path / "demos"),
-           "--modes", "fk", "--episodes", "0", "--timeout", "1", "--resolution", "64", "36",
+           "--modes", "fk,replay", "--episodes", "0", "--timeout", "1", "--resolution", "64", "36",
            "--trace", str(tmp_path / "trace")]
     out = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     figs = {d["figure"]: d for d in map(json.loads, out.stdout.splitlines())}
-    assert set(figs) == {"closed_loop_in_scene_success_fk", "closed_loop_grasp_offset_mm_fk",
-                         "closed_loop_grasp_offset_to_mean_mm_fk"}
+    always = {"closed_loop_in_scene_success_fk", "closed_loop_grasp_offset_mm_fk", "closed_loop_grasp_offset_to_mean_mm_fk"}
+    # the grip and carry figures come only where a trial gripped or carried, which a tiny policy may or may not
+    optional = {"closed_loop_grip_opposed_fk", "closed_loop_carry_kept_fk", "closed_loop_carry_kept_replay"}
+    assert always | {"closed_loop_in_scene_success_replay", "closed_loop_grip_opposed_replay"} <= set(figs)
+    assert set(figs) - always - optional == {"closed_loop_in_scene_success_replay", "closed_loop_grip_opposed_replay"}
+    # the replay grips with the demonstration's own contacts: where its thumb and index sat, per object
+    grip = figs["closed_loop_grip_opposed_replay"]
+    assert grip["settings"]["trials"] == 1 and 0.0 <= grip["value"] <= 1.0
+    (obj, split), = grip["settings"]["per_object"].items()
+    ok = figs["closed_loop_in_scene_success_replay"]["value"] == 1.0
+    assert split["success" if ok else "failure"]["trials"] == 1 and split["failure" if ok else "success"] is None
+    assert abs(split["success" if ok else "failure"]["index_mm"]) < 200  # near the target, not the origin
     off = figs["closed_loop_grasp_offset_mm_fk"]
     assert off["settings"]["trials"] == 1 and off["value"] > 0
     # one demonstration per object: the mean grasp is its grasp, so both offsets are the same
@@ -133,6 +143,26 @@ def test_carry_tells_an_object_lost_in_the_hand_from_a_release():
     turned = carry(tr)
     assert np.linalg.norm((tr["target"] - tr["robot"][:, 0])[30] - (tr["target"] - tr["robot"][:, 0])[6]) > 0.05
     assert turned is not None and not turned["lost"]
+
+
+def test_grip_hold_measures_the_pinch_height_along_up_from_the_first_grip():
+    sys.path.insert(0, str(ROOT))
+    from bench.closed_loop import grip_hold
+
+    tr = _carried(None, 35)  # z up in this trace's frame; the grip holds the thumb and a finger from step 5
+    tr["up"] = np.array([0.0, 0.0, 1.0])
+    h = grip_hold(tr)
+    # in the grip's first second (steps 5-24) the hand rises 0-19 cm with the target 2 cm under the thumb
+    assert h["thumb_m"] == pytest.approx(0.02) and h["index_m"] == pytest.approx(0.02)
+    assert h["opposed"] == pytest.approx(1.0)  # thumb and index touch through every gripping step
+    tr["touch"][20:35] = 0  # they let go of it halfway: touched together in half the gripping steps
+    assert grip_hold(tr)["opposed"] == pytest.approx(0.5)
+    down = {**tr, "up": np.array([0.0, 0.0, -1.0])}  # the same trace seen with up the other way
+    assert grip_hold(down)["index_m"] == pytest.approx(-0.02)
+    assert grip_hold({**tr, "grip": np.zeros((40, 5))}) is None  # the grip never closed
+    only_fingers = tr["grip"].copy()
+    only_fingers[:, 0] = 0
+    assert grip_hold({**tr, "grip": only_fingers}) is None  # fingers without the thumb: not a grip
 
 
 def test_nested_sets_take_episodes_in_index_order_not_by_name(tmp_path):

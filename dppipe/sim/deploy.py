@@ -98,6 +98,10 @@ class DeployConfig(Frozen):
 
     # --- robot ---
     contact_threshold: float = Field(0.5, gt=0, lt=1, description="Grip bit: the predicted contact probability above this.")
+    grip_gate_m: float | None = Field(
+        None, gt=0, description="A finger's grip bit comes on only once the robot's fingertip is this close (m) to "
+        "the target's points at the last observation, then stays on while the policy's bit does (GripGate); None: "
+        "the policy's bits alone. Fingers do not close on air before the hand reaches the object.")
     grip_latch: bool = Field(
         False, description="While a finger's grip bit stays on, its joints keep the most closed target they have had "
         "since the bit came on (ForceInjector latch): the plan cannot open a holding finger; it ramps out with the "
@@ -482,7 +486,8 @@ class TrialResult:
     # with `trace`: per control step, camera frame, `commanded` (N, 6, 3) the keypoint targets sent to IK,
     # `robot` (N, 6, 3) the robot's keypoints after the step, `target` (N, 3) the target object's origin,
     # `grip` (N, 5) the grip bits, `touch` (N, 6) which of thumb..pinky and the palm touch the target,
-    # `t` (N,) seconds (joint-space policies: `commanded` holds joint targets)
+    # `t` (N,) seconds, `up` (3,) the world's up direction (joint-space policies: `commanded` holds joint
+    # targets)
     trace: dict | None = None
 
 
@@ -551,6 +556,56 @@ def _target_fell(env) -> bool:
     from dppipe.sim import world as W
 
     return bool(W.object_position(env.model, env.data, env.target)[2] < -0.05)
+
+
+class _Trace:
+    """A trial's per-step log (TrialResult.trace): what was commanded, where the robot and the target went,
+    the grip bits and what touches the target, plus `up` (3,), the world's up direction in the camera frame."""
+
+    KEYS = ("commanded", "robot", "target", "grip", "touch", "t")
+
+    def __init__(self, env):
+        self.env = env
+        self.log: dict[str, list] = {k: [] for k in self.KEYS}
+
+    def add(self, commanded, robot_kp, target_cam, grip, t: float) -> None:
+        for k, v in zip(self.KEYS, (commanded, robot_kp, target_cam, grip, self.env.touching(), t)):
+            self.log[k].append(np.array(v, np.float32))
+
+    def result(self) -> dict:
+        out = {k: np.stack(v) for k, v in self.log.items()}
+        out["up"] = (np.asarray(self.env.T_cam_from_mj)[:3, :3] @ np.array([0.0, 0.0, 1.0])).astype(np.float32)
+        return out
+
+
+class GripGate:
+    """Grip bits that come on only near the object: a finger's bit (thumb..pinky) passes once the robot's
+    fingertip is within `radius_m` of one of the target's observed points, and then stays passed while the
+    policy's bit stays on (the observed points go stale once the object moves with the hand)."""
+
+    def __init__(self, radius_m: float):
+        self.radius = float(radius_m)
+        self.passed = np.zeros(5, bool)
+        self.points = np.zeros((0, 3))
+
+    def observe(self, target_points: np.ndarray) -> None:
+        """The target's points at an observation ((N, 3) camera frame, NaN rows where invalid); an observation
+        without any (the hand hides the object as it closes in) keeps the last points seen."""
+        p = np.asarray(target_points, np.float64).reshape(-1, 3)
+        p = p[np.isfinite(p).all(1)]
+        if len(p):
+            self.points = p
+
+    def __call__(self, bits: np.ndarray, fingertips: np.ndarray) -> np.ndarray:
+        """The policy's bits (5,) and the robot's five fingertips (5, 3) camera frame -> the gated bits."""
+        bits = np.asarray(bits, bool)
+        if len(self.points):
+            d = np.linalg.norm(np.asarray(fingertips, np.float64)[:, None] - self.points[None], axis=-1).min(1)
+            near = d < self.radius
+        else:
+            near = np.zeros(5, bool)  # nothing seen of the target: no finger is near it
+        self.passed = (self.passed | near) & bits
+        return bits & self.passed
 
 
 class _Chunk:
@@ -643,13 +698,17 @@ def run_trial(policy, env, cfg: DeployConfig = DeployConfig(), *, seed: int = 0,
     origin = None  # a target-frame policy's origin, from the first observation
     z0 = float(W.object_position(env.model, env.data, env.target)[2])
     closest, lift = np.inf, 0.0
-    log: dict[str, list] | None = {k: [] for k in ("commanded", "robot", "target", "grip", "touch", "t")} if trace else None
+    log = _Trace(env) if trace else None
+    gate = GripGate(cfg.grip_gate_m) if cfg.grip_gate_m and not joint_space else None
+    kp = env.keypoints()
     for step in range(n_steps):
         t = step * dt
         current = chunks[-1] if chunks else None
         due = current is None or not current.covers(t + dt) or (every is not None and step - last_call >= every)
         if due:
             pts, valid = perceive()
+            if gate is not None:
+                gate.observe(pts[0])  # the target comes first
             # the hand history at the policy's frame spacing (repeat the first frame before the start)
             back = [max(0, step - int(round(k * CONTROL_HZ / step_fps))) for k in range(policy.cfg.n_obs - 1, -1, -1)]
             hand = np.stack([hist_kp[b] for b in back])
@@ -679,7 +738,10 @@ def run_trial(policy, env, cfg: DeployConfig = DeployConfig(), *, seed: int = 0,
         if joint_space:
             ctrl = robot.joint_targets(target)
         else:
-            ctrl = robot.targets(target, bits=None if prob is None else prob > cfg.contact_threshold)
+            bits = None if prob is None else prob > cfg.contact_threshold
+            if gate is not None and bits is not None:
+                bits = gate(bits, kp[1:6])  # the robot's fingertips after the last step
+            ctrl = robot.targets(target, bits=bits)
         env.step(ctrl)
         kp = robot.after_step()
         if commanded:
@@ -694,9 +756,7 @@ def run_trial(policy, env, cfg: DeployConfig = DeployConfig(), *, seed: int = 0,
         closest = min(closest, float(np.linalg.norm(p_cam - kp[1:3].mean(0))))
         lift = max(lift, float(p_obj[2]) - z0)
         if log is not None:
-            for k, v in (("commanded", target), ("robot", kp), ("target", p_cam), ("grip", robot.inject.grip),
-                         ("touch", env.touching()), ("t", t + dt)):
-                log[k].append(np.array(v, np.float32))
+            log.add(target, kp, p_cam, robot.inject.grip, t + dt)
         if record:
             frames.append(env.render_stereo()[0])
         if progress is not None and step % 20 == 0:
@@ -714,7 +774,7 @@ def run_trial(policy, env, cfg: DeployConfig = DeployConfig(), *, seed: int = 0,
     success = reason == "success" or (reason == "timeout" and env.success())
     return TrialResult(bool(success), step + 1, (step + 1) * dt, "success" if success else reason, calls,
                        robot.residual_mm(), robot.tracking_mm(), frames, closest * 1e3, lift * 1e3,
-                       None if log is None else {k: np.stack(v) for k, v in log.items()})
+                       None if log is None else log.result())
 
 
 # --- the protocol ----------------------------------------------------------------------------------------
@@ -821,14 +881,17 @@ def evaluate(policy, protocol: Protocol = Protocol(), cfg: DeployConfig = Deploy
 
 def replay(env, keypoints: np.ndarray, contacts: np.ndarray, fps: float, *, cfg: DeployConfig = DeployConfig(),
            approach_s: float = 1.0, hold_s: float = 2.0, speed: float = 1.0, record: bool = False,
-           kin=None) -> TrialResult:
+           kin=None, trace: bool = False) -> TrialResult:
     """Open loop: a demonstration's six keypoints (T, 6, 3) camera frame and contacts (T, 5), at `fps`,
     through IK and force injection (the ground-truth contact bits as grip bits) on the robot in `env`.
 
     The robot first moves from its rest pose to the demonstration's first keypoints over `approach_s`
     (linearly in keypoint space, hand open), then follows the demonstration at its own speed; after its
     end the last targets are held for `hold_s` and the env's success check decides. Frames where the
-    demonstration's keypoints are NaN hold the previous target. `speed` < 1 plays it slower."""
+    demonstration's keypoints are NaN hold the previous target. `speed` < 1 plays it slower. `trace` keeps
+    the per-step log run_trial keeps (TrialResult.trace), with the demonstration's contacts as the grip."""
+    from dppipe.sim import world as W
+
     if not speed > 0:
         raise ConfigError(f"replay: speed must be > 0, got {speed}")
     kp = np.asarray(keypoints, np.float64)
@@ -852,6 +915,7 @@ def replay(env, keypoints: np.ndarray, contacts: np.ndarray, fps: float, *, cfg:
     n_hold = int(round(hold_s * CONTROL_HZ))
     step = 0
     reason = "demo-end"
+    log = _Trace(env) if trace else None
     for step in range(n_app + n_demo + n_hold):
         if step < n_app:
             s = (step + 1) / n_app
@@ -864,7 +928,10 @@ def replay(env, keypoints: np.ndarray, contacts: np.ndarray, fps: float, *, cfg:
             target = kp[i] if len(kp) == 1 else (1 - a) * kp[i] + a * kp[i + 1]
             bits = c[int(round(f))] > 0
         env.step(robot.targets(target, bits=bits))
-        robot.after_step()
+        got = robot.after_step()
+        if log is not None:
+            p_cam = W.to_cam(env.T_cam_from_mj, W.object_position(env.model, env.data, env.target)[None])[0]
+            log.add(target, got, p_cam, robot.inject.grip, (step + 1) * dt)
         if record:
             frames.append(env.render_stereo()[0])
         if _target_fell(env):
@@ -872,7 +939,7 @@ def replay(env, keypoints: np.ndarray, contacts: np.ndarray, fps: float, *, cfg:
             break
     ok = env.success()
     return TrialResult(bool(ok), step + 1, (step + 1) * dt, "success" if ok else reason, 0, robot.residual_mm(),
-                       robot.tracking_mm(), frames)
+                       robot.tracking_mm(), frames, trace=None if log is None else log.result())
 
 
 # --- replaying a synthesized demonstration ----------------------------------------------------------------
