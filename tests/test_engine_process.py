@@ -19,10 +19,14 @@ from tests.engine_fixtures import make_videos, write_pipeline
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def _env():
+def _env(tmp=None):
+    """The child's environment; with `tmp`, its temporary files (a stage's scratch folder, which a killed
+    process leaves behind) go there instead of the system's temporary folder."""
     env = dict(os.environ)
     env["DPPIPE_PLUGINS"] = "tests.stagelib"
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    if tmp is not None:
+        env["TMPDIR"] = str(tmp)
     return env
 
 
@@ -50,7 +54,7 @@ def test_sigkill_at_random_moments_then_resume(slow_world):
     committed_before: set[str] = set()
     for attempt in range(3):
         ev = tmp_path / f"events{attempt}.jsonl"
-        proc = subprocess.Popen(_cmd("run", pipe, "--store", store_dir, "--events", ev), env=_env(),
+        proc = subprocess.Popen(_cmd("run", pipe, "--store", store_dir, "--events", ev), env=_env(tmp_path),
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=tmp_path)
         # wait until the slow stage is under way, then kill at a random moment inside it
         deadline = time.time() + 60

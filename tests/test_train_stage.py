@@ -138,7 +138,8 @@ def test_a_killed_train_stage_resumes_from_its_state_to_the_same_weights(store_a
     params = {"stage": "pretrain", "steps": 600, "batch_size": 8, "checkpoint_every": 25, "val_samples": 8, **TINY}
     script = ("import sys, torch; torch.set_num_threads(1); from dppipe.store import Store; from dppipe.run import run_stage; "
               f"run_stage(Store(sys.argv[1]), 'train', {params!r}, {{'dataset': sys.argv[2]}})")
-    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    # TMPDIR: the killed process's scratch folder stays under tmp_path, not in the system's temporary folder
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]), TMPDIR=str(tmp_path))
     before = {k for s, k in other.iter_keys("train") if other.exists(s, k)}
     proc = subprocess.Popen([sys.executable, "-c", script, str(other.root), ds], env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
