@@ -100,8 +100,7 @@ def trial_grasp(trace: dict, site: str = "commanded") -> tuple[int, np.ndarray, 
     closest approach of the thumb-index midpoint), the keypoints relative to the target then (`site`
     "commanded": the policy's plan, in the human keypoints' space, so the robot hand's own shape does
     not enter; "robot": the robot's keypoints), and whether the grip bits closed."""
-    g = np.asarray(trace["grip"]) > 0
-    hit = np.flatnonzero(g[:, 0] & g[:, 1:].any(1))
+    hit = np.flatnonzero(opposed(trace["grip"]))
     rel = trace[site] - trace["target"][:, None]
     if len(hit):
         return int(hit[0]), rel[hit[0]], True
@@ -112,23 +111,26 @@ def trial_grasp(trace: dict, site: str = "commanded") -> tuple[int, np.ndarray, 
 PARTS = ("thumb", "index", "middle", "ring", "pinky", "palm")
 
 
+def opposed(flags: np.ndarray) -> np.ndarray:
+    """(T,) bool: the thumb and at least one finger, from per-step grip bits (T, 5) or touching parts (T, 6)."""
+    f = np.asarray(flags) > 0
+    return f[:, 0] & f[:, 1:5].any(1)
+
+
 def grip_hold(trace: dict, window_s: float = 1.0) -> dict | None:
     """Where the robot's thumb and index tips sit as the grip closes, from a trial's trace; None if the grip
     bits never held the thumb and a finger. Heights (metres, along the trace's `up`) above the target's
     origin, medians over the first `window_s` seconds of that grip; `opposed`: the fraction of the steps
     whose bits hold the thumb and a finger in which the thumb and a finger touch the target together."""
-    g = np.asarray(trace["grip"]) > 0
-    on = g[:, 0] & g[:, 1:].any(1)
+    on = opposed(trace["grip"])
     if not on.any():
         return None
     t = np.asarray(trace["t"], np.float64)
     s0 = int(np.flatnonzero(on)[0])
     w = on & (t >= t[s0]) & (t < t[s0] + window_s)
     h = (np.asarray(trace["robot"], np.float64)[:, 1:3] - np.asarray(trace["target"], np.float64)[:, None]) @ trace["up"]
-    touch = np.asarray(trace["touch"]) > 0
     return {"thumb_m": float(np.median(h[w, 0])), "index_m": float(np.median(h[w, 1])),
-            "opposed": float((touch[on, 0] & touch[on, 1:5].any(1)).mean())}
-
+            "opposed": float(opposed(trace["touch"])[on].mean())}
 
 
 def aperture(keypoints: np.ndarray) -> np.ndarray:
@@ -160,7 +162,7 @@ def carry(trace: dict, moved_m: float = 0.10, slip_m: float = 0.03) -> dict | No
     tips = np.flatnonzero(touch[s0, :5]) + 1 if touch[s0, :5].any() else np.array([1])
     dist = np.linalg.norm(tgt[:, None] - rob[:, tips], axis=-1)  # (T, k) from the holding fingertips
     slip = (dist - dist[s0]).min(axis=1)
-    opposed_bits = g[:, 0] & g[:, 1:].any(1)
+    opposed_bits = opposed(g)
     after = np.arange(len(t)) > s0
     lost = np.flatnonzero(after & (slip > slip_m) & opposed_bits)
     released = np.flatnonzero(after & ~opposed_bits)
@@ -170,7 +172,7 @@ def carry(trace: dict, moved_m: float = 0.10, slip_m: float = 0.03) -> dict | No
     speed = np.r_[0.0, np.linalg.norm(np.diff(rob[:, 0], axis=0), axis=1) / np.diff(t)]
     out = dict(start_s=round(float(t[s0]), 2), hold_s=round(float(t[end - 1] - t[s0]) if end > s0 else 0.0, 2),
                touch={p: round(float(touch[hold, k].mean()), 2) for k, p in enumerate(PARTS)},
-               opposed=round(float((touch[hold, 0] & touch[hold, 1:5].any(1)).mean()), 2),
+               opposed=round(float(opposed(touch)[hold].mean()), 2),
                wrist_speed_median=round(float(np.median(speed[hold])), 3), lost=s1 is not None)
     if s1 is not None:
         before = slice(max(s0, s1 - 20), s1 + 1)  # the second before the loss

@@ -118,17 +118,8 @@ class RobotEnv:
     def touching(self) -> np.ndarray:
         """(6,) bool: which parts of the hand touch the target now, [thumb, index, middle, ring, pinky, palm]."""
         out = np.zeros(6, bool)
-        d, m = self.data, self.model
-        for i in range(d.ncon):
-            c = d.contact[i]
-            g1, g2 = int(c.geom1), int(c.geom2)
-            if g1 in self._target_geoms:
-                other = g2
-            elif g2 in self._target_geoms:
-                other = g1
-            else:
-                continue
-            k = self._part[m.geom_bodyid[other]]
+        for other in W.touching_geoms(self.data, self._target_geoms):
+            k = self._part[self.model.geom_bodyid[other]]
             if k >= 0:
                 out[k] = True
         return out

@@ -494,16 +494,7 @@ class Demo:
 
     def contacts(self) -> np.ndarray:
         out = np.zeros(5, np.uint8)
-        d = self.data
-        for i in range(d.ncon):
-            c = d.contact[i]
-            g1, g2 = int(c.geom1), int(c.geom2)
-            if g1 in self.target_geoms:
-                other = g2
-            elif g2 in self.target_geoms:
-                other = g1
-            else:
-                continue
+        for other in W.touching_geoms(self.data, self.target_geoms):
             for f, gs in enumerate(self.finger_geoms):
                 if other in gs:
                     out[f] = 1

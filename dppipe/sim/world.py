@@ -463,6 +463,18 @@ def object_geoms(model, names: list[str]) -> list[np.ndarray]:
     return out
 
 
+def touching_geoms(data, geoms: set[int]) -> list[int]:
+    """The geoms in contact with any of `geoms` now (the other side of each such contact; repeats kept)."""
+    out = []
+    for i in range(data.ncon):
+        g1, g2 = int(data.contact[i].geom1), int(data.contact[i].geom2)
+        if g1 in geoms:
+            out.append(g2)
+        elif g2 in geoms:
+            out.append(g1)
+    return out
+
+
 def _root_of(model, body: int, root: int) -> bool:
     while body > 0:
         if body == root:
