@@ -21,11 +21,14 @@ Figures (one JSON line each):
 - scaling_val_l1_mm_<arch>_<n>: the held-out autoregressive rollout error of the same policy;
 - scaling_pretrain_success_<m>: dpp at the largest set with m pretraining episodes (m = 0: no-pretrain);
 - and the picture (`--plot`, default <work>/scaling.png): success against demonstrations per object, one
-  line per method, Wilson bars, beside the held-out loss.
+  line per method, Wilson bars, beside the held-out loss. `--from-results FILE` trains nothing and draws
+  it from the figures recorded in a results file instead, each setting's training seeds pooled (their
+  own rates as dots), so one picture holds runs made separately.
 
     python bench/scaling.py [--quick] [--work DIR] [--demos 4,20,100] [--archs dpp,no-pretrain]
                             [--pretrain-sizes 0,100,1000] [--trials 1] [--hand-token human|robot]
                             [--hand-history fk|commanded|fk+residual] [--hand-noise 0.05] [--seed 0] [--plot PNG]
+    python bench/scaling.py --from-results bench/results/scaling.jsonl [--where k=v,...] --plot PNG
 """
 
 from __future__ import annotations
@@ -108,21 +111,83 @@ def wilson(k: int, n: int) -> tuple[float, float]:
     return wilson_interval(k, n)
 
 
+DEFAULT_WHERE = "trials_per_cell=6,hand_history=commanded,max_steps=15000"
+
+
+def parse_where(text: str) -> dict:
+    """`key=value,...` over a figure's settings; values read as JSON where they parse (6, 0.15, "x")."""
+    out = {}
+    for item in (x for x in text.split(",") if x.strip()):
+        k, sep, v = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--where: {item!r} is not key=value")
+        try:
+            out[k.strip()] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k.strip()] = v.strip()
+    return out
+
+
+def pooled_rows(path: Path, where: dict) -> list[dict]:
+    """The recorded `scaling_success_<arch>_<n>` figures of `path` (a bench/results JSON-lines file)
+    whose settings match `where`, one row per method, fine-tuning hand noise, weight average (where one
+    was kept) and demonstrations per object: the training seeds' trials pooled (successes and trials
+    summed, Wilson interval of the pool), each seed's own rate kept in `seeds`, the held-out rollout L1
+    their mean. A setting recorded twice with one seed (a rerun) counts once, its newest line."""
+    latest: dict[tuple, dict] = {}
+    for i, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            d = json.loads(line)
+        except json.JSONDecodeError as exc:
+            raise SystemExit(f"{path}:{i}: not a JSON line ({exc.msg})")
+        name, s = d.get("figure", ""), d.get("settings", {})
+        if not name.startswith("scaling_success_") or any(s.get(k) != v for k, v in where.items()):
+            continue
+        arch, n = s.get("arch") or name[len("scaling_success_"):].rsplit("_", 1)[0], s["demos_per_object"]
+        label = f"{arch}, hand noise {s.get('hand_noise_finetune', 0.05):g}" + (f", ema {s['ema']:g}" if s.get("ema") else "")
+        latest[(label, n, s.get("seed") or 0)] = s
+    groups: dict[tuple, list[dict]] = {}
+    for (label, n, seed), s in latest.items():
+        groups.setdefault((label, n), []).append(dict(s, seed=seed))
+    rows = []
+    for (label, n), ss in sorted(groups.items()):
+        k, t = sum(s["successes"] for s in ss), sum(s["trials"] for s in ss)
+        lo, hi = wilson(k, t)
+        vals = [s["val_l1_mm"] for s in ss if s.get("val_l1_mm") is not None]
+        rows.append(dict(arch=label, n=n, successes=k, trials=t, rate=k / t,
+                         ci95=[round(lo, 4), round(hi, 4)], val_l1_mm=float(np.mean(vals)) if vals else None,
+                         seeds={int(s["seed"]): round(s["successes"] / s["trials"], 4) for s in ss}))
+    return rows
+
+
 def plot(rows: list[dict], path: Path) -> None:
+    """Success against demonstrations per object, one line per method (Wilson bars; each training seed's
+    own rate a dot where rows pool several), beside the held-out loss."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(10, 4), dpi=100)
-    for arch in sorted({r["arch"] for r in rows}):
+    lines = sorted({r["arch"] for r in rows})
+    for i, arch in enumerate(lines):
         rs = sorted((r for r in rows if r["arch"] == arch), key=lambda r: r["n"])
-        n = np.array([r["n"] for r in rs], float)
+        dodge = 1.0 + 0.04 * (i - (len(lines) - 1) / 2)  # side by side on the log axis, not on top of each other
+        n = np.array([r["n"] for r in rs], float) * dodge
         p = np.array([r["rate"] for r in rs])
         lo = np.array([r["ci95"][0] for r in rs])
         hi = np.array([r["ci95"][1] for r in rs])
-        ax.errorbar(n, p, yerr=[p - lo, hi - p], marker="o", capsize=4, label=arch)
-        bx.plot(n, [r["val_l1_mm"] for r in rs], marker="o", label=f"{arch} held-out rollout L1")
+        line = ax.errorbar(n, p, yerr=[p - lo, hi - p], marker="o", capsize=4,
+                           label=arch + (" (seeds pooled)" if any(len(r.get("seeds", {})) > 1 for r in rs) else ""))
+        for r in rs:
+            if len(r.get("seeds", {})) > 1:
+                ax.scatter([r["n"] * dodge] * len(r["seeds"]), list(r["seeds"].values()), s=12, alpha=0.5,
+                           color=line.lines[0].get_color())
+        vs = [(r["n"], r["val_l1_mm"]) for r in rs if r.get("val_l1_mm") is not None]
+        if vs:
+            bx.plot(*zip(*vs), marker="o", label=f"{arch} held-out rollout L1")
     ns = sorted({r["n"] for r in rows})
     for a in (ax, bx):
         a.set_xscale("log")
@@ -163,6 +228,8 @@ def main() -> None:
     ap.add_argument("--hand-noise", type=float, default=0.05,
                     help="fine-tuning: std of the noise on the hand input tokens, normalisation units (default 0.05)")
     ap.add_argument("--lr", type=float, default=5e-4)
+    ap.add_argument("--ema", type=float, default=0.0,
+                    help="fine-tuning: decay of the weights' moving average, which is evaluated and kept (0: off)")
     ap.add_argument("--idle-m", type=float, default=0.001,
                     help="metres per frame under which the hand rests: such frames start no sample but a rest's last "
                          "(train idle_m; 0 keeps every frame)")
@@ -183,7 +250,25 @@ def main() -> None:
     ap.add_argument("--synth-workers", type=int, default=os.cpu_count() or 1,
                     help="processes synthesizing demonstrations at once (default: one per core)")
     ap.add_argument("--plot", help="the picture (default <work>/scaling.png)")
+    ap.add_argument("--from-results", metavar="JSONL",
+                    help="train nothing: draw --plot from the scaling_success figures recorded in this file "
+                         "(bench/results/scaling.jsonl), training seeds pooled, and print the pooled rows")
+    ap.add_argument("--where", default=DEFAULT_WHERE,
+                    help=f"with --from-results: settings a figure must have, key=value,... (default {DEFAULT_WHERE})")
     args = ap.parse_args()
+    if args.from_results:
+        src = Path(args.from_results)
+        if not src.is_file():
+            raise SystemExit(f"--from-results: {src} is not a file")
+        rows = pooled_rows(src, parse_where(args.where))
+        if not rows:
+            raise SystemExit(f"{src}: no scaling_success figure has the settings {args.where}")
+        out = Path(args.plot or "scaling.png")
+        plot(rows, out)
+        for r in rows:
+            print(json.dumps(r))
+        note(f"{len(rows)} pooled rows from {src}; plot {out}")
+        return
     os.environ.setdefault("MUJOCO_GL", "egl")
     import torch
 
@@ -222,7 +307,7 @@ def main() -> None:
     diverse = synth(work / "diverse", need_pre, True, 100, res, args.synth_workers) if need_pre else []
     opt = dict(batch_size=args.batch_size, lr=args.lr, warmup_steps=50, checkpoint_every=10**6, val_samples=256,
                hand_noise=0.05, idle_m=args.idle_m, seed=args.seed)
-    ft_noise = {"hand_noise": args.hand_noise}
+    ft_noise = {"hand_noise": args.hand_noise, "ema": args.ema}
     embed = embedder("minilm")
 
     def pretrain(m: int):
@@ -239,6 +324,7 @@ def main() -> None:
         """dpp fine-tuned on n demonstrations per object from a pretraining on m episodes (0: none)."""
         name = (f"ft-n{n}-pre{m}-{args.hand_token}" + ("-last" if args.keep == "last" else "")
                 + (f"-noise{args.hand_noise:g}" if args.hand_noise != 0.05 else "")
+                + (f"-ema{args.ema:g}" if args.ema else "")
                 + (f"-seed{args.seed}" if args.seed else ""))
         out = work / "ckpt" / name
         if not (out / "policy.safetensors").is_file():
@@ -275,7 +361,7 @@ def main() -> None:
                     s_per_trial=round((time.perf_counter() - t0) / n, 1))
 
     common = dict(route="ground-truth", seed=args.seed, hand_token=args.hand_token, hand_history=args.hand_history, keep=args.keep,
-                  hand_noise_finetune=args.hand_noise, idle_m=args.idle_m, processes=args.processes,
+                  hand_noise_finetune=args.hand_noise, ema=args.ema, idle_m=args.idle_m, processes=args.processes,
                   model=sizes, batch_size=opt["batch_size"],
                   lr=opt["lr"], max_steps=max_steps, eval_every=eval_every, patience=args.patience,
                   pretrain_steps=pre_steps, trials_per_cell=args.trials, cells=list(cells), objects=list(objects),

@@ -91,6 +91,12 @@ class Params(Frozen):
         "stay where a demonstration paused)."
     )
 
+    ema: float = Field(
+        0.0, ge=0, lt=1, description="Decay per step of a moving average of the weights (warm-up: min(ema, (1 + step) / "
+        "(10 + step))): held-out evaluations, early stopping and the saved policy use the average, training the raw "
+        "weights (0: off, the paper's recipe; not in the paper otherwise)."
+    )
+
     hand_token: Literal["human", "robot"] = Field(
         "human", description="The observed hand token in training: human, the demonstrated keypoints (paper); robot, "
         "the robot's view of them (forward kinematics of their IK on `robot`), which is what deploy observes. "

@@ -176,3 +176,41 @@ def test_nested_sets_take_episodes_in_index_order_not_by_name(tmp_path):
     assert order[:5] == ["pick-place_bottle_0000", "pick-place_box_0001", "pick-place_ball_0002",
                          "pick-place_towel_0003", "pick-place_teddy_0004"]
     assert order[-1] == "diverse_push_box_00011"
+
+
+def test_pooled_rows_pool_seeds_count_a_rerun_once_and_filter_by_settings(tmp_path):
+    sys.path.insert(0, str(ROOT))
+    from bench.scaling import parse_where, plot, pooled_rows
+
+    def line(name, k, n, **s):
+        base = dict(successes=k, trials=n, trials_per_cell=6, hand_history="commanded", val_l1_mm=10.0,
+                    demos_per_object=int(name.rsplit("_", 1)[1]))
+        return json.dumps({"figure": name, "value": k / n, "settings": {**base, **s}})
+
+    lines = [line("scaling_success_dpp_100", 87, 120, seed=0, hand_noise_finetune=0.15),
+             line("scaling_success_dpp_100", 37, 120, seed=1, hand_noise_finetune=0.15, val_l1_mm=12.0),
+             line("scaling_success_dpp_100", 90, 120, seed=1, hand_noise_finetune=0.15, val_l1_mm=12.0),  # a rerun
+             line("scaling_success_no-pretrain_100", 65, 120, seed=0, hand_noise_finetune=0.15),
+             line("scaling_success_dpp_100", 99, 120, seed=0, hand_noise_finetune=0.15, ema=0.999),  # its own line
+             line("scaling_success_no-pretrain_4", 67, 120, seed=0),  # recorded before the noise was a setting
+             line("scaling_success_no-pretrain_4", 9, 40, seed=0, trials_per_cell=2),  # filtered out
+             json.dumps({"figure": "scaling_val_l1_mm_dpp_100", "value": 9.0, "settings": {}})]
+    f = tmp_path / "scaling.jsonl"
+    f.write_text("\n".join(lines) + "\n")
+    rows = {(r["arch"], r["n"]): r for r in pooled_rows(f, parse_where("trials_per_cell=6,hand_history=commanded"))}
+    assert set(rows) == {("dpp, hand noise 0.15", 100), ("no-pretrain, hand noise 0.15", 100),
+                         ("no-pretrain, hand noise 0.05", 4), ("dpp, hand noise 0.15, ema 0.999", 100)}
+    dpp = rows[("dpp, hand noise 0.15", 100)]
+    assert (dpp["successes"], dpp["trials"]) == (87 + 90, 240)  # seed 1's newest line replaces its first
+    assert dpp["seeds"] == {0: 0.725, 1: 0.75} and dpp["val_l1_mm"] == pytest.approx(11.0)
+    lo, hi = dpp["ci95"]
+    assert lo < 177 / 240 < hi and hi - lo < 0.13  # the pool's interval is narrower than one seed's
+    assert rows[("no-pretrain, hand noise 0.05", 4)]["trials"] == 120
+    plot(list(rows.values()), tmp_path / "pooled.png")
+    assert (tmp_path / "pooled.png").stat().st_size > 5000
+    assert pooled_rows(f, parse_where("trials_per_cell=3")) == []
+    f.write_text(lines[0] + "\n{not json\n")
+    with pytest.raises(SystemExit, match=r"scaling.jsonl:2: not a JSON line"):
+        pooled_rows(f, {})
+    with pytest.raises(SystemExit, match="not key=value"):
+        parse_where("trials_per_cell")

@@ -431,3 +431,33 @@ def test_train_parallel_from_a_script_without_a_main_guard_fails_with_the_reason
     proc = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True, timeout=180)
     assert proc.returncode != 0
     assert 'StageError: train_parallel' in proc.stderr and '__name__ == "__main__"' in proc.stderr.splitlines()[-1]
+
+
+def test_the_weights_moving_average_is_what_is_saved_and_resumes_exactly(data, tmp_path):
+    """ema: the saved policy is the average of the raw weights (after one step with the warm-up's decay
+    2/11: 2/11 of the initial weights and 9/11 of the stepped ones), training follows the raw weights
+    (the same losses as without it), and a killed run resumes to the same average."""
+    kw = dict(stage="pretrain", arch="dpp", sizes=TINY, **FAST)
+    w0 = load_policy(train(data, tmp_path / "w0", steps=0, **kw).weights).state_dict()
+    w1 = load_policy(train(data, tmp_path / "w1", steps=1, **kw).weights).state_dict()
+    we = load_policy(train(data, tmp_path / "we", steps=1, ema=0.999, **kw).weights).state_dict()
+    params = {n for n, _ in PointPolicy(PolicyConfig(**TINY)).named_parameters()}
+    d = 2.0 / 11.0
+    moved = 0
+    for k in params:
+        assert torch.allclose(we[k], d * w0[k] + (1 - d) * w1[k], atol=1e-6), k
+        moved += int(not torch.equal(w0[k], w1[k]))
+    assert moved > len(params) // 2  # one step moved most parameters, so the test can tell
+    kw = dict(kw, steps=12, checkpoint_every=4, log_every=1)
+    raw = train(data, tmp_path / "raw", **kw)
+    whole = train(data, tmp_path / "whole", ema=0.9, **kw)
+    assert whole.history["loss"] == raw.history["loss"]  # the average does not steer training
+    a, b = load_policy(tmp_path / "raw").state_dict(), load_policy(tmp_path / "whole").state_dict()
+    assert any(not torch.equal(a[k], b[k]) for k in params)
+    train(data, tmp_path / "killed", ema=0.9, stop_after=6, **kw)
+    train(data, tmp_path / "killed", ema=0.9, **kw)
+    c = load_policy(tmp_path / "killed").state_dict()
+    for k, v in b.items():
+        assert torch.equal(v, c[k]), k
+    with pytest.raises(ConfigError, match="ema must be within"):
+        train(data, tmp_path / "bad", **dict(kw, steps=1, ema=1.0))

@@ -19,6 +19,7 @@ uninterrupted run ends.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import json
@@ -85,6 +86,10 @@ class TrainConfig:
     # what deploy observes; targets stay the human keypoints either way (not in the paper)
     hand_token: str = "human"
     robot: str = "manifests/robots/openarm_inspire.yaml"
+    # decay of an exponential moving average of the weights, updated after every optimizer step (its
+    # warm-up: min(ema, (1 + step) / (10 + step))); held-out evaluations, early stopping and the saved
+    # policy use the average, training goes on with the raw weights; 0: off (the paper's recipe)
+    ema: float = 0.0
 
     def __post_init__(self):
         if self.stage not in STAGES:
@@ -111,6 +116,8 @@ class TrainConfig:
             raise ConfigError(f"hand_token '{self.hand_token}' is not one of human, robot")
         if self.hand_token == "robot" and self.arch == "joint-space":
             raise ConfigError("hand_token 'robot' is for keypoint policies; arch 'joint-space' observes joint angles")
+        if not 0.0 <= self.ema < 1.0:
+            raise ConfigError(f"ema must be within [0, 1) (a decay per step; 0: off), got {self.ema}")
         if self.contact_pos_weight is not None and len(self.contact_pos_weight) != 5:
             raise ConfigError(f"contact_pos_weight needs 5 values, got {self.contact_pos_weight}")
 
@@ -476,6 +483,9 @@ def train(
 
     history: dict[str, list] = {"step": [], "loss": [], "l1": [], "bce": []}
     step = 0
+    params = [p for p in model.parameters()]
+    # the weights' moving average (tc.ema), one tensor per parameter; None: off
+    ema = [p.detach().clone() for p in params] if tc.ema > 0 else None
     if tc.patience and not len(val_ds):
         raise ConfigError("patience (early stopping) needs held-out episodes (a dataset tokenized with val_fraction > 0)")
     # early stopping: the best held-out loss so far, its step, its weights, and evaluations since
@@ -490,6 +500,8 @@ def train(
         sched.load_state_dict(st["sched"])
         step = int(st["step"])
         history = {k: list(v) for k, v in st["history"].items()}
+        if ema is not None:
+            ema = [t.to(device) for t in st["ema"]]
         if "best" in st:
             best = dict(st["best"])
 
@@ -511,7 +523,23 @@ def train(
                 "model": model.state_dict(), "optim": opt.state_dict(), "sched": sched.state_dict(),
                 "step": step, "history": history, "train": _jsonable(dataclasses.asdict(tc)),
                 "model_cfg": cfg.to_dict(), **({"best": best} if tc.patience else {}),
+                **({"ema": ema} if ema is not None else {}),
             })
+
+    @contextlib.contextmanager
+    def averaged():
+        """The model with the moving average's weights inside the block, its raw weights again after."""
+        if ema is None:
+            yield
+            return
+        raw = [p.detach().clone() for p in params]
+        with torch.no_grad():
+            torch._foreach_copy_(params, ema)
+        try:
+            yield
+        finally:
+            with torch.no_grad():
+                torch._foreach_copy_(params, raw)
 
     ac_dtype = torch.bfloat16 if precision == "bf16" else None
     model.train()
@@ -537,6 +565,9 @@ def train(
         opt.step()
         sched.step()
         step += 1
+        if ema is not None:
+            with torch.no_grad():
+                torch._foreach_lerp_(ema, [p.detach() for p in params], 1.0 - min(tc.ema, (1 + step) / (10 + step)))
         if step == t_start_step + 2:  # time from the third step: the first ones warm up
             t0, n_seen = time.perf_counter(), 0
         elif t0 is not None:
@@ -560,15 +591,17 @@ def train(
                 progress(step / max(tc.steps, 1), f"step {step} loss {vals['total']:.4f}")
         stop = False
         if tc.eval_every and step % tc.eval_every == 0 and rank == 0 and len(val_ds):
-            ev = evaluate(model, val_ds, n_samples=tc.val_samples, device=device)
+            with averaged():
+                ev = evaluate(model, val_ds, n_samples=tc.val_samples, device=device)
+                snapshot = ({k: v.detach().clone() for k, v in model.state_dict().items()}
+                            if tc.patience and ev["val_l1_tf"] < best["val"] else None)
             for k, v in ev.items():
                 writer.add_scalar(f"val/{k}", v, step)
             history.setdefault("val_step", []).append(step)
             history.setdefault("val_l1_tf", []).append(ev["val_l1_tf"])
             if tc.patience:
-                if ev["val_l1_tf"] < best["val"]:
-                    best.update(val=ev["val_l1_tf"], step=step, since=0,
-                                model={k: v.detach().clone() for k, v in model.state_dict().items()})
+                if snapshot is not None:
+                    best.update(val=ev["val_l1_tf"], step=step, since=0, model=snapshot)
                 else:
                     best["since"] += 1
                 stop = best["since"] >= tc.patience
@@ -585,6 +618,9 @@ def train(
                 writer.close()
             return TrainResult(out, out / WEIGHTS, {}, {"stopped_at": step})
     save_state()
+    if ema is not None:  # the policy is the average
+        with torch.no_grad():
+            torch._foreach_copy_(params, ema)
     if tc.patience and tc.restore_best and best["model"] is not None:  # the weights of the best held-out loss
         model.load_state_dict(best["model"])
 
