@@ -97,8 +97,10 @@ def datasets(folders: list[Path], contacts: bool, val_fraction: float, cache: Pa
                              contacts=z["contacts"])
         else:
             ep = lifted_episode(d, 0, targets_only, True)
-            np.savez(f, keypoints=ep.keypoints, instruction=np.array(ep.instruction), points=ep.points,
+            part = f.with_name(f"{f.stem}.{os.getpid()}.part.npz")  # whole or absent for a run beside this one
+            np.savez(part, keypoints=ep.keypoints, instruction=np.array(ep.instruction), points=ep.points,
                      obj_valid=ep.obj_valid, obj_names=np.array(ep.obj_names), contacts=ep.contacts)
+            os.replace(part, f)
         if not contacts:
             ep.contacts = None
         eps.append(ep)

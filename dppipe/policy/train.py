@@ -860,6 +860,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--size", action="append", default=[], metavar="NAME=INT", help="a PolicyConfig size, e.g. n_embd=256")
     ap.add_argument("--frame", default=None, help="PolicyConfig frame: world (default), target or target+world")
     ap.add_argument("--hand-noise", type=float, default=0.0, help="std of the noise on the hand input tokens")
+    ap.add_argument("--ema", type=float, default=0.0, help="decay of the weights' moving average, which is saved (0: off)")
     ap.add_argument("--log-every", type=int, default=None, help="steps between logged losses")
     args = ap.parse_args(argv)
     sizes = {}
@@ -870,7 +871,8 @@ def main(argv: list[str] | None = None) -> None:
         sizes["frame"] = args.frame
     extra = {} if args.log_every is None else {"log_every": args.log_every}
     res = train(load_arrays(args.data), args.out, stage=args.stage, arch=args.arch, init=args.init, sizes=sizes,
-                steps=args.steps, batch_size=args.batch_size, seed=args.seed, hand_noise=args.hand_noise, **extra)
+                steps=args.steps, batch_size=args.batch_size, seed=args.seed, hand_noise=args.hand_noise, ema=args.ema,
+                **extra)
     if _dist_env()[0] == 0:
         print(json.dumps(res.metrics, sort_keys=True))
 

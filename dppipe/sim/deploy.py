@@ -56,8 +56,8 @@ from pydantic import Field, model_validator
 
 from dppipe.errors import ConfigError, DppipeError, StageError
 from dppipe.manifest import Frozen
+from dppipe.sim.env import CONTROL_HZ  # the loop steps at the world's control rate
 
-CONTROL_HZ = 20.0
 PERCEPTION = ("stereo", "depth", "privileged")
 
 
