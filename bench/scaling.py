@@ -131,9 +131,9 @@ def parse_where(text: str) -> dict:
 
 
 def pooled_rows(path: Path, where: dict) -> list[dict]:
-    """The recorded `scaling_success_<arch>_<n>` figures of `path` (a bench/results JSON-lines file)
-    whose settings match `where`, one row per method, fine-tuning hand noise, weight average (where one
-    was kept) and demonstrations per object: the training seeds' trials pooled (successes and trials
+    """The recorded `scaling_success_<arch>_<n>` and `scaling_pretrain_success_<m>` figures of `path` (a bench/results JSON-lines file)
+    whose settings match `where`, one row per method, pretraining corpus, fine-tuning hand noise, weight
+    average (where one was kept) and demonstrations per object: the training seeds' trials pooled (successes and trials
     summed, Wilson interval of the pool), each seed's own rate kept in `seeds`, the held-out rollout L1
     their mean. A setting recorded twice with one seed (a rerun) counts once, its newest line."""
     latest: dict[tuple, dict] = {}
@@ -145,10 +145,16 @@ def pooled_rows(path: Path, where: dict) -> list[dict]:
         except json.JSONDecodeError as exc:
             raise SystemExit(f"{path}:{i}: not a JSON line ({exc.msg})")
         name, s = d.get("figure", ""), d.get("settings", {})
-        if not name.startswith("scaling_success_") or any(s.get(k) != v for k, v in where.items()):
+        if not name.startswith(("scaling_success_", "scaling_pretrain_success_")) \
+                or any(s.get(k) != v for k, v in where.items()):
             continue
-        arch, n = s.get("arch") or name[len("scaling_success_"):].rsplit("_", 1)[0], s["demos_per_object"]
-        label = f"{arch}, hand noise {s.get('hand_noise_finetune', 0.05):g}" + (f", ema {s['ema']:g}" if s.get("ema") else "")
+        if name.startswith("scaling_pretrain_success_"):  # the corpus sweep: dpp, or no-pretrain at m = 0
+            arch = "dpp" if s.get("pretrain_episodes") else "no-pretrain"
+        else:
+            arch = name[len("scaling_success_"):].rsplit("_", 1)[0]
+        n = s["demos_per_object"]
+        label = (arch + (f" ({s['pretrain_episodes']:,} pretraining episodes)" if s.get("pretrain_episodes") else "")
+                 + f", hand noise {s.get('hand_noise_finetune', 0.05):g}" + (f", ema {s['ema']:g}" if s.get("ema") else ""))
         latest[(label, n, s.get("seed") or 0)] = s
     groups: dict[tuple, list[dict]] = {}
     for (label, n, seed), s in latest.items():
@@ -172,7 +178,7 @@ def plot(rows: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax, bx) = plt.subplots(1, 2, figsize=(10, 4), dpi=100)
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 5), dpi=100)
     lines = sorted({r["arch"] for r in rows})
     for i, arch in enumerate(lines):
         rs = sorted((r for r in rows if r["arch"] == arch), key=lambda r: r["n"])
@@ -197,7 +203,7 @@ def plot(rows: list[dict], path: Path) -> None:
         a.minorticks_off()
         a.set_xlabel("demonstrations per object")
         a.grid(alpha=0.3)
-        a.legend()
+        a.legend(fontsize=7)
     ax.set_ylim(0, 1)
     ax.set_ylabel("closed-loop success [Wilson 95%]")
     bx.set_ylabel("mm")

@@ -187,25 +187,32 @@ def test_pooled_rows_pool_seeds_count_a_rerun_once_and_filter_by_settings(tmp_pa
                     demos_per_object=int(name.rsplit("_", 1)[1]))
         return json.dumps({"figure": name, "value": k / n, "settings": {**base, **s}})
 
-    lines = [line("scaling_success_dpp_100", 87, 120, seed=0, hand_noise_finetune=0.15),
-             line("scaling_success_dpp_100", 37, 120, seed=1, hand_noise_finetune=0.15, val_l1_mm=12.0),
-             line("scaling_success_dpp_100", 90, 120, seed=1, hand_noise_finetune=0.15, val_l1_mm=12.0),  # a rerun
+    pre = dict(pretrain_episodes=100, hand_noise_finetune=0.15)
+    lines = [line("scaling_success_dpp_100", 87, 120, seed=0, **pre),
+             line("scaling_success_dpp_100", 37, 120, seed=1, val_l1_mm=12.0, **pre),
+             line("scaling_success_dpp_100", 90, 120, seed=1, val_l1_mm=12.0, **pre),  # a rerun
+             line("scaling_success_dpp_100", 50, 120, seed=1, **dict(pre, pretrain_episodes=1000)),  # another corpus
+             json.dumps({"figure": "scaling_pretrain_success_1000", "value": 0.5, "settings": {  # the corpus sweep's
+                 **json.loads(line("scaling_success_dpp_100", 60, 120, seed=2, **dict(pre, pretrain_episodes=1000)))[
+                     "settings"]}}),
              line("scaling_success_no-pretrain_100", 65, 120, seed=0, hand_noise_finetune=0.15),
-             line("scaling_success_dpp_100", 99, 120, seed=0, hand_noise_finetune=0.15, ema=0.999),  # its own line
+             line("scaling_success_dpp_100", 99, 120, seed=0, ema=0.999, **pre),  # its own line
              line("scaling_success_no-pretrain_4", 67, 120, seed=0),  # recorded before the noise was a setting
              line("scaling_success_no-pretrain_4", 9, 40, seed=0, trials_per_cell=2),  # filtered out
              json.dumps({"figure": "scaling_val_l1_mm_dpp_100", "value": 9.0, "settings": {}})]
     f = tmp_path / "scaling.jsonl"
     f.write_text("\n".join(lines) + "\n")
     rows = {(r["arch"], r["n"]): r for r in pooled_rows(f, parse_where("trials_per_cell=6,hand_history=commanded"))}
-    assert set(rows) == {("dpp, hand noise 0.15", 100), ("no-pretrain, hand noise 0.15", 100),
-                         ("no-pretrain, hand noise 0.05", 4), ("dpp, hand noise 0.15, ema 0.999", 100)}
-    dpp = rows[("dpp, hand noise 0.15", 100)]
+    dpp = "dpp (100 pretraining episodes), hand noise 0.15"
+    assert set(rows) == {(dpp, 100), ("no-pretrain, hand noise 0.15", 100), ("no-pretrain, hand noise 0.05", 4),
+                         (dpp + ", ema 0.999", 100), ("dpp (1,000 pretraining episodes), hand noise 0.15", 100)}
+    dpp = rows[(dpp, 100)]
     assert (dpp["successes"], dpp["trials"]) == (87 + 90, 240)  # seed 1's newest line replaces its first
     assert dpp["seeds"] == {0: 0.725, 1: 0.75} and dpp["val_l1_mm"] == pytest.approx(11.0)
     lo, hi = dpp["ci95"]
     assert lo < 177 / 240 < hi and hi - lo < 0.13  # the pool's interval is narrower than one seed's
     assert rows[("no-pretrain, hand noise 0.05", 4)]["trials"] == 120
+    assert rows[("dpp (1,000 pretraining episodes), hand noise 0.15", 100)]["seeds"] == {1: 0.4167, 2: 0.5}
     plot(list(rows.values()), tmp_path / "pooled.png")
     assert (tmp_path / "pooled.png").stat().st_size > 5000
     assert pooled_rows(f, parse_where("trials_per_cell=3")) == []
