@@ -178,8 +178,8 @@ def plot(rows: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 5), dpi=100)
     lines = sorted({r["arch"] for r in rows})
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4 + 0.25 * len(lines)), dpi=100)
     for i, arch in enumerate(lines):
         rs = sorted((r for r in rows if r["arch"] == arch), key=lambda r: r["n"])
         dodge = 1.0 + 0.04 * (i - (len(lines) - 1) / 2)  # side by side on the log axis, not on top of each other
@@ -189,13 +189,13 @@ def plot(rows: list[dict], path: Path) -> None:
         hi = np.array([r["ci95"][1] for r in rs])
         line = ax.errorbar(n, p, yerr=[p - lo, hi - p], marker="o", capsize=4,
                            label=arch + (" (seeds pooled)" if any(len(r.get("seeds", {})) > 1 for r in rs) else ""))
+        colour = line.lines[0].get_color()
         for r in rs:
             if len(r.get("seeds", {})) > 1:
-                ax.scatter([r["n"] * dodge] * len(r["seeds"]), list(r["seeds"].values()), s=12, alpha=0.5,
-                           color=line.lines[0].get_color())
+                ax.scatter([r["n"] * dodge] * len(r["seeds"]), list(r["seeds"].values()), s=12, alpha=0.5, color=colour)
         vs = [(r["n"], r["val_l1_mm"]) for r in rs if r.get("val_l1_mm") is not None]
         if vs:
-            bx.plot(*zip(*vs), marker="o", label=f"{arch} held-out rollout L1")
+            bx.plot(*zip(*vs), marker="o", color=colour)
     ns = sorted({r["n"] for r in rows})
     for a in (ax, bx):
         a.set_xscale("log")
@@ -203,13 +203,13 @@ def plot(rows: list[dict], path: Path) -> None:
         a.minorticks_off()
         a.set_xlabel("demonstrations per object")
         a.grid(alpha=0.3)
-        a.legend(fontsize=7)
     ax.set_ylim(0, 1)
     ax.set_ylabel("closed-loop success [Wilson 95%]")
-    bx.set_ylabel("mm")
+    bx.set_ylabel("held-out rollout L1 (mm)")
     ax.set_title("success (ground-truth route)")
     bx.set_title("offline loss")
-    fig.tight_layout()
+    fig.legend(*ax.get_legend_handles_labels(), loc="lower center", ncol=2, fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.045 * ((len(lines) + 1) // 2) + 0.03, 1, 1))  # room for the legend below
     fig.savefig(path)
     plt.close(fig)
 
