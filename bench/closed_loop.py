@@ -203,6 +203,11 @@ def main() -> None:
                     "(DeployConfig.grip_latch)")
     ap.add_argument("--contact-threshold", type=float, default=0.5,
                     help="grip bit: the predicted contact probability above this (DeployConfig.contact_threshold)")
+    ap.add_argument("--perception", choices=("depth", "stereo", "privileged"), default="depth",
+                    help="how the loop sees the objects (DeployConfig.perception; privileged: the true geometry's "
+                         "camera-facing points, no occlusion by the robot hand)")
+    ap.add_argument("--object-memory", action="store_true", help="an object out of sight keeps its last seen "
+                    "points (DeployConfig.object_memory)")
     ap.add_argument("--trace", help="keep each closed-loop trial's per-step trace here (DIR/<mode>/<episode>.npz)")
     args = ap.parse_args()
     if not args.ckpt or not args.demos or not Path(args.ckpt).exists() or not Path(args.demos).is_dir():
@@ -251,7 +256,7 @@ def main() -> None:
             if mode == "replay":
                 r = replay_demo(d, DeployConfig(resolution=(64, 36)), speed=args.policy_fps / demo.fps, trace=True)
             else:
-                cfg = DeployConfig(timeout_s=args.timeout, policy_fps=args.policy_fps, perception="depth",
+                cfg = DeployConfig(timeout_s=args.timeout, policy_fps=args.policy_fps, perception=args.perception, object_memory=args.object_memory,
                                    observe="target", resolution=res, hand_history=hh,
                                    contact_threshold=args.contact_threshold, grip_latch=args.grip_latch,
                                    grip_gate_m=args.grip_gate, control=args.control, replan_every=args.replan_every)
@@ -290,7 +295,8 @@ def main() -> None:
                "reaches the replay's (the loop keeps what the policy learnt)", successes=ok, trials=n,
                per_object={o: [sum(v), len(v)] for o, v in per.items()}, ckpt=Path(args.ckpt).name,
                resolution=list(res), policy_fps=args.policy_fps, timeout_s=args.timeout, hand_history=hh,
-               contact_threshold=args.contact_threshold, grip_latch=args.grip_latch, grip_gate_m=args.grip_gate,
+               contact_threshold=args.contact_threshold, grip_latch=args.grip_latch, grip_gate_m=args.grip_gate, perception=args.perception,
+               object_memory=args.object_memory,
                control=args.control,
                replan_every=args.replan_every, s_per_trial=round((time.perf_counter() - t0) / n, 1), load_avg_start=round(load, 2),
                reasons=reasons)

@@ -154,7 +154,7 @@ def pooled_rows(path: Path, where: dict) -> list[dict]:
             arch = name[len("scaling_success_"):].rsplit("_", 1)[0]
         n = s["demos_per_object"]
         label = (arch + (f" ({s['pretrain_episodes']:,} pretraining episodes)" if s.get("pretrain_episodes") else "")
-                 + f", hand noise {s.get('hand_noise_finetune', 0.05):g}" + (f", ema {s['ema']:g}" if s.get("ema") else ""))
+                 + f", hand noise {s.get('hand_noise_finetune', 0.05):g}" + (f", ema {s['ema']:g}" if s.get("ema") else "") + (", object memory" if s.get("object_memory") else ""))
         latest[(label, n, s.get("seed") or 0)] = s
     groups: dict[tuple, list[dict]] = {}
     for (label, n, seed), s in latest.items():
@@ -236,6 +236,8 @@ def main() -> None:
     ap.add_argument("--hand-noise", type=float, default=0.05,
                     help="fine-tuning: std of the noise on the hand input tokens, normalisation units (default 0.05)")
     ap.add_argument("--lr", type=float, default=5e-4)
+    ap.add_argument("--object-memory", action="store_true",
+                    help="fine-tuning: a hidden object is observed at its last seen points (TrainConfig.object_memory)")
     ap.add_argument("--ema", type=float, default=0.0,
                     help="fine-tuning: decay of the weights' moving average, which is evaluated and kept (0: off)")
     ap.add_argument("--idle-m", type=float, default=0.001,
@@ -315,7 +317,7 @@ def main() -> None:
     diverse = synth(work / "diverse", need_pre, True, 100, res, args.synth_workers) if need_pre else []
     opt = dict(batch_size=args.batch_size, lr=args.lr, warmup_steps=50, checkpoint_every=10**6, val_samples=256,
                hand_noise=0.05, idle_m=args.idle_m, seed=args.seed)
-    ft_noise = {"hand_noise": args.hand_noise, "ema": args.ema}
+    ft_noise = {"hand_noise": args.hand_noise, "ema": args.ema, "object_memory": args.object_memory}
     embed = embedder("minilm")
 
     def pretrain(m: int):
@@ -332,7 +334,7 @@ def main() -> None:
         """dpp fine-tuned on n demonstrations per object from a pretraining on m episodes (0: none)."""
         name = (f"ft-n{n}-pre{m}-{args.hand_token}" + ("-last" if args.keep == "last" else "")
                 + (f"-noise{args.hand_noise:g}" if args.hand_noise != 0.05 else "")
-                + (f"-ema{args.ema:g}" if args.ema else "")
+                + (f"-ema{args.ema:g}" if args.ema else "") + ("-memory" if args.object_memory else "")
                 + (f"-seed{args.seed}" if args.seed else ""))
         out = work / "ckpt" / name
         if not (out / "policy.safetensors").is_file():
@@ -369,7 +371,7 @@ def main() -> None:
                     s_per_trial=round((time.perf_counter() - t0) / n, 1))
 
     common = dict(route="ground-truth", seed=args.seed, hand_token=args.hand_token, hand_history=args.hand_history, keep=args.keep,
-                  hand_noise_finetune=args.hand_noise, ema=args.ema, idle_m=args.idle_m, processes=args.processes,
+                  hand_noise_finetune=args.hand_noise, ema=args.ema, object_memory=args.object_memory, idle_m=args.idle_m, processes=args.processes,
                   model=sizes, batch_size=opt["batch_size"],
                   lr=opt["lr"], max_steps=max_steps, eval_every=eval_every, patience=args.patience,
                   pretrain_steps=pre_steps, trials_per_cell=args.trials, cells=list(cells), objects=list(objects),

@@ -97,6 +97,11 @@ class Params(Frozen):
         "weights (0: off, the paper's recipe; not in the paper otherwise)."
     )
 
+    object_memory: bool = Field(
+        False, description="An object hidden in a frame (a hand around it) is observed at its last seen points, as "
+        "deploy then shows it too, instead of as an empty slot (not in the paper; docs/closed_loop.md)."
+    )
+
     hand_token: Literal["human", "robot"] = Field(
         "human", description="The observed hand token in training: human, the demonstrated keypoints (paper); robot, "
         "the robot's view of them (forward kinematics of their IK on `robot`), which is what deploy observes. "

@@ -487,3 +487,33 @@ def test_grip_gate_keeps_the_grip_open_in_the_loop_until_the_hand_is_at_the_obje
         grips[gate] = run_trial(Gripping(), env, cfg, seed=2, trace=True).trace["grip"]
     assert grips[None][-1].all()  # the policy's bits alone: the hand closes at rest, far from the ball
     assert not grips[0.01].any()  # gated: no fingertip came within 1 cm of the ball
+
+
+def test_last_seen_keeps_an_object_out_of_sight_at_its_last_points():
+    from dppipe.sim.deploy import LastSeen
+
+    a, b = np.full((2, 4, 3), 1.0), np.full((2, 4, 3), 2.0)
+    frames = iter([(a, np.array([True, False])), (b, np.array([False, False])), (b, np.array([True, False]))])
+    seen = LastSeen(lambda: next(frames))
+    pts, ok = seen()
+    assert ok.tolist() == [True, False] and (pts[0] == 1.0).all()
+    pts, ok = seen()  # the target hidden: its last points, still valid; the never-seen slot stays invalid
+    assert ok.tolist() == [True, False] and (pts[0] == 1.0).all() and (pts[1] == 2.0).all()
+    pts, ok = seen()  # back in sight: its new points
+    assert ok.tolist() == [True, False] and (pts[0] == 2.0).all()
+    assert (a == 1.0).all()  # the perception's own arrays are not written to
+
+
+def test_a_policy_trained_with_object_memory_is_deployed_remembering(monkeypatch):
+    from dppipe.sim import deploy as Dp
+
+    made = []
+    monkeypatch.setattr(Dp, "LastSeen", lambda perceive: made.append(perceive) or perceive)
+    cfg = DeployConfig(timeout_s=0.2, resolution=RES, policy_fps=20.0)
+    for memory in (False, True):
+        env = RobotEnv("pick-place", "ball", cell=1, seed=3, resolution=RES)
+        policy = tiny_policy()
+        policy.object_memory = memory
+        run_trial(policy, env, cfg, seed=3)
+        env.close()
+        assert len(made) == int(memory)

@@ -461,3 +461,34 @@ def test_the_weights_moving_average_is_what_is_saved_and_resumes_exactly(data, t
         assert torch.equal(v, c[k]), k
     with pytest.raises(ConfigError, match="ema must be within"):
         train(data, tmp_path / "bad", **dict(kw, steps=1, ema=1.0))
+
+
+def test_object_memory_shows_a_hidden_object_at_its_last_seen_points_and_tells_deploy(data, tmp_path):
+    """object_memory: a frame where an object is hidden shows the points of the last frame of its episode
+    that saw it (valid), never a frame of another episode and never a later one; the checkpoint carries
+    the setting to the deploy runner, which then remembers as training did."""
+    from dppipe.policy.dataset import last_seen_frames
+    from dppipe.policy.inference import PolicyRunner
+
+    ov = np.array([[0, 1], [1, 0], [0, 0], [0, 1], [1, 0], [0, 0]], bool)
+    src = last_seen_frames(ov, np.array([3, 6]))
+    assert src[:, 0].tolist() == [0, 1, 1, 3, 4, 4]  # frame 3 starts an episode and never saw slot 0: itself
+    assert src[:, 1].tolist() == [0, 0, 0, 3, 3, 3]
+    arrays = dict(data)
+    ov = np.asarray(arrays["obj_valid"], bool).copy()
+    t = 5  # hide the target from frame t of the first episode on
+    end = int(np.asarray(arrays["episode_ends"])[0])
+    ov[t:end, 0] = False
+    arrays["obj_valid"] = ov
+    kw = dict(split="all", horizon=8)
+    plain, memory = PolicyDataset(arrays, **kw), PolicyDataset(arrays, object_memory=True, **kw)
+    i = int(np.flatnonzero(plain.index == t + 2)[0])  # a sample starting where the target is hidden
+    b0, _ = plain.batch(np.array([i]))
+    b1, _ = memory.batch(np.array([i]))
+    seen, _ = plain.batch(np.array([int(np.flatnonzero(plain.index == t - 1)[0])]))
+    assert bool(seen["obj_valid"][0, 0]) and not bool(b0["obj_valid"][0, 0]) and bool(b1["obj_valid"][0, 0])
+    assert torch.equal(b1["obj_pts"][0, 0], seen["obj_pts"][0, 0])  # the last sighting's points
+    res = train(arrays, tmp_path / "m", stage="pretrain", arch="dpp", sizes=TINY, steps=2, object_memory=True, **FAST)
+    assert PolicyRunner.load(res.out_dir, embed=lambda texts: np.zeros((len(texts), 384), np.float32)).object_memory
+    res = train(arrays, tmp_path / "p", stage="pretrain", arch="dpp", sizes=TINY, steps=2, **FAST)
+    assert not PolicyRunner.load(res.out_dir, embed=lambda texts: np.zeros((len(texts), 384), np.float32)).object_memory

@@ -57,6 +57,19 @@ def idle_frames(keypoints: np.ndarray, episode_ends: np.ndarray, idle_m: float) 
     return still
 
 
+def last_seen_frames(obj_valid: np.ndarray, episode_ends: np.ndarray) -> np.ndarray:
+    """(N, K) int: for each frame and object slot, the frame itself where the object is seen there, else
+    the last earlier frame of the same episode that saw it, else the frame itself (never seen yet)."""
+    ov = np.asarray(obj_valid, bool)
+    n = len(ov)
+    idx = np.where(ov, np.arange(n)[:, None], -1)
+    starts = np.r_[0, np.asarray(episode_ends, np.int64)[:-1]]
+    out = np.empty_like(idx)
+    for b, e in zip(starts, episode_ends):
+        out[b:e] = np.maximum.accumulate(idx[b:e], axis=0)  # the latest seen frame so far
+    return np.where(out >= 0, out, np.arange(n)[:, None])
+
+
 def scene_origin(points: np.ndarray, valid, wrist=None) -> np.ndarray | None:
     """The origin of a target-frame policy from one observation: the centroid of the target's points
     (the first slot of `points` (K, N, 3), metres, where `valid` (K,) says it was seen and its points are finite);
@@ -101,7 +114,7 @@ class PolicyDataset:
     def __init__(self, arrays: Mapping[str, np.ndarray], *, split: str = "train", n_obs: int = 1,
                  horizon: int = 16, mean=None, scale=None, action: str = "keypoints",
                  joint_mean=None, joint_scale=None, idle_m: float = 0.0, stride: int = 1,
-                 hand_token: str = "human"):
+                 hand_token: str = "human", object_memory: bool = False):
         missing = [k for k in REQUIRED if k not in arrays]
         if missing:
             raise ConfigError(f"tokenized dataset lacks arrays {missing}; it has {sorted(arrays)}")
@@ -167,6 +180,13 @@ class PolicyDataset:
         extr[:, :, 3] = (extr[:, :, 3] - self.mean) / self.scale
         self.extr = extr.reshape(-1, 12)
         self.origins = ((episode_origins(arrays) - self.mean) / self.scale).astype(np.float32)  # (E, 3)
+        # the frame whose points each frame's object slot shows: its own, or with object_memory, where the
+        # object is hidden, the last frame of its episode that saw it (deploy's LastSeen does the same)
+        ov = np.asarray(arrays["obj_valid"], bool)
+        src = np.broadcast_to(np.arange(len(ov))[:, None], ov.shape).copy()
+        if object_memory:
+            src = last_seen_frames(ov, ends)
+        self.obj_src = src
 
     def __len__(self) -> int:
         return len(self.index)
@@ -196,8 +216,10 @@ class PolicyDataset:
         fut = np.clip(t[:, None] + k * np.arange(1, H + 1), s[:, None], e[:, None] - 1)  # (B, H)
         a = self.a
         obj_text = a["obj_text"][self.ep[t]]  # (B, K), -1 = empty
-        pts = (a["points"][t].astype(np.float32) - self.mean) / self.scale  # (B, K, 128, 3)
-        valid = a["obj_valid"][t].astype(bool) & (obj_text >= 0)  # (B, K)
+        src = self.obj_src[t]  # (B, K): the frame each slot's points come from
+        slot = np.arange(src.shape[1])[None]
+        pts = (a["points"][src, slot].astype(np.float32) - self.mean) / self.scale  # (B, K, 128, 3)
+        valid = a["obj_valid"][src, slot].astype(bool) & (obj_text >= 0)  # (B, K)
         pts[~valid] = 0.0
         contacts, cvalid = a["contacts"], a["contact_valid"]
         batch = {

@@ -38,7 +38,7 @@ class Chunk:
 
 class PolicyRunner:
     def __init__(self, model, embed: Callable[[Sequence[str]], np.ndarray], joint_names: Sequence[str] | None = None,
-                 start_hand: np.ndarray | None = None, frame_stride: int = 1):
+                 start_hand: np.ndarray | None = None, frame_stride: int = 1, object_memory: bool = False):
         self.model = model.eval()
         self.embed = embed
         self.cfg = model.cfg
@@ -46,6 +46,7 @@ class PolicyRunner:
         # the training episodes' mean first hand ((6, 3) keypoints, or (A,) joints), None if unknown
         self.start_hand = None if start_hand is None else np.asarray(start_hand, np.float64)
         self.frame_stride = int(frame_stride)  # demonstration frames per policy step (history and chunk)
+        self.object_memory = bool(object_memory)  # trained on hidden objects at their last seen points
 
     @property
     def needs_origin(self) -> bool:
@@ -73,7 +74,8 @@ class PolicyRunner:
             if embed is None:
                 raise ConfigError(f"{file}: trained with language backend '{backend}', which this version lacks")
         return cls(model, embed, extra.get("joint_names"), extra.get("start_hand"),
-                   int((extra.get("train") or {}).get("frame_stride", 1)))
+                   int((extra.get("train") or {}).get("frame_stride", 1)),
+                   bool((extra.get("train") or {}).get("object_memory", False)))
 
     def batch(self, *, instruction: str, obj_names: Sequence[str], obj_points: np.ndarray | None,
               hand: np.ndarray, contacts: np.ndarray | None = None, T_world_from_cam: np.ndarray | None = None,

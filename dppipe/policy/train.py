@@ -90,6 +90,9 @@ class TrainConfig:
     # warm-up: min(ema, (1 + step) / (10 + step))); held-out evaluations, early stopping and the saved
     # policy use the average, training goes on with the raw weights; 0: off (the paper's recipe)
     ema: float = 0.0
+    # an object hidden in a frame (a hand around it) is observed at its last seen points, as deploy's
+    # LastSeen shows it, instead of as an empty slot (the checkpoint tells deploy; not in the paper)
+    object_memory: bool = False
 
     def __post_init__(self):
         if self.stage not in STAGES:
@@ -454,6 +457,7 @@ def train(
     if tc.hand_token == "robot" and "robot_keypoints" not in arrays:
         arrays = dict(arrays, robot_keypoints=robot_keypoints(arrays, tc.robot))
     ds_kw = dict(n_obs=cfg.n_obs, horizon=cfg.horizon, mean=mean, scale=scale, idle_m=tc.idle_m, stride=tc.frame_stride,
+                 object_memory=tc.object_memory,
                  hand_token=tc.hand_token)
     if cfg.joint_space:
         ds_kw.update(action="joints", joint_mean=model.act_mean.cpu().numpy(), joint_scale=model.act_scale.cpu().numpy())

@@ -95,6 +95,11 @@ class DeployConfig(Frozen):
     )
     resolution: tuple[int, int] = Field((640, 360), description="Rendered (width, height) of each view.")
     z_range_m: tuple[float, float] = Field((0.2, 1.5), description="Working depth range for lifting (m).")
+    object_memory: bool = Field(
+        False, description="An object that goes out of sight (the robot hand around it) keeps its last seen points "
+        "and stays valid, instead of leaving the policy an empty slot; always on for a policy trained with "
+        "object_memory (not in the paper)."
+    )
 
     # --- robot ---
     contact_threshold: float = Field(0.5, gt=0, lt=1, description="Grip bit: the predicted contact probability above this.")
@@ -378,6 +383,27 @@ class Perception:
         pts, ok, _ = D.lift_episode(masks[None], valid[None], [(0, fn)], np.eye(4)[None], self.cfg,
                                     seed=int(np.random.SeedSequence([self.seed, call]).generate_state(1)[0]))
         return pts[0], ok[0]
+
+
+class LastSeen:
+    """A perception that remembers: each object out of sight keeps the points it was last seen with and
+    stays valid (one never seen stays invalid)."""
+
+    def __init__(self, perceive):
+        self.perceive, self.last, self.seen = perceive, None, None
+
+    def __call__(self) -> tuple[np.ndarray, np.ndarray]:
+        pts, ok = self.perceive()
+        pts, ok = np.array(pts, copy=True), np.asarray(ok, bool).copy()
+        if self.last is None:
+            self.last, self.seen = pts.copy(), ok.copy()
+        else:
+            self.last[ok] = pts[ok]
+            self.seen |= ok
+            held = self.seen & ~ok
+            pts[held] = self.last[held]
+            ok = ok | held
+        return pts, ok
 
 
 _GEOM = {"sphere": 2, "capsule": 3, "ellipsoid": 4, "cylinder": 5, "box": 6}
@@ -676,6 +702,8 @@ def run_trial(policy, env, cfg: DeployConfig = DeployConfig(), *, seed: int = 0,
                               f"{len(env.actuated_joints)} ({list(env.actuated_joints)})")
     names = observed_objects(env, cfg.observe)
     perceive = Perception(env, cfg.perception, cfg.z_range_m, seed=seed, names=names)
+    if cfg.object_memory or getattr(policy, "object_memory", False):  # a policy trained so sees so
+        perceive = LastSeen(perceive)
     n_steps = int(round(cfg.timeout_s * CONTROL_HZ))
     step_fps = cfg.policy_fps / int(getattr(policy, "frame_stride", 1) or 1)  # the policy's steps per second
     every = cfg.replan_every or (1 if cfg.control == "ensemble" else None)
