@@ -61,6 +61,7 @@ class DemoClock:
         self.inner, self.env, self.demo, self.mode, self.fps = inner, env, demo, mode, fps
         self.cfg, self.start_hand, self.frame_stride = inner.cfg, inner.start_hand, inner.frame_stride
         self.needs_origin, self.joint_names, self.t0 = inner.needs_origin, inner.joint_names, None
+        self.object_memory = getattr(inner, "object_memory", False)  # deploy sees as the policy was trained
 
     def predict(self, **obs):
         t = float(self.env.data.time)
