@@ -196,7 +196,9 @@ def test_settings_are_validated():
 
 def test_ddp_with_two_gloo_processes(data, tmp_path):
     np.savez(tmp_path / "data.npz", **data)
-    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    # torchrun leaves a torchelastic_* folder in the temporary folder: keep it under tmp_path
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(Path(__file__).resolve().parents[1]),
+               TMPDIR=str(tmp_path))
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
            "-m", "dppipe.policy.train", "--data", str(tmp_path / "data.npz"), "--out", str(tmp_path / "out"),
            "--steps", "3", "--batch-size", "8", "--size", "n_layer=1", "--size", "n_embd=16",
