@@ -257,8 +257,8 @@ def main() -> None:
             if mode == "replay":
                 r = replay_demo(d, DeployConfig(resolution=(64, 36)), speed=args.policy_fps / demo.fps, trace=True)
             else:
-                cfg = DeployConfig(timeout_s=args.timeout, policy_fps=args.policy_fps, perception=args.perception, object_memory=args.object_memory,
-                                   observe="target", resolution=res, hand_history=hh,
+                cfg = DeployConfig(timeout_s=args.timeout, policy_fps=args.policy_fps, perception=args.perception,
+                                   object_memory=args.object_memory, observe="target", resolution=res, hand_history=hh,
                                    contact_threshold=args.contact_threshold, grip_latch=args.grip_latch,
                                    grip_gate_m=args.grip_gate, control=args.control, replan_every=args.replan_every)
                 env = env_for_demo(demo, res)
@@ -296,9 +296,8 @@ def main() -> None:
                "reaches the replay's (the loop keeps what the policy learnt)", successes=ok, trials=n,
                per_object={o: [sum(v), len(v)] for o, v in per.items()}, ckpt=Path(args.ckpt).name,
                resolution=list(res), policy_fps=args.policy_fps, timeout_s=args.timeout, hand_history=hh,
-               contact_threshold=args.contact_threshold, grip_latch=args.grip_latch, grip_gate_m=args.grip_gate, perception=args.perception,
-               object_memory=args.object_memory,
-               control=args.control,
+               contact_threshold=args.contact_threshold, grip_latch=args.grip_latch, grip_gate_m=args.grip_gate,
+               perception=args.perception, object_memory=args.object_memory, control=args.control,
                replan_every=args.replan_every, s_per_trial=round((time.perf_counter() - t0) / n, 1), load_avg_start=round(load, 2),
                reasons=reasons)
         if carries:

@@ -131,11 +131,11 @@ def parse_where(text: str) -> dict:
 
 
 def pooled_rows(path: Path, where: dict) -> list[dict]:
-    """The recorded `scaling_success_<arch>_<n>` and `scaling_pretrain_success_<m>` figures of `path` (a bench/results JSON-lines file)
-    whose settings match `where`, one row per method, pretraining corpus, fine-tuning hand noise, weight
-    average (where one was kept) and demonstrations per object: the training seeds' trials pooled (successes and trials
-    summed, Wilson interval of the pool), each seed's own rate kept in `seeds`, the held-out rollout L1
-    their mean. A setting recorded twice with one seed (a rerun) counts once, its newest line."""
+    """The recorded `scaling_success_<arch>_<n>` and `scaling_pretrain_success_<m>` figures of `path` (a
+    bench/results JSON-lines file) whose settings match `where`, one row per method, pretraining corpus,
+    fine-tuning hand noise, weight average and object memory (where used) and demonstrations per object:
+    the training seeds' trials pooled (successes and trials summed, Wilson interval of the pool), each
+    seed's own rate kept in `seeds`, the held-out rollout L1 their mean. A setting recorded twice with one seed (a rerun) counts once, its newest line."""
     latest: dict[tuple, dict] = {}
     for i, line in enumerate(path.read_text().splitlines(), 1):
         if not line.strip():
@@ -154,7 +154,8 @@ def pooled_rows(path: Path, where: dict) -> list[dict]:
             arch = name[len("scaling_success_"):].rsplit("_", 1)[0]
         n = s["demos_per_object"]
         label = (arch + (f" ({s['pretrain_episodes']:,} pretraining episodes)" if s.get("pretrain_episodes") else "")
-                 + f", hand noise {s.get('hand_noise_finetune', 0.05):g}" + (f", ema {s['ema']:g}" if s.get("ema") else "") + (", object memory" if s.get("object_memory") else ""))
+                 + f", hand noise {s.get('hand_noise_finetune', 0.05):g}" + (f", ema {s['ema']:g}" if s.get("ema") else "")
+                 + (", object memory" if s.get("object_memory") else ""))
         latest[(label, n, s.get("seed") or 0)] = s
     groups: dict[tuple, list[dict]] = {}
     for (label, n, seed), s in latest.items():
@@ -317,7 +318,7 @@ def main() -> None:
     diverse = synth(work / "diverse", need_pre, True, 100, res, args.synth_workers) if need_pre else []
     opt = dict(batch_size=args.batch_size, lr=args.lr, warmup_steps=50, checkpoint_every=10**6, val_samples=256,
                hand_noise=0.05, idle_m=args.idle_m, seed=args.seed)
-    ft_noise = {"hand_noise": args.hand_noise, "ema": args.ema, "object_memory": args.object_memory}
+    ft_opts = {"hand_noise": args.hand_noise, "ema": args.ema, "object_memory": args.object_memory}
     embed = embedder("minilm")
 
     def pretrain(m: int):
@@ -345,7 +346,7 @@ def main() -> None:
             t0 = time.perf_counter()
             r = train_parallel(arrays, out, processes=args.processes, threads=args.threads, stage="finetune", arch="dpp",
                                init=init, sizes=None if init else sizes, steps=max_steps, hand_token=args.hand_token,
-                               **es, **{**opt, **ft_noise})
+                               **es, **{**opt, **ft_opts})
             note(f"{name}: {time.perf_counter() - t0:.0f}s, {r.metrics['steps']} steps, best val "
                  f"{r.metrics.get('best_val_l1_tf')}, final L1 {r.metrics.get('final_l1')}")
         return out
@@ -371,7 +372,8 @@ def main() -> None:
                     s_per_trial=round((time.perf_counter() - t0) / n, 1))
 
     common = dict(route="ground-truth", seed=args.seed, hand_token=args.hand_token, hand_history=args.hand_history, keep=args.keep,
-                  hand_noise_finetune=args.hand_noise, ema=args.ema, object_memory=args.object_memory, idle_m=args.idle_m, processes=args.processes,
+                  hand_noise_finetune=args.hand_noise, ema=args.ema, object_memory=args.object_memory,
+                  idle_m=args.idle_m, processes=args.processes,
                   model=sizes, batch_size=opt["batch_size"],
                   lr=opt["lr"], max_steps=max_steps, eval_every=eval_every, patience=args.patience,
                   pretrain_steps=pre_steps, trials_per_cell=args.trials, cells=list(cells), objects=list(objects),

@@ -180,13 +180,9 @@ class PolicyDataset:
         extr[:, :, 3] = (extr[:, :, 3] - self.mean) / self.scale
         self.extr = extr.reshape(-1, 12)
         self.origins = ((episode_origins(arrays) - self.mean) / self.scale).astype(np.float32)  # (E, 3)
-        # the frame whose points each frame's object slot shows: its own, or with object_memory, where the
-        # object is hidden, the last frame of its episode that saw it (deploy's LastSeen does the same)
-        ov = np.asarray(arrays["obj_valid"], bool)
-        src = np.broadcast_to(np.arange(len(ov))[:, None], ov.shape).copy()
-        if object_memory:
-            src = last_seen_frames(ov, ends)
-        self.obj_src = src
+        # object_memory: the frame whose points each frame's object slot shows (where the object is hidden,
+        # the last frame of its episode that saw it, as deploy's LastSeen does); None: every frame its own
+        self.obj_src = last_seen_frames(arrays["obj_valid"], ends) if object_memory else None
 
     def __len__(self) -> int:
         return len(self.index)
@@ -216,10 +212,14 @@ class PolicyDataset:
         fut = np.clip(t[:, None] + k * np.arange(1, H + 1), s[:, None], e[:, None] - 1)  # (B, H)
         a = self.a
         obj_text = a["obj_text"][self.ep[t]]  # (B, K), -1 = empty
-        src = self.obj_src[t]  # (B, K): the frame each slot's points come from
-        slot = np.arange(src.shape[1])[None]
-        pts = (a["points"][src, slot].astype(np.float32) - self.mean) / self.scale  # (B, K, 128, 3)
-        valid = a["obj_valid"][src, slot].astype(bool) & (obj_text >= 0)  # (B, K)
+        if self.obj_src is None:
+            pts, valid = a["points"][t], a["obj_valid"][t]
+        else:  # each slot from the frame that last saw its object
+            src = self.obj_src[t]  # (B, K)
+            slot = np.arange(src.shape[1])[None]
+            pts, valid = a["points"][src, slot], a["obj_valid"][src, slot]
+        pts = (pts.astype(np.float32) - self.mean) / self.scale  # (B, K, 128, 3)
+        valid = valid.astype(bool) & (obj_text >= 0)  # (B, K)
         pts[~valid] = 0.0
         contacts, cvalid = a["contacts"], a["contact_valid"]
         batch = {

@@ -487,9 +487,10 @@ def train(
 
     history: dict[str, list] = {"step": [], "loss": [], "l1": [], "bce": []}
     step = 0
-    params = [p for p in model.parameters()]
+    params = list(model.parameters())
+    raw = [p.detach() for p in params]  # views of the parameters' storage, for the average's update
     # the weights' moving average (tc.ema), one tensor per parameter; None: off
-    ema = [p.detach().clone() for p in params] if tc.ema > 0 else None
+    ema = [p.clone() for p in raw] if tc.ema > 0 else None
     if tc.patience and not len(val_ds):
         raise ConfigError("patience (early stopping) needs held-out episodes (a dataset tokenized with val_fraction > 0)")
     # early stopping: the best held-out loss so far, its step, its weights, and evaluations since
@@ -536,14 +537,14 @@ def train(
         if ema is None:
             yield
             return
-        raw = [p.detach().clone() for p in params]
+        kept = [p.clone() for p in raw]
         with torch.no_grad():
             torch._foreach_copy_(params, ema)
         try:
             yield
         finally:
             with torch.no_grad():
-                torch._foreach_copy_(params, raw)
+                torch._foreach_copy_(params, kept)
 
     ac_dtype = torch.bfloat16 if precision == "bf16" else None
     model.train()
@@ -571,7 +572,7 @@ def train(
         step += 1
         if ema is not None:
             with torch.no_grad():
-                torch._foreach_lerp_(ema, [p.detach() for p in params], 1.0 - min(tc.ema, (1 + step) / (10 + step)))
+                torch._foreach_lerp_(ema, raw, 1.0 - min(tc.ema, (1 + step) / (10 + step)))
         if step == t_start_step + 2:  # time from the third step: the first ones warm up
             t0, n_seen = time.perf_counter(), 0
         elif t0 is not None:

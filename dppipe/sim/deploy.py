@@ -394,16 +394,14 @@ class LastSeen:
 
     def __call__(self) -> tuple[np.ndarray, np.ndarray]:
         pts, ok = self.perceive()
-        pts, ok = np.array(pts, copy=True), np.asarray(ok, bool).copy()
+        pts, ok = np.array(pts, copy=True), np.asarray(ok, bool)
         if self.last is None:
-            self.last, self.seen = pts.copy(), ok.copy()
-        else:
-            self.last[ok] = pts[ok]
-            self.seen |= ok
-            held = self.seen & ~ok
-            pts[held] = self.last[held]
-            ok = ok | held
-        return pts, ok
+            self.last, self.seen = pts.copy(), np.zeros_like(ok)
+        self.last[ok] = pts[ok]
+        self.seen |= ok
+        held = self.seen & ~ok
+        pts[held] = self.last[held]
+        return pts, ok | held
 
 
 _GEOM = {"sphere": 2, "capsule": 3, "ellipsoid": 4, "cylinder": 5, "box": 6}
