@@ -19,6 +19,7 @@ Figures (one JSON line each):
   interval, the offline losses (final training L1, best held-out L1, normalised; held-out rollout L1 mm),
   the steps trained and the graded progress (closest approach, share lifted) in its settings;
 - scaling_val_l1_mm_<arch>_<n>: the held-out autoregressive rollout error of the same policy;
+- success_<arch>_gt_avg: scaling_success_<arch>_<n> again at the largest n (the figure's name in the goals);
 - scaling_pretrain_success_<m>: dpp at the largest set with m pretraining episodes (m = 0: no-pretrain);
 - and the picture (`--plot`, default <work>/scaling.png): success against demonstrations per object, one
   line per method, Wilson bars, beside the held-out loss. `--from-results FILE` trains nothing and draws
@@ -390,6 +391,9 @@ def main() -> None:
                    demos_per_object=n, pretrain_episodes=n_pre if arch == "dpp" else 0, **r, **common)
             figure(f"scaling_val_l1_mm_{arch}_{n}", r["val_l1_mm"], "mm", "falls with the data",
                    demos_per_object=n, steps=r["steps"], **common)
+            if n == max(demos_n):  # the name for the ground-truth rate at the largest set
+                figure(f"success_{arch}_gt_avg", round(r["rate"], 4), "fraction", "dpp >= 0.9; dpp > no-pretrain",
+                       demos_per_object=n, successes=r["successes"], trials=r["trials"], ci95=r["ci95"], **common)
     top = max(demos_n)
     for m in pre_sizes:
         r = trial(finetune(top, m))

@@ -23,7 +23,9 @@ def test_scaling_bench_smallest_setting_prints_every_figure(tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     figs = {d["figure"]: d for d in map(json.loads, out.stdout.splitlines())}
     assert set(figs) == {"scaling_success_dpp_1", "scaling_val_l1_mm_dpp_1", "scaling_success_no-pretrain_1",
-                         "scaling_val_l1_mm_no-pretrain_1", "scaling_pretrain_success_0"}
+                         "scaling_val_l1_mm_no-pretrain_1", "scaling_pretrain_success_0",
+                         "success_dpp_gt_avg", "success_no-pretrain_gt_avg"}
+    assert figs["success_dpp_gt_avg"]["value"] == figs["scaling_success_dpp_1"]["value"]
     s = figs["scaling_success_dpp_1"]["settings"]
     assert s["trials"] == 1 and 0.0 <= figs["scaling_success_dpp_1"]["value"] <= 1.0
     assert s["pretrain_episodes"] == 2 and s["steps"] == 20 and s["final_l1"] > 0
